@@ -1,0 +1,241 @@
+"""Interleaving GATS with component transformers (paper section 2.2) and streaming them.
+
+:func:`placement` puts GATS layers between component blocks proportionally. :class:`Composite`
+runs M components block by block; when every component has reached GATS layer k, the layer runs
+on their current activations and writes steered updates back. :class:`Session` does the same one
+step at a time with bounded caches: each component's KV cache (trimmed to its context when it has
+one) and, per GATS layer and modality, the last N_m gatherable activations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from gats_mm.gats import GATS, Memory
+from gats_mm.streams import StreamLayout, StreamTail, as_batch
+from gats_mm.transformer import KV, AttentionContext
+
+
+def placement(K: int, L: int, mode: str = "paper") -> list[int]:
+    """After which block of an L-block component each of K GATS layers runs (1-based; 0 = on
+    the embeddings, before block 1).
+
+    ``"paper"``: l_k = min(max(1, floor(k L / K)), L - 1), equation (4) as printed:
+    placement(4, 12) == [3, 6, 9, 11]. ``"even"``: floor(k L / (K + 1)) in the same bounds, which
+    reproduces the paper's Figure 5 (6, 4 and 2 blocks, one GATS layer: after blocks 3, 2, 1).
+    A one-block component gets 0 for every layer.
+    """
+    if K < 1 or L < 1:
+        raise ValueError(f"placement needs K >= 1 GATS layers and L >= 1 blocks, got K={K}, L={L}")
+    if mode not in ("paper", "even"):
+        raise ValueError(f"placement mode must be 'paper' or 'even', got {mode!r}")
+    if L == 1:
+        return [0] * K
+    denominator = K if mode == "paper" else K + 1
+    return [min(max(1, k * L // denominator), L - 1) for k in range(1, K + 1)]
+
+
+class Composite(nn.Module):
+    """Component transformers joined by one GATS (section 2.2).
+
+    Args:
+        components: {name: component}, one per GATS modality, each with ``width``, ``depth``,
+            ``embed``, ``attention_context``, ``blocks`` and ``norm`` (a :class:`Transformer`).
+        gats: the GATS module.
+        placement: ``"paper"`` or ``"even"`` (see :func:`placement`), or {name: [l_1..l_K]}.
+        frozen: names of components whose parameters are frozen here, once, at construction.
+    """
+
+    def __init__(
+        self,
+        components: Mapping[str, nn.Module],
+        gats: GATS,
+        placement: str | Mapping[str, Sequence[int]] = "paper",
+        frozen: Sequence[str] = (),
+    ):
+        super().__init__()
+        if set(components) != set(gats.modalities):
+            raise ValueError(f"components {sorted(components)} do not match GATS modalities {sorted(gats.modalities)}")
+        for name, comp in components.items():
+            if comp.width != gats.modalities[name].width:
+                raise ValueError(f"{name}: component width {comp.width} != GATS modality width {gats.modalities[name].width}")
+        self.components = nn.ModuleDict(components)
+        self.gats = gats
+        self.positions = {name: _positions(placement, name, gats.depth, comp.depth) for name, comp in components.items()}
+        unknown = set(frozen) - set(components)
+        if unknown:
+            raise ValueError(f"cannot freeze unknown components {sorted(unknown)}")
+        for name in frozen:
+            self.components[name].requires_grad_(False)
+            assert not any(p.requires_grad for p in self.components[name].parameters())
+
+    def forward(
+        self,
+        inputs: Mapping[str, Tensor],
+        steps: Mapping[str, Tensor] | None = None,
+        mask: Mapping[str, Tensor] | None = None,
+        drop: Mapping[str, Tensor] | None = None,
+    ) -> dict[str, Tensor]:
+        """Parallel forward (training).
+
+        inputs: {name: ids [B, T_m] or embeddings [B, T_m, D_m]} for any subset of the streams;
+        steps: {name: [T_m] or [B, T_m]} (default one step per token); mask: {name: [B, T_m]},
+        True for real tokens; drop: {name: [B] bool}, remove the modality from a sample's gathers.
+        Returns {name: final hidden states [B, T_m, D_m]}, zero at padding.
+        """
+        steps, mask = steps or {}, mask or {}
+        batch = _batch_size(inputs, self.components)
+        layouts = {
+            m: StreamLayout.build(batch, x.shape[1], steps.get(m), mask.get(m), device=x.device, name=m)
+            for m, x in inputs.items()
+        }
+        contexts = {m: self.components[m].attention_context(lay, lay) for m, lay in layouts.items()}
+        return self.interleave(inputs, layouts, contexts, drop)[0]
+
+    def session(self, batch_size: int, drop: Mapping[str, Tensor] | None = None) -> Session:
+        """A streaming session for ``batch_size`` samples; ``drop`` ({name: [B] bool}) holds for
+        the whole session (e.g. the unconditional half of a classifier-free-guidance batch)."""
+        return Session(self, batch_size, drop)
+
+    def interleave(
+        self,
+        inputs: Mapping[str, Tensor],
+        layouts: Mapping[str, StreamLayout],
+        contexts: Mapping[str, AttentionContext],
+        drop: Mapping[str, Tensor] | None = None,
+        past: Mapping[str, list[KV]] | None = None,
+        memory: Sequence[Mapping[str, Memory]] | None = None,
+    ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory]]]:
+        """Run new tokens of the given streams through components and GATS, block by block.
+
+        ``past`` holds each component's cached keys and values per block, ``memory`` each GATS
+        layer's gatherable tokens; both None for a parallel forward. Returns the final hidden
+        states, the keys and values to cache, and the GATS memory to keep.
+        """
+        xs = {m: self.components[m].embed(x) for m, x in inputs.items()}
+        done = dict.fromkeys(xs, 0)
+        kv: dict[str, list[KV]] = {m: [] for m in xs}
+
+        def advance(m: str, upto: int) -> None:
+            for block in range(done[m], upto):
+                cached = past[m][block] if past and m in past else None
+                xs[m], kv_block = self.components[m].blocks[block](xs[m], contexts[m], cached)
+                kv[m].append(kv_block)
+            done[m] = upto
+
+        next_memory = []
+        for k, layer in enumerate(self.gats.layers):
+            for m in xs:
+                advance(m, self.positions[m][k])
+            xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory else None)
+            next_memory.append(layer_memory)
+        for m in xs:
+            advance(m, self.components[m].depth)
+            xs[m] = self.components[m].norm(xs[m]).masked_fill(~layouts[m].valid[..., None], 0.0)
+        return xs, kv, next_memory
+
+
+class Session:
+    """Streaming inference over a :class:`Composite`: feed steps as they arrive.
+
+    ``step`` runs only the new tokens, against each component's KV cache and each GATS layer's
+    memory, and returns their final hidden states; concatenated, these equal the parallel
+    forward over the same tokens and steps. Every call must come after the last committed one
+    (its steps are larger). ``commit=False`` evaluates a step without keeping it (MaskGIT re-runs
+    an image step many times over one cached prompt). Caches are bounded: a component with a
+    context of C steps keeps only its last C steps, and GATS keeps N_m tokens per modality, so
+    per-step cost does not grow with the episode when every component has a context.
+    Run it under ``torch.inference_mode()`` unless you need gradients.
+    """
+
+    def __init__(self, model: Composite, batch_size: int, drop: Mapping[str, Tensor] | None = None):
+        self.model = model
+        self.batch_size = batch_size
+        self.device = next(model.parameters()).device
+        self.drop = {m: torch.as_tensor(d, device=self.device).bool() for m, d in (drop or {}).items()}
+        unknown = set(self.drop) - set(model.components)
+        if unknown:
+            raise ValueError(f"cannot drop unknown streams {sorted(unknown)}")
+        self.tails = {m: StreamTail.empty(batch_size, self.device) for m in model.components}
+        self.keys: dict[str, StreamLayout] = {}
+        self.kv: dict[str, list[KV]] = {}
+        self.memory: list[dict[str, Memory]] = [{} for _ in model.gats.layers]
+        self.last_step: int | None = None
+
+    def step(
+        self,
+        inputs: Mapping[str, Tensor],
+        step: int | None = None,
+        steps: Mapping[str, Tensor] | None = None,
+        mask: Mapping[str, Tensor] | None = None,
+        commit: bool = True,
+    ) -> dict[str, Tensor]:
+        """Feed new tokens: inputs {name: ids [B, n_m] or embeddings [B, n_m, D_m]}, all at
+        ``step``, or at ``steps`` ({name: [n_m] or [B, n_m]}) for a chunk of several steps.
+        Returns {name: final hidden states [B, n_m, D_m]}."""
+        if (step is None) == (steps is None):
+            raise ValueError("give exactly one of step= (all tokens at one step) or steps= (per stream)")
+        if not inputs:
+            raise ValueError("step() needs at least one stream's tokens")
+        batch = _batch_size(inputs, self.model.components)
+        if batch != self.batch_size:
+            raise ValueError(f"this session holds {self.batch_size} samples, got a batch of {batch}")
+        mask = mask or {}
+        layouts, keys, contexts = {}, {}, {}
+        for m, x in inputs.items():
+            s = torch.full((x.shape[1],), step, dtype=torch.long) if step is not None else steps.get(m)
+            if s is None:
+                raise ValueError(f"{m}: no steps given")
+            lay = StreamLayout.build(self.batch_size, x.shape[1], s, mask.get(m), after=self.tails[m], device=self.device, name=m)
+            fed = lay.steps[lay.valid]
+            if self.last_step is not None and fed.numel() and int(fed.min()) <= self.last_step:
+                raise ValueError(f"{m}: steps must come after the last committed step {self.last_step}")
+            layouts[m] = lay
+            keys[m] = self.keys[m].cat(lay) if m in self.keys else lay
+            contexts[m] = self.model.components[m].attention_context(lay, keys[m])
+        out, kv, memory = self.model.interleave(inputs, layouts, contexts, self.drop, self.kv, self.memory)
+        if commit:
+            for m, lay in layouts.items():
+                self.tails[m] = lay.tail(self.tails[m])
+                keep = self._still_visible(m, keys[m])
+                self.keys[m] = keys[m].select(keep)
+                self.kv[m] = [(k[:, :, keep], v[:, :, keep]) for k, v in kv[m]]
+            self.memory = memory
+            fed = torch.cat([lay.steps[lay.valid] for lay in layouts.values()])
+            if fed.numel():
+                self.last_step = int(fed.max())
+        return out
+
+    def _still_visible(self, m: str, keys: StreamLayout) -> Tensor:
+        """[S] bool: cached key columns a future query of stream m may still attend to."""
+        keep = keys.valid
+        context = self.model.components[m].context
+        if context is not None:
+            keep = keep & (keys.segment > self.tails[m].segments[:, None] - 1 - context)
+        return keep.any(dim=0)
+
+    def cache_size(self) -> dict[str, int]:
+        """Cached key columns per component (what bounded contexts keep bounded)."""
+        return {m: lay.shape[1] for m, lay in self.keys.items()}
+
+
+def _positions(spec: str | Mapping[str, Sequence[int]], name: str, k: int, depth: int) -> list[int]:
+    if isinstance(spec, str):
+        return placement(k, depth, spec)
+    positions = list(spec[name])
+    if len(positions) != k or any(not 0 <= p <= depth for p in positions) or positions != sorted(positions):
+        raise ValueError(f"{name}: placement {positions} must be {k} non-decreasing block indices in [0, {depth}]")
+    return positions
+
+
+def _batch_size(inputs: Mapping[str, Tensor], components: Mapping[str, nn.Module]) -> int:
+    unknown = set(inputs) - set(components)
+    if unknown:
+        raise ValueError(f"no component for streams {sorted(unknown)}; the model has {sorted(components)}")
+    sizes = {as_batch(x, m) for m, x in inputs.items()}
+    if len(sizes) != 1:
+        raise ValueError(f"all streams must have the same batch size, got {sorted(sizes)}")
+    return sizes.pop()

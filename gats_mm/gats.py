@@ -1,0 +1,346 @@
+"""The GATS layer: gather, attend, scatter (paper section 2.1), with steering (section 2.2).
+
+For a query token at step s, the *gathered set* G holds, for every modality m, the last N_m
+valid tokens of stream m whose step is <= s ("last" in stream order). Each gathered activation is
+projected to the shared width d by p_m, a learned embedding of (modality, recency rank inside its
+window) is added (rank 0 is the most recent), and one pre-LN transformer block of width d
+(self-attention over G, GELU MLP) is evaluated at the query. Its output z scatters back into the
+steered stream as x <- x + g_m(z) * r_m(z).
+
+Readings of the paper that it does not spell out (DESIGN.md section 2):
+
+- The gate. "A linear transformation followed by a layer norm" of a scalar is degenerate; we use
+  g_m(z) = sigmoid(w_m . LayerNorm(z) + b_m), a scalar in [0, 1] per token.
+- r_m starts at zero, so a fresh GATS changes nothing. A modality declared ``identity=True``
+  (the Flamingo case, section 2.4: p_m and r_m are identities, D_m == d) has no r_m to zero; its
+  gate bias starts at -6 (g ~ 0.0025), nearly closed.
+- The paper updates "each selected x_i in G" and leaves "unselected input elements unaltered".
+  When more than N_m tokens of a stream share a step, a query can fall outside its own window
+  (later tokens of its step are more recent): such a query is left unaltered.
+- Dropping a modality for a sample (classifier-free guidance, section 3.1) removes its tokens
+  from every gather of that sample; its own tokens are then outside their windows and unaltered.
+
+Cost. A layer never builds a T x T matrix: windows are found by binary search over each stream's
+steps and gathered, O(T * sum N_m * d). Keys and values of a gathered token depend on its recency
+rank through the layer norm, LN(p(x) + e_j); we expand that layer norm exactly (mean, variance and
+the cross term p(x) . e_j) so the key/value projection runs once per token, not once per
+(query, slot) pair. :mod:`gats_mm.reference` computes the same layer the direct, quadratic way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from einops import rearrange
+from torch import Tensor, nn
+
+from gats_mm.streams import StreamLayout
+
+_BIG = torch.iinfo(torch.long).max
+_IDENTITY_GATE_BIAS = -6.0
+
+
+@dataclass(frozen=True)
+class Modality:
+    """One stream as GATS sees it.
+
+    name: the stream's key. width: D_m, its component's width. context: N_m, how many of its
+    latest tokens each query gathers. steered: whether GATS writes updates back into it (an
+    unsteered modality only supplies keys and values). identity: p_m (and r_m, if steered) are
+    identities; requires width == the GATS width.
+    """
+
+    name: str
+    width: int
+    context: int
+    steered: bool = True
+    identity: bool = False
+
+    def __post_init__(self):
+        if self.width < 1 or self.context < 1:
+            raise ValueError(f"modality {self.name!r}: width and context must be >= 1")
+
+
+@dataclass(frozen=True)
+class Memory:
+    """The last tokens of one stream that a GATS layer may still gather (streaming sessions).
+
+    u: [B, S, d] projected activations p_m(x); steps: [B, S]; valid: [B, S] bool.
+    """
+
+    u: Tensor
+    steps: Tensor
+    valid: Tensor
+
+    def cat(self, other: Memory) -> Memory:
+        return Memory(*(torch.cat([a, b], dim=1) for a, b in zip(self.fields(), other.fields(), strict=True)))
+
+    def fields(self) -> tuple[Tensor, Tensor, Tensor]:
+        return self.u, self.steps, self.valid
+
+    def last(self, n: int) -> Memory:
+        """The last ``n`` valid tokens of each sample, compacted to [B, n] (left-padded)."""
+        b, s = self.valid.shape
+        from_end = torch.flip(torch.cumsum(torch.flip(self.valid.long(), [1]), dim=1), [1])  # 1 = newest
+        keep = self.valid & (from_end <= n)
+        slot = (n - from_end).clamp(min=0)
+        rows, cols = keep.nonzero(as_tuple=True)
+        u = self.u.new_zeros(b, n, self.u.shape[-1])
+        steps = self.steps.new_zeros(b, n)
+        valid = self.valid.new_zeros(b, n)
+        u[rows, slot[rows, cols]] = self.u[rows, cols]
+        steps[rows, slot[rows, cols]] = self.steps[rows, cols]
+        valid[rows, slot[rows, cols]] = True
+        return Memory(u, steps, valid)
+
+
+def window_ends(steps: Tensor, valid: Tensor, query_steps: Tensor) -> tuple[Tensor, Tensor]:
+    """For each query, how many valid source tokens have a step <= the query's.
+
+    steps, valid: [B, S] (steps non-decreasing over valid tokens); query_steps: [B, T_q].
+    Returns ends [B, T_q] and order [B, S], the source's valid tokens first, in stream order, so
+    that ``order[:, r]`` is the valid token of rank r. Binary search: O(T_q log S).
+    """
+    s = valid.shape[1]
+    order = torch.argsort((~valid).int(), dim=1, stable=True)
+    sorted_steps = steps.gather(1, order)
+    sorted_steps = torch.where(torch.arange(s, device=steps.device) < valid.sum(1, keepdim=True), sorted_steps, _BIG)
+    return torch.searchsorted(sorted_steps.contiguous(), query_steps.contiguous(), right=True), order
+
+
+def gather_windows(steps: Tensor, valid: Tensor, query_steps: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """The gather step for one source stream.
+
+    steps, valid: [B, S] the source stream; query_steps: [B, T_q]. Returns idx [B, T_q, n]
+    (long, into the source's S axis) and ok [B, T_q, n] (bool): slot j of query q holds the
+    (j+1)-th most recent valid source token with step <= step(q), when ``ok``.
+    """
+    ends, order = window_ends(steps, valid, query_steps)
+    rank = ends[..., None] - 1 - torch.arange(n, device=steps.device)  # [B, T_q, n]
+    idx = order.gather(1, rank.clamp(min=0).flatten(1)).view(rank.shape)
+    return idx, rank >= 0
+
+
+class GATSLayer(nn.Module):
+    """One gather-attend-scatter layer over a fixed set of modalities (section 2.1).
+
+    Args:
+        modalities: the streams, in a fixed order (it orders the gathered set).
+        width: d, the shared width. heads: attention heads. mlp_width: the block's MLP width.
+    """
+
+    def __init__(self, modalities: Sequence[Modality], width: int, heads: int, mlp_width: int):
+        super().__init__()
+        if width % heads:
+            raise ValueError(f"GATS width {width} is not divisible by {heads} heads")
+        self.modalities = {m.name: m for m in modalities}
+        if len(self.modalities) != len(modalities):
+            raise ValueError("modality names must be unique")
+        if not any(m.steered for m in modalities):
+            raise ValueError("GATS needs at least one steered modality")
+        self.width, self.heads = width, heads
+        self.proj = nn.ModuleDict()
+        self.recency = nn.ParameterDict()
+        self.readout = nn.ModuleDict()
+        self.gate_norm = nn.ModuleDict()
+        self.gate = nn.ModuleDict()
+        for m in modalities:
+            if m.identity and m.width != width:
+                raise ValueError(f"modality {m.name!r}: identity projections need width {m.width} == GATS width {width}")
+            self.proj[m.name] = nn.Identity() if m.identity else nn.Linear(m.width, width)
+            self.recency[m.name] = nn.Parameter(torch.randn(m.context, width) * 0.02)
+            if m.steered:
+                if m.identity:
+                    self.readout[m.name] = nn.Identity()
+                else:
+                    self.readout[m.name] = nn.Linear(width, m.width)
+                    nn.init.zeros_(self.readout[m.name].weight)
+                    nn.init.zeros_(self.readout[m.name].bias)
+                self.gate_norm[m.name] = nn.LayerNorm(width)
+                self.gate[m.name] = nn.Linear(width, 1)
+                nn.init.zeros_(self.gate[m.name].weight)
+                nn.init.constant_(self.gate[m.name].bias, _IDENTITY_GATE_BIAS if m.identity else 0.0)
+        self.ln1 = nn.LayerNorm(width)
+        self.query = nn.Linear(width, width)
+        self.key_value = nn.Linear(width, 2 * width)
+        self.out = nn.Linear(width, width)
+        self.ln2 = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(nn.Linear(width, mlp_width), nn.GELU(), nn.Linear(mlp_width, width))
+
+    # -- public, one layer on its own ------------------------------------------------------------
+
+    def forward(
+        self,
+        xs: Mapping[str, Tensor],
+        steps: Mapping[str, Tensor] | None = None,
+        mask: Mapping[str, Tensor] | None = None,
+        drop: Mapping[str, Tensor] | None = None,
+    ) -> dict[str, Tensor]:
+        """xs: {name: [B, T_m, D_m]} activations; steps: {name: [T_m] or [B, T_m]} (default one
+        per token); mask: {name: [B, T_m]} True for real tokens; drop: {name: [B]} True removes
+        that modality from the sample's gathers. Returns xs with steered streams updated."""
+        layouts = layouts_for(xs, steps, mask)
+        return self.run(xs, layouts, drop)[0]
+
+    def gathered(
+        self,
+        steps: Mapping[str, Tensor],
+        mask: Mapping[str, Tensor] | None = None,
+        drop: Mapping[str, Tensor] | None = None,
+    ) -> dict[str, dict[str, Tensor]]:
+        """The gathered set of every token: {query stream: {source stream: idx [B, T_q, N_m]}},
+        indices into the source stream, most recent first, -1 for an empty slot."""
+        layouts = {m: StreamLayout.build(*_steps_shape(s), s, (mask or {}).get(m), name=m) for m, s in steps.items()}
+        valid = {m: _gatherable(lay.valid, (drop or {}).get(m)) for m, lay in layouts.items()}
+        out = {}
+        for q, lq in layouts.items():
+            out[q] = {}
+            for m in self.modalities:
+                if m in layouts:
+                    idx, ok = gather_windows(layouts[m].steps, valid[m], lq.steps, self.modalities[m].context)
+                    out[q][m] = torch.where(ok, idx, -1)
+        return out
+
+    # -- the layer ------------------------------------------------------------------------------
+
+    def run(
+        self,
+        xs: Mapping[str, Tensor],
+        layouts: Mapping[str, StreamLayout],
+        drop: Mapping[str, Tensor] | None = None,
+        memory: Mapping[str, Memory] | None = None,
+    ) -> tuple[dict[str, Tensor], dict[str, Memory]]:
+        """Apply the layer to new tokens ``xs`` laid out by ``layouts``, after ``memory`` (the
+        still-gatherable tokens of earlier calls, for streaming). Returns the updated activations
+        and the memory to pass to the next call (each stream's last N_m valid tokens)."""
+        unknown = set(xs) - set(self.modalities)
+        if unknown:
+            raise ValueError(f"GATS has no modality {sorted(unknown)}; it knows {list(self.modalities)}")
+        memory = memory or {}
+        drop = drop or {}
+        new = {}
+        for name, x in xs.items():
+            mod = self.modalities[name]
+            if x.dim() != 3 or x.shape[-1] != mod.width:
+                raise ValueError(f"{name}: expected activations [B, T, {mod.width}], got {tuple(x.shape)}")
+            lay = layouts[name]
+            new[name] = Memory(self.proj[name](x), lay.steps, _gatherable(lay.valid, drop.get(name)))
+        sources = {}
+        for name in self.modalities:
+            parts = [p for p in (memory.get(name), new.get(name)) if p is not None]
+            if parts:
+                sources[name] = parts[0].cat(parts[1]) if len(parts) == 2 else parts[0]
+        keys_values = {name: self._keys_values(name, src.u) for name, src in sources.items()}
+        out = dict(xs)
+        for name, x in xs.items():
+            if self.modalities[name].steered and x.shape[1] > 0:
+                out[name] = self._steer(name, x, new[name], sources, keys_values)
+        next_memory = {name: src.last(self.modalities[name].context) for name, src in sources.items()}
+        return out, next_memory
+
+    def _keys_values(self, name: str, u: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Keys and values of every (token, recency slot) pair of one stream, factored.
+
+        u: [B, S, d]. Returns kv_token [B, S, 2d], kv_slot [N, 2d], kv_bias [2d] and
+        inv_std [B, S, N] such that key_value(LN1(u_t + e_j)) = inv_std[t, j] * (kv_token[t] +
+        kv_slot[j]) + kv_bias: the layer norm of a sum, expanded exactly.
+        """
+        e = self.recency[name]
+        d = u.shape[-1]
+        uc = u - u.mean(-1, keepdim=True)
+        ec = e - e.mean(-1, keepdim=True)
+        var = uc.pow(2).mean(-1, keepdim=True) + ec.pow(2).mean(-1) + 2 * (uc @ ec.T) / d
+        inv_std = torch.rsqrt(var.clamp(min=0) + self.ln1.eps)
+        w = self.key_value.weight * self.ln1.weight  # [2d, d]: W diag(gamma)
+        kv_bias = self.key_value.weight @ self.ln1.bias + self.key_value.bias
+        return uc @ w.T, ec @ w.T, kv_bias, inv_std
+
+    def _steer(
+        self,
+        name: str,
+        x: Tensor,
+        query: Memory,
+        sources: Mapping[str, Memory],
+        keys_values: Mapping[str, tuple[Tensor, Tensor, Tensor, Tensor]],
+    ) -> Tensor:
+        """Update the new tokens x [B, T, D] of steered stream ``name`` (the tail of its source)."""
+        b, t, _ = x.shape
+        batch = torch.arange(b, device=x.device)[:, None, None]
+        kvs, oks = [], []
+        for m, src in sources.items():
+            n = self.modalities[m].context
+            idx, ok = gather_windows(src.steps, src.valid, query.steps, n)
+            kv_token, kv_slot, kv_bias, inv_std = keys_values[m]
+            slot = torch.arange(n, device=x.device)
+            kvs.append(inv_std[batch, idx, slot][..., None] * (kv_token[batch, idx] + kv_slot) + kv_bias)
+            oks.append(ok)
+        kv, ok = torch.cat(kvs, dim=2), torch.cat(oks, dim=2)  # [B, T, N, 2d], [B, T, N]
+
+        # Is each query inside its own window, and at which recency rank?
+        src = sources[name]
+        n_self = self.modalities[name].context
+        rank = torch.cumsum(src.valid.long(), dim=1)[:, -t:] - 1  # of each new token among valid ones
+        recency = window_ends(src.steps, src.valid, query.steps)[0] - 1 - rank
+        selected = query.valid & (recency < n_self)
+
+        h = query.u + self.recency[name][recency.clamp(0, n_self - 1)]
+        q = rearrange(self.query(self.ln1(h)), "b t (h c) -> b t h c", h=self.heads)
+        k, v = rearrange(kv, "b t n (two h c) -> two b t n h c", two=2, h=self.heads)
+        scores = torch.einsum("bthc,btnhc->bthn", q, k) / math.sqrt(q.shape[-1])
+        scores = scores.masked_fill(~ok[:, :, None, :], float("-inf"))
+        scores = torch.where(ok.any(-1)[:, :, None, None], scores, 0.0)  # rows with no keys stay finite
+        attended = torch.einsum("bthn,btnhc->bthc", scores.softmax(-1), v)
+        a = h + self.out(rearrange(attended, "b t h c -> b t (h c)"))
+        z = a + self.mlp(self.ln2(a))
+        update = torch.sigmoid(self.gate[name](self.gate_norm[name](z))) * self.readout[name](z)
+        return torch.where(selected[..., None], x + update, x)
+
+
+class GATS(nn.Module):
+    """A stack of ``depth`` GATS layers sharing hyperparameters (section 2.3).
+
+    Args:
+        modalities: the streams (see :class:`Modality`).
+        depth: K, number of layers. width: d. heads: attention heads. mlp_width: default 4 * d.
+    """
+
+    def __init__(self, modalities: Sequence[Modality], depth: int, width: int, heads: int, mlp_width: int | None = None):
+        super().__init__()
+        if depth < 1:
+            raise ValueError(f"GATS depth must be >= 1, got {depth}")
+        self.modalities = {m.name: m for m in modalities}
+        self.config = dict(depth=depth, width=width, heads=heads, mlp_width=mlp_width or 4 * width)
+        self.layers = nn.ModuleList(GATSLayer(modalities, width, heads, self.config["mlp_width"]) for _ in range(depth))
+
+    @property
+    def depth(self) -> int:
+        return len(self.layers)
+
+
+def layouts_for(
+    xs: Mapping[str, Tensor], steps: Mapping[str, Tensor] | None, mask: Mapping[str, Tensor] | None
+) -> dict[str, StreamLayout]:
+    """Lay out each stream of ``xs`` ([B, T, ...]) from optional steps and masks."""
+    steps, mask = steps or {}, mask or {}
+    return {
+        m: StreamLayout.build(x.shape[0], x.shape[1], steps.get(m), mask.get(m), device=x.device, name=m)
+        for m, x in xs.items()
+    }
+
+
+def _gatherable(valid: Tensor, drop: Tensor | None) -> Tensor:
+    """Tokens a gather may select: valid ones, minus samples whose modality is dropped."""
+    if drop is None:
+        return valid
+    drop = torch.as_tensor(drop, device=valid.device).bool()
+    if drop.shape != valid.shape[:1]:
+        raise ValueError(f"drop must be a [B] = [{valid.shape[0]}] bool tensor, got shape {tuple(drop.shape)}")
+    return valid & ~drop[:, None]
+
+
+def _steps_shape(steps: Tensor) -> tuple[int, int]:
+    steps = torch.as_tensor(steps)
+    return (1, steps.shape[0]) if steps.dim() == 1 else (steps.shape[0], steps.shape[1])

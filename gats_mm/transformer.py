@@ -1,0 +1,172 @@
+"""The one transformer every component model uses (paper, Supplementary Materials).
+
+Pre-layer-norm blocks (Xiong et al., 2020) with GELU MLPs, rotary positions over each stream's
+valid tokens, and block-causal attention over steps (DESIGN.md section 1): a token at step s sees
+the stream's tokens with step <= s, and, when the model has a ``context`` of C steps, only those
+of the stream's last C distinct steps up to its own (the paper's vision model sees the last 4
+frames). Rotary positions are relative, so a bounded context can run for ever.
+
+The model is used layer by layer by :class:`gats_mm.Composite`: :meth:`Transformer.embed`, then
+each of ``blocks`` with an :class:`AttentionContext`, then ``norm``. Each block returns its keys
+and values, which streaming sessions keep as a KV cache.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from torch import Tensor, nn
+
+from gats_mm.streams import StreamLayout, as_batch
+
+KV = tuple[Tensor, Tensor]
+
+
+@dataclass(frozen=True)
+class AttentionContext:
+    """Everything a block needs to attend: rotary phases of the queries and which keys they see.
+
+    cos, sin: [B, 1, T_q, head_width / 2]; allowed: [B, 1, T_q, T_k] bool.
+    """
+
+    cos: Tensor
+    sin: Tensor
+    allowed: Tensor
+
+
+def rotary(positions: Tensor, head_width: int, base: float = 10000.0) -> tuple[Tensor, Tensor]:
+    """Rotary phases for integer positions [B, T]: cos, sin of shape [B, 1, T, head_width / 2]."""
+    half = head_width // 2
+    inv_freq = base ** (-torch.arange(half, device=positions.device, dtype=torch.float32) / half)
+    angles = positions.float()[:, None, :, None] * inv_freq
+    return angles.cos(), angles.sin()
+
+
+def apply_rotary(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate the two halves of x: [B, H, T, head_width] by the phases of :func:`rotary`."""
+    x1, x2 = x.float().chunk(2, dim=-1)
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).type_as(x)
+
+
+def block_causal(queries: StreamLayout, keys: StreamLayout, context: int | None) -> Tensor:
+    """Which keys each query sees: [B, 1, T_q, T_k] bool.
+
+    A query at step s sees valid keys with step <= s, and with a context of C steps only keys in
+    the C most recent of the stream's distinct steps up to its own. Padded queries see every
+    valid key (their outputs are discarded; this only keeps softmax finite).
+    """
+    allowed = keys.valid[:, None, :] & (keys.steps[:, None, :] <= queries.steps[:, :, None])
+    if context is not None:
+        allowed = allowed & (keys.segment[:, None, :] > queries.segment[:, :, None] - context)
+    allowed = allowed | (~queries.valid[:, :, None] & keys.valid[:, None, :])
+    return allowed[:, None]
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with rotary positions through ``F.scaled_dot_product_attention``."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        if width % heads or (width // heads) % 2:
+            raise ValueError(f"width {width} must split into {heads} heads of even width")
+        self.heads = heads
+        self.qkv = nn.Linear(width, 3 * width)
+        self.out = nn.Linear(width, width)
+
+    def forward(self, x: Tensor, ctx: AttentionContext, past: KV | None = None) -> tuple[Tensor, KV]:
+        """x: [B, T, D] -> ([B, T, D], (keys, values) [B, H, T_past + T, D / H])."""
+        q, k, v = rearrange(self.qkv(x), "b t (n h c) -> n b h t c", n=3, h=self.heads)
+        q, k = apply_rotary(q, ctx.cos, ctx.sin), apply_rotary(k, ctx.cos, ctx.sin)
+        if past is not None:
+            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=ctx.allowed)
+        return self.out(rearrange(y, "b h t c -> b t (h c)")), (k, v)
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: x + Attention(LN(x)), then x + MLP(LN(x)) with GELU."""
+
+    def __init__(self, width: int, heads: int, mlp_width: int):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(width)
+        self.attn = SelfAttention(width, heads)
+        self.ln2 = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(nn.Linear(width, mlp_width), nn.GELU(), nn.Linear(mlp_width, width))
+
+    def forward(self, x: Tensor, ctx: AttentionContext, past: KV | None = None) -> tuple[Tensor, KV]:
+        """x: [B, T, D] -> ([B, T, D], this block's keys and values including ``past``)."""
+        a, kv = self.attn(self.ln1(x), ctx, past)
+        x = x + a
+        return x + self.mlp(self.ln2(x)), kv
+
+
+class Transformer(nn.Module):
+    """A component model: token ids [B, T] (``vocab_size`` set) or embeddings [B, T, width] in.
+
+    Args:
+        vocab_size: size of the token embedding table; None when the model takes embeddings.
+        width, depth, heads: D, number of blocks L, attention heads.
+        mlp_width: hidden width of each MLP (default 4 * width).
+        context: attention reach in steps of this stream (None: unbounded).
+    """
+
+    def __init__(
+        self,
+        vocab_size: int | None,
+        width: int,
+        depth: int,
+        heads: int,
+        mlp_width: int | None = None,
+        context: int | None = None,
+    ):
+        super().__init__()
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
+        if context is not None and context < 1:
+            raise ValueError(f"context must be None or >= 1 steps, got {context}")
+        self.config = dict(
+            vocab_size=vocab_size, width=width, depth=depth, heads=heads, mlp_width=mlp_width or 4 * width, context=context
+        )
+        self.width, self.depth, self.heads, self.context = width, depth, heads, context
+        self.tokens = nn.Embedding(vocab_size, width) if vocab_size is not None else None
+        self.blocks = nn.ModuleList(Block(width, heads, self.config["mlp_width"]) for _ in range(depth))
+        self.norm = nn.LayerNorm(width)
+        self.apply(_init)
+
+    def embed(self, inputs: Tensor) -> Tensor:
+        """Token ids [B, T] or embeddings [B, T, D] -> embeddings [B, T, D]."""
+        if self.tokens is not None:
+            if inputs.dim() != 2 or inputs.is_floating_point():
+                raise ValueError(f"this model takes token ids [B, T], got {inputs.dtype} {tuple(inputs.shape)}")
+            if inputs.numel() and (int(inputs.min()) < 0 or int(inputs.max()) >= self.tokens.num_embeddings):
+                raise ValueError(f"token ids must lie in [0, {self.tokens.num_embeddings}), got {int(inputs.min())}..{int(inputs.max())}")
+            return self.tokens(inputs)
+        if inputs.dim() != 3 or inputs.shape[-1] != self.width:
+            raise ValueError(f"this model takes embeddings [B, T, {self.width}], got {tuple(inputs.shape)}")
+        return inputs
+
+    def attention_context(self, queries: StreamLayout, keys: StreamLayout) -> AttentionContext:
+        """Rotary phases of ``queries`` and the block-causal mask from them to ``keys``."""
+        cos, sin = rotary(queries.position, self.width // self.heads)
+        return AttentionContext(cos, sin, block_causal(queries, keys, self.context))
+
+    def forward(self, inputs: Tensor, steps: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
+        """The model alone: inputs [B, T] or [B, T, D], steps [T] or [B, T] (default: one per
+        token), mask [B, T] (True for real tokens) -> final hidden states [B, T, D] (0 at padding)."""
+        layout = StreamLayout.build(as_batch(inputs, "inputs"), inputs.shape[1], steps, mask, device=inputs.device)
+        x = self.embed(inputs)
+        ctx = self.attention_context(layout, layout)
+        for block in self.blocks:
+            x, _ = block(x, ctx)
+        return self.norm(x).masked_fill(~layout.valid[..., None], 0.0)
+
+
+def _init(module: nn.Module) -> None:
+    """GPT-2 style initialisation: normal(0, 0.02) weights, zero biases."""
+    if isinstance(module, nn.Linear | nn.Embedding):
+        nn.init.normal_(module.weight, std=0.02)
+        if getattr(module, "bias", None) is not None:
+            nn.init.zeros_(module.bias)
