@@ -1,0 +1,113 @@
+import pytest
+import torch
+
+from gats_mm import GATSLayer, Modality
+from gats_mm.reference import dense_gats_layer
+from helpers import randomize_scatter
+
+# Figure 2 (bottom) of the paper, in our terms: three modalities, every N_m = 2, arrivals
+# interleaved over steps 0..7 (a at 0, b at 1, a at 2, c at 3, b at 4, a at 5, a and b at 6, c at 7).
+FIGURE2_STEPS = {"a": torch.tensor([0, 2, 5, 6]), "b": torch.tensor([1, 4, 6]), "c": torch.tensor([3, 7])}
+# For each query token: the gathered tokens of each stream, most recent first, -1 = empty slot.
+FIGURE2_EXPECTED = {
+    "a": [
+        {"a": [0, -1], "b": [-1, -1], "c": [-1, -1]},  # a0 @0: only itself
+        {"a": [1, 0], "b": [0, -1], "c": [-1, -1]},  # a1 @2
+        {"a": [2, 1], "b": [1, 0], "c": [0, -1]},  # a2 @5: a0 has dropped out of a's window
+        {"a": [3, 2], "b": [2, 1], "c": [0, -1]},  # a3 @6 sees b2 of the same step
+    ],
+    "b": [
+        {"a": [0, -1], "b": [0, -1], "c": [-1, -1]},  # b0 @1
+        {"a": [1, 0], "b": [1, 0], "c": [0, -1]},  # b1 @4
+        {"a": [3, 2], "b": [2, 1], "c": [0, -1]},  # b2 @6 sees a3 of the same step
+    ],
+    "c": [
+        {"a": [1, 0], "b": [0, -1], "c": [0, -1]},  # c0 @3
+        {"a": [3, 2], "b": [2, 1], "c": [1, 0]},  # c1 @7
+    ],
+}
+
+
+def figure2_layer(steered=True):
+    torch.manual_seed(0)
+    layer = GATSLayer([Modality(n, width=w, context=2, steered=steered) for n, w in zip("abc", (8, 12, 6))], 8, 2, 16)
+    randomize_scatter(layer)
+    return layer
+
+
+def figure2_inputs(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {n: torch.randn(1, len(s), w, generator=g) for (n, s), w in zip(FIGURE2_STEPS.items(), (8, 12, 6))}
+
+
+def test_gather_hand_worked_figure2():
+    gathered = figure2_layer().gathered(FIGURE2_STEPS)
+    for query, rows in FIGURE2_EXPECTED.items():
+        for i, expected in enumerate(rows):
+            for source, idx in expected.items():
+                assert gathered[query][source][0, i].tolist() == idx, (query, i, source)
+
+
+def test_gather_perturbation_outside_window_has_no_effect_inside_does():
+    layer = figure2_layer()
+    xs = figure2_inputs()
+    base = layer(xs, FIGURE2_STEPS)
+    query = ("a", 2)  # a2 @ step 5; its G is a1, a2, b0, b1, c0
+    outside = [("a", 0), ("a", 3), ("b", 2), ("c", 1)]  # too old, or later steps
+    inside = [("a", 1), ("b", 0), ("b", 1), ("c", 0)]
+    for stream, i in outside + inside:
+        changed = {k: v.clone() for k, v in xs.items()}
+        changed[stream][0, i] += 1.0
+        out = layer(changed, FIGURE2_STEPS)[query[0]][0, query[1]]
+        if (stream, i) in outside:
+            assert torch.equal(out, base[query[0]][0, query[1]]), (stream, i)
+        else:
+            assert not torch.allclose(out, base[query[0]][0, query[1]]), (stream, i)
+
+
+def test_gather_never_sees_later_steps():
+    layer = figure2_layer()
+    xs = figure2_inputs()
+    base = layer(xs, FIGURE2_STEPS)
+    for cut in range(8):  # change every token after step `cut`; nothing at or before it moves
+        changed = {n: torch.where((s > cut)[None, :, None], xs[n] + 3.0, xs[n]) for n, s in FIGURE2_STEPS.items()}
+        out = layer(changed, FIGURE2_STEPS)
+        for n, s in FIGURE2_STEPS.items():
+            assert torch.equal(out[n][0, s <= cut], base[n][0, s <= cut]), (cut, n)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gather_matches_dense_reference(seed):
+    g = torch.Generator().manual_seed(seed)
+    mods = [Modality("a", 8, 3, steered=False), Modality("b", 12, 5), Modality("c", 16, 2)]
+    layer = GATSLayer(mods, 16, 4, 32)
+    randomize_scatter(layer)
+    lengths = {"a": 9, "b": 14, "c": 6}
+    steps = {n: torch.sort(torch.randint(0, 8, (2, t), generator=g), dim=1).values for n, t in lengths.items()}
+    xs = {m.name: torch.randn(2, lengths[m.name], m.width, generator=g) for m in mods}
+    mask = {n: torch.rand(2, t, generator=g) > 0.2 for n, t in lengths.items()}
+    drop = {"a": torch.tensor([False, True])}
+    fast = layer(xs, steps, mask, drop)
+    dense = dense_gats_layer(layer, xs, steps, mask, drop)
+    for n in xs:
+        assert (fast[n] - dense[n]).abs().max() <= 1e-5, n
+
+
+def test_query_outside_its_own_window_is_unaltered():
+    # Five tokens of b share one step but b's window holds 2: the first three are not in G.
+    layer = GATSLayer([Modality("a", 8, 2), Modality("b", 8, 2)], 8, 2, 16)
+    randomize_scatter(layer)
+    xs = {"a": torch.randn(1, 2, 8), "b": torch.randn(1, 5, 8)}
+    steps = {"a": torch.tensor([0, 1]), "b": torch.tensor([1, 1, 1, 1, 1])}
+    out = layer(xs, steps)
+    assert torch.equal(out["b"][0, :3], xs["b"][0, :3])
+    assert not torch.allclose(out["b"][0, 3:], xs["b"][0, 3:])
+
+
+def test_gate_is_a_scalar_in_unit_interval_and_identity_gate_starts_nearly_closed():
+    layer = GATSLayer([Modality("t", 8, 1, identity=True), Modality("v", 12, 4, steered=False)], 8, 2, 16)
+    assert layer.gate["t"].out_features == 1
+    assert torch.sigmoid(layer.gate["t"].bias).item() < 0.01
+    assert isinstance(layer.proj["t"], torch.nn.Identity) and isinstance(layer.readout["t"], torch.nn.Identity)
+    with pytest.raises(ValueError, match="identity"):
+        GATSLayer([Modality("t", 12, 1, identity=True)], 8, 2, 16)
