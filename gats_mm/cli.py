@@ -11,7 +11,7 @@ def main(argv: list[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     example = commands.add_parser("example", help="compose three components through GATS and print what it did")
     example.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    example.add_argument("--train-steps", type=int, default=60, help="training steps of the toy task (default 60)")
+    example.add_argument("--train-steps", type=int, default=30, help="training steps of the toy task (default 30)")
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

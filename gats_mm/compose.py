@@ -61,10 +61,14 @@ class Composite(nn.Module):
             raise ValueError(f"components {sorted(components)} do not match GATS modalities {sorted(gats.modalities)}")
         for name, comp in components.items():
             if comp.width != gats.modalities[name].width:
-                raise ValueError(f"{name}: component width {comp.width} != GATS modality width {gats.modalities[name].width}")
+                raise ValueError(
+                    f"{name}: component width {comp.width} != GATS modality width {gats.modalities[name].width}"
+                )
         self.components = nn.ModuleDict(components)
         self.gats = gats
-        self.positions = {name: _positions(placement, name, gats.depth, comp.depth) for name, comp in components.items()}
+        self.positions = {
+            name: _positions(placement, name, gats.depth, comp.depth) for name, comp in components.items()
+        }
         unknown = set(frozen) - set(components)
         if unknown:
             raise ValueError(f"cannot freeze unknown components {sorted(unknown)}")
@@ -189,7 +193,9 @@ class Session:
             s = torch.full((x.shape[1],), step, dtype=torch.long) if step is not None else steps.get(m)
             if s is None:
                 raise ValueError(f"{m}: no steps given")
-            lay = StreamLayout.build(self.batch_size, x.shape[1], s, mask.get(m), after=self.tails[m], device=self.device, name=m)
+            lay = StreamLayout.build(
+                self.batch_size, x.shape[1], s, mask.get(m), after=self.tails[m], device=self.device, name=m
+            )
             fed = lay.steps[lay.valid]
             if self.last_step is not None and fed.numel() and int(fed.min()) <= self.last_step:
                 raise ValueError(f"{m}: steps must come after the last committed step {self.last_step}")

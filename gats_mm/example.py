@@ -4,7 +4,8 @@ A frozen language model reads an instruction; a frozen vision model sees a frame
 context is the last 4 frames); an action model, trained from scratch, gets learned input
 embeddings per step. GATS gathers from all three and steers vision and action (paper section
 2.5, Figure 5). The action model cannot see the instruction except through GATS, so learning to
-name the instruction's class from action outputs shows information crossing models.
+tell which of four instructions was given from the action outputs shows information crossing
+models.
 """
 
 from __future__ import annotations
@@ -38,20 +39,23 @@ def build(seed: int = 0) -> Composite:
     return Composite(components, gats, placement="even", frozen=("text", "image"))
 
 
+INSTRUCTIONS = torch.randint(0, 64, (4, 8), generator=torch.Generator().manual_seed(0))
+
+
 def episode(batch: int, env_steps: int, generator: torch.Generator):
-    """An instruction (8 tokens, steps 0..7) whose class is its first token mod 4, then per
-    environment step a 16-token frame and 8 action-input slots."""
-    text = torch.randint(0, 64, (batch, 8), generator=generator)
-    inputs = {"text": text, "image": torch.randint(0, 32, (batch, 16 * env_steps), generator=generator)}
+    """One of four 8-token instructions (steps 0..7), then per environment step a random
+    16-token frame and 8 action-input slots. Returns inputs, steps and the instruction's class."""
+    labels = torch.randint(0, 4, (batch,), generator=generator)
+    inputs = {"text": INSTRUCTIONS[labels], "image": torch.randint(0, 32, (batch, 16 * env_steps), generator=generator)}
     steps = {
         "text": torch.arange(8),
         "image": torch.arange(8, 8 + env_steps).repeat_interleave(16),
         "action": torch.arange(8, 8 + env_steps).repeat_interleave(8),
     }
-    return inputs, steps, text[:, 0] % 4
+    return inputs, steps, labels
 
 
-def run(seed: int = 0, train_steps: int = 60) -> None:
+def run(seed: int = 0, train_steps: int = 30) -> None:
     model = build(seed)
     action_inputs = nn.Parameter(torch.randn(8, 32) * 0.02)  # learned input tokens per step
     head = nn.Linear(32, 4)
@@ -63,17 +67,21 @@ def run(seed: int = 0, train_steps: int = 60) -> None:
         ctx = f"context {comp.context} steps" if comp.context else "unbounded context"
         print(f"  {name:7s} {comp.depth} blocks, width {comp.width:3d}, {n:>8,} params, {frozen}, {ctx}")
         print(f"          GATS layers run after blocks {model.positions[name]}")
-    print(f"GATS: {model.gats.depth} layers, width {model.gats.config['width']}, "
-          f"{sum(p.numel() for p in model.gats.parameters()):,} params; steers "
-          f"{[m.name for m in model.gats.modalities.values() if m.steered]}")
+    print(
+        f"GATS: {model.gats.depth} layers, width {model.gats.config['width']}, "
+        f"{sum(p.numel() for p in model.gats.parameters()):,} params; steers "
+        f"{[m.name for m in model.gats.modalities.values() if m.steered]}"
+    )
 
     inputs, steps, labels = episode(16, 3, g)
     inputs["action"] = action_inputs.repeat(3, 1).expand(16, -1, -1)
     with torch.no_grad():
         out = model(inputs, steps)
         diffs = {n: (out[n] - model.components[n](inputs[n], steps[n])).abs().max().item() for n in out}
-    print("fresh GATS is the identity, max |composite - component alone|: "
-          + ", ".join(f"{n} {d:.1e}" for n, d in diffs.items()))
+    print(
+        "fresh GATS is the identity, max |composite - component alone|: "
+        + ", ".join(f"{n} {d:.1e}" for n, d in diffs.items())
+    )
 
     params = [p for p in model.parameters() if p.requires_grad] + [action_inputs, *head.parameters()]
     optimizer = torch.optim.Adam(params, lr=3e-3)
@@ -84,7 +92,9 @@ def run(seed: int = 0, train_steps: int = 60) -> None:
         out = model(inputs, steps)
         loss = F.cross_entropy(head(out["action"].mean(1)), labels)
         if step in (0, train_steps):
-            print(f"step {step:3d}: instruction-class loss {loss.item():.3f} (chance {torch.log(torch.tensor(4.0)):.3f})")
+            print(
+                f"step {step:3d}: instruction-class loss {loss.item():.3f} (chance {torch.log(torch.tensor(4.0)):.3f})"
+            )
         if step < train_steps:
             optimizer.zero_grad()
             loss.backward()
@@ -97,14 +107,19 @@ def run(seed: int = 0, train_steps: int = 60) -> None:
         out = model(inputs, steps)
         accuracy = (head(out["action"].mean(1)).argmax(-1) == labels).float().mean().item()
         text_alone = model.components["text"](inputs["text"], steps["text"])
-        print(f"held-out instruction-class accuracy from action outputs: {accuracy:.0%} (chance 25%)")
+        print(f"instruction recognised from action outputs on fresh episodes: {accuracy:.0%} (chance 25%)")
         print(f"unsteered text stream bit-identical to the LM alone: {torch.equal(out['text'], text_alone)}")
         session = model.session(batch_size=64)
         streamed = {"text": [session.step({"text": inputs["text"]}, steps={"text": steps["text"]})["text"]]}
         for t in range(3):
-            chunk = {"image": inputs["image"][:, 16 * t : 16 * (t + 1)], "action": inputs["action"][:, 8 * t : 8 * (t + 1)]}
+            chunk = {
+                "image": inputs["image"][:, 16 * t : 16 * (t + 1)],
+                "action": inputs["action"][:, 8 * t : 8 * (t + 1)],
+            }
             for n, o in session.step(chunk, step=8 + t).items():
                 streamed.setdefault(n, []).append(o)
         worst = max((torch.cat(streamed[n], 1) - out[n]).abs().max().item() for n in out)
-        print(f"streaming session, one environment step at a time: max |streamed - parallel| = {worst:.1e}; "
-              f"cached key columns {session.cache_size()}")
+        print(
+            f"streaming session, one environment step at a time: max |streamed - parallel| = {worst:.1e}; "
+            f"cached key columns {session.cache_size()}"
+        )

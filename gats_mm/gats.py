@@ -83,7 +83,7 @@ class Memory:
 
     def last(self, n: int) -> Memory:
         """The last ``n`` valid tokens of each sample, compacted to [B, n] (left-padded)."""
-        b, s = self.valid.shape
+        b = self.valid.shape[0]
         from_end = torch.flip(torch.cumsum(torch.flip(self.valid.long(), [1]), dim=1), [1])  # 1 = newest
         keep = self.valid & (from_end <= n)
         slot = (n - from_end).clamp(min=0)
@@ -149,7 +149,9 @@ class GATSLayer(nn.Module):
         self.gate = nn.ModuleDict()
         for m in modalities:
             if m.identity and m.width != width:
-                raise ValueError(f"modality {m.name!r}: identity projections need width {m.width} == GATS width {width}")
+                raise ValueError(
+                    f"modality {m.name!r}: identity projections need width {m.width} == GATS width {width}"
+                )
             self.proj[m.name] = nn.Identity() if m.identity else nn.Linear(m.width, width)
             self.recency[m.name] = nn.Parameter(torch.randn(m.context, width) * 0.02)
             if m.steered:
@@ -307,7 +309,9 @@ class GATS(nn.Module):
         depth: K, number of layers. width: d. heads: attention heads. mlp_width: default 4 * d.
     """
 
-    def __init__(self, modalities: Sequence[Modality], depth: int, width: int, heads: int, mlp_width: int | None = None):
+    def __init__(
+        self, modalities: Sequence[Modality], depth: int, width: int, heads: int, mlp_width: int | None = None
+    ):
         super().__init__()
         if depth < 1:
             raise ValueError(f"GATS depth must be >= 1, got {depth}")

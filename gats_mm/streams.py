@@ -83,7 +83,9 @@ class StreamLayout:
         if steps.dim() == 1:
             steps = steps.expand(batch_size, -1)
         if steps.shape != (batch_size, length):
-            raise ValueError(f"{name}: steps have shape {tuple(steps.shape)}, expected [{length}] or [{batch_size}, {length}]")
+            raise ValueError(
+                f"{name}: steps have shape {tuple(steps.shape)}, expected [{length}] or [{batch_size}, {length}]"
+            )
         if mask is None:
             valid = torch.ones(batch_size, length, dtype=torch.bool, device=steps.device)
         else:
@@ -95,7 +97,9 @@ class StreamLayout:
         running = torch.cummax(torch.cat([tail.last_step[:, None], masked], dim=1), dim=1).values
         before = running[:, :-1]
         if bool((valid & (steps < before)).any()):
-            raise ValueError(f"{name}: steps must be non-decreasing along the stream and not go back before earlier steps")
+            raise ValueError(
+                f"{name}: steps must be non-decreasing along the stream and not go back before earlier steps"
+            )
         new_step = valid & (steps > before)
         segment = tail.segments[:, None] + torch.cumsum(new_step.long(), dim=1) - 1
         position = tail.tokens[:, None] + torch.cumsum(valid.long(), dim=1) - 1

@@ -128,7 +128,12 @@ class Transformer(nn.Module):
         if context is not None and context < 1:
             raise ValueError(f"context must be None or >= 1 steps, got {context}")
         self.config = dict(
-            vocab_size=vocab_size, width=width, depth=depth, heads=heads, mlp_width=mlp_width or 4 * width, context=context
+            vocab_size=vocab_size,
+            width=width,
+            depth=depth,
+            heads=heads,
+            mlp_width=mlp_width or 4 * width,
+            context=context,
         )
         self.width, self.depth, self.heads, self.context = width, depth, heads, context
         self.tokens = nn.Embedding(vocab_size, width) if vocab_size is not None else None
@@ -142,7 +147,8 @@ class Transformer(nn.Module):
             if inputs.dim() != 2 or inputs.is_floating_point():
                 raise ValueError(f"this model takes token ids [B, T], got {inputs.dtype} {tuple(inputs.shape)}")
             if inputs.numel() and (int(inputs.min()) < 0 or int(inputs.max()) >= self.tokens.num_embeddings):
-                raise ValueError(f"token ids must lie in [0, {self.tokens.num_embeddings}), got {int(inputs.min())}..{int(inputs.max())}")
+                low, high = int(inputs.min()), int(inputs.max())
+                raise ValueError(f"token ids must lie in [0, {self.tokens.num_embeddings}), got {low}..{high}")
             return self.tokens(inputs)
         if inputs.dim() != 3 or inputs.shape[-1] != self.width:
             raise ValueError(f"this model takes embeddings [B, T, {self.width}], got {tuple(inputs.shape)}")

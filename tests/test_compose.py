@@ -2,9 +2,9 @@ import random
 
 import pytest
 import torch
+from helpers import agent_episode, randomize_scatter, three_streams
 
 from gats_mm import GATS, Composite, Modality, Transformer, placement
-from helpers import agent_episode, randomize_scatter, three_streams
 
 
 def test_placement_paper_formula():
@@ -51,7 +51,9 @@ def test_identity_at_init():
     lm = Transformer(vocab_size=50, width=32, depth=3, heads=4)
     vit = Transformer(vocab_size=40, width=24, depth=4, heads=2, context=2)
     act = Transformer(vocab_size=None, width=16, depth=2, heads=2, context=3)
-    gats = GATS([Modality("text", 32, 4), Modality("image", 24, 6), Modality("action", 16, 3)], depth=3, width=16, heads=2)
+    gats = GATS(
+        [Modality("text", 32, 4), Modality("image", 24, 6), Modality("action", 16, 3)], depth=3, width=16, heads=2
+    )
     model = Composite({"text": lm, "image": vit, "action": act}, gats)
     inputs, steps = agent_episode(batch=2, env_steps=3)
     out = model(inputs, steps)
@@ -67,14 +69,20 @@ def test_unsteered_stream_equals_component_alone_with_random_gats():
     assert not torch.allclose(out["image"], comps["image"](inputs["image"], steps["image"]))
     for layer in model.gats.layers:
         assert "text" not in layer.readout and "text" not in layer.gate and "text" not in layer.gate_norm
-        assert not any(n.startswith(("readout.text", "gate.text", "gate_norm.text")) for n, _ in layer.named_parameters())
+        assert not any(
+            n.startswith(("readout.text", "gate.text", "gate_norm.text")) for n, _ in layer.named_parameters()
+        )
 
 
 def test_variable_widths():
     model, _ = three_streams()
     inputs, steps = agent_episode(batch=2, env_steps=3)
     out = model(inputs, steps)
-    assert {n: tuple(o.shape) for n, o in out.items()} == {"text": (2, 5, 32), "image": (2, 12, 24), "action": (2, 6, 16)}
+    assert {n: tuple(o.shape) for n, o in out.items()} == {
+        "text": (2, 5, 32),
+        "image": (2, 12, 24),
+        "action": (2, 6, 16),
+    }
     with pytest.raises(ValueError, match="width"):
         Composite({"x": Transformer(10, 8, 1, 2)}, GATS([Modality("x", 16, 2)], 1, 8, 2))
 
@@ -157,10 +165,14 @@ def test_streaming_with_padding_equals_parallel():
     parallel = model(inputs, steps, mask)
     session = model.session(batch_size=2)
     pieces = {n: [] for n in inputs}
-    pieces["text"].append(session.step({"text": inputs["text"]}, steps={"text": steps["text"]}, mask={"text": mask["text"]})["text"])
+    pieces["text"].append(
+        session.step({"text": inputs["text"]}, steps={"text": steps["text"]}, mask={"text": mask["text"]})["text"]
+    )
     for t in range(4, 8):
         cols = {n: steps[n] == t for n in ("image", "action")}
-        out = session.step({n: inputs[n][:, c] for n, c in cols.items()}, step=t, mask={n: mask[n][:, c] for n, c in cols.items()})
+        out = session.step(
+            {n: inputs[n][:, c] for n, c in cols.items()}, step=t, mask={n: mask[n][:, c] for n, c in cols.items()}
+        )
         for n, o in out.items():
             pieces[n].append(o)
     for n in inputs:
@@ -260,7 +272,7 @@ def test_per_sample_drop_equals_running_without_that_modality():
 
 def test_composite_input_errors():
     model, _ = three_streams()
-    inputs, steps = agent_episode(batch=2, env_steps=2)
+    inputs, _ = agent_episode(batch=2, env_steps=2)
     with pytest.raises(ValueError, match="no component"):
         model({"audio": inputs["text"]})
     with pytest.raises(ValueError, match="same batch size"):

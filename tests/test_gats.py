@@ -1,9 +1,9 @@
 import pytest
 import torch
+from helpers import randomize_scatter
 
 from gats_mm import GATSLayer, Modality
 from gats_mm.reference import dense_gats_layer
-from helpers import randomize_scatter
 
 # Figure 2 (bottom) of the paper, in our terms: three modalities, every N_m = 2, arrivals
 # interleaved over steps 0..7 (a at 0, b at 1, a at 2, c at 3, b at 4, a at 5, a and b at 6, c at 7).
@@ -30,14 +30,18 @@ FIGURE2_EXPECTED = {
 
 def figure2_layer(steered=True):
     torch.manual_seed(0)
-    layer = GATSLayer([Modality(n, width=w, context=2, steered=steered) for n, w in zip("abc", (8, 12, 6))], 8, 2, 16)
+    layer = GATSLayer(
+        [Modality(n, width=w, context=2, steered=steered) for n, w in zip("abc", (8, 12, 6), strict=True)], 8, 2, 16
+    )
     randomize_scatter(layer)
     return layer
 
 
 def figure2_inputs(seed=0):
     g = torch.Generator().manual_seed(seed)
-    return {n: torch.randn(1, len(s), w, generator=g) for (n, s), w in zip(FIGURE2_STEPS.items(), (8, 12, 6))}
+    return {
+        n: torch.randn(1, len(s), w, generator=g) for (n, s), w in zip(FIGURE2_STEPS.items(), (8, 12, 6), strict=True)
+    }
 
 
 def test_gather_hand_worked_figure2():
