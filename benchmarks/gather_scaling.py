@@ -6,7 +6,8 @@ split 1/4, 1/2, 1/4 across the streams. Each stream spreads its tokens evenly ov
 steps, so the streams interleave in time and several tokens share a step. The readout weights are
 randomised so the layer does real work. Beside it, the dense-masked reference
 ``gats_mm.reference.dense_gats_layer`` (O(T^2 d) time and memory), skipped where its estimated
-memory or time would be too large.
+memory or time would be too large. Defaults: T = 1k, 2k, 4k, 8k; the fast layer is timed in 7
+rounds of every size (median per size); the dense one at 1k only (~1.5 GB; 2k needs ~5.8 GB).
 
 How to read it: with fixed windows N_m the layer is linear in T, so t(T)/t(1k) should track
 T/1k (8 at 8k; the goal allows 9). The dense column grows ~4x per doubling.
@@ -32,17 +33,12 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def median_ms(fn, device: str, repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
+def time_ms(fn, device: str) -> float:
     sync(device)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+    start = time.perf_counter()
+    fn()
+    sync(device)
+    return 1000 * (time.perf_counter() - start)
 
 
 def make_inputs(total: int, device: str) -> tuple[dict, dict]:
@@ -64,7 +60,7 @@ def dense_bytes(total: int, width: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1024, 2048, 4096, 8192])
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--dense-max-gb", type=float, default=4.0)
@@ -91,25 +87,35 @@ def main() -> None:
     print(f"GATSLayer fwd+bwd, 3 steered streams (T split 1/4 text, 1/2 image, 1/4 action), N_m = {contexts},")
     print(f"d = {args.width}, 4 heads, batch 1, device {args.device}, median of {args.repeats}")
     print()
+    # The fast layer: 2 warm-up runs per size, then `repeats` rounds that time every size in turn,
+    # so changes in machine load hit all sizes alike.
+    runs = {total: fwd_bwd(fast, *make_inputs(total, args.device)) for total in args.sizes}
+    for run in [*runs.values()] * 2:
+        run()
+    times = {total: [] for total in args.sizes}
+    for _ in range(args.repeats):
+        for total, run in runs.items():
+            times[total].append(time_ms(run, args.device))
+    fast_ms = {total: statistics.median(t) for total, t in times.items()}
+
     print("| T | fast ms | dense ms | fast t(T)/t(1k) |")
     print("|---:|---:|---:|---:|")
-    base, dense_last, ratio = None, None, float("nan")
+    dense_last = None
     for total in args.sizes:
-        xs, steps = make_inputs(total, args.device)
-        fast_ms = median_ms(fwd_bwd(fast, xs, steps), args.device, args.repeats)
-        base = base or fast_ms
-        ratio = fast_ms / base
-        # Dense cost grows as T^2: predict from the last measured size before running it.
+        # The dense reference grows as T^2: predict its time from the last measured size first.
         predicted_s = None if dense_last is None else dense_last[1] * (total / dense_last[0]) ** 2 / 1000
         too_big = dense_bytes(total, args.width) > args.dense_max_gb * 2**30
         if too_big or (predicted_s is not None and predicted_s > args.dense_max_s):
             dense = "skipped"
         else:
-            dense_ms = median_ms(fwd_bwd(dense_gats_layer, xs, steps), args.device, max(1, args.repeats // 2), 1)
+            run = fwd_bwd(dense_gats_layer, *make_inputs(total, args.device))
+            run()  # warm-up
+            dense_ms = statistics.median(time_ms(run, args.device) for _ in range(max(1, args.repeats // 2)))
             dense_last, dense = (total, dense_ms), f"{dense_ms:.1f}"
-        print(f"| {total} | {fast_ms:.1f} | {dense} | {ratio:.2f} |", flush=True)
+        ratio = fast_ms[total] / fast_ms[args.sizes[0]]
+        print(f"| {total} | {fast_ms[total]:.1f} | {dense} | {ratio:.2f} |", flush=True)
     print()
-    print(f"gather_scaling t({args.sizes[-1] // 1024}k)/t({args.sizes[0] // 1024}k): {ratio:.2f} (goal <= 9)")
+    print(f"gather_scaling t({args.sizes[-1] / 1024:g}k)/t({args.sizes[0] / 1024:g}k): {ratio:.2f} (goal <= 9)")
 
 
 if __name__ == "__main__":

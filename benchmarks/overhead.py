@@ -85,7 +85,8 @@ def main() -> None:
     base = ms["components alone (text + image)"]
 
     print(f"Forward, batch {b}, text {args.text_len} tokens (1 step each) + image {args.image_len} tokens (1 step);")
-    print(f"components 768 wide x 12 blocks x 12 heads; GATS 4 x 256 wide, 8 heads; device {dev}, median of {args.repeats}")
+    print("components 768 wide x 12 blocks x 12 heads, frozen; GATS 4 layers x 256 wide, 8 heads, MLP 1024;")
+    print(f"device {dev}, median of {args.repeats}")
     print()
     print("| what | ms | / components |")
     print("|---|---:|---:|")

@@ -112,12 +112,13 @@ class Composite(nn.Module):
         drop: Mapping[str, Tensor] | None = None,
         past: Mapping[str, list[KV]] | None = None,
         memory: Sequence[Mapping[str, Memory]] | None = None,
-    ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory]]]:
+    ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory] | None]]:
         """Run new tokens of the given streams through components and GATS, block by block.
 
         ``past`` holds each component's cached keys and values per block, ``memory`` each GATS
         layer's gatherable tokens; both None for a parallel forward. Returns the final hidden
-        states, the keys and values to cache, and the GATS memory to keep.
+        states, the keys and values to cache, and the GATS memory to keep (None per layer for a
+        parallel forward).
         """
         xs = {m: self.components[m].embed(x) for m, x in inputs.items()}
         done = dict.fromkeys(xs, 0)
@@ -134,7 +135,7 @@ class Composite(nn.Module):
         for k, layer in enumerate(self.gats.layers):
             for m in xs:
                 advance(m, self.positions[m][k])
-            xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory else None)
+            xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory is not None else None)
             next_memory.append(layer_memory)
         for m in xs:
             advance(m, self.components[m].depth)
@@ -220,7 +221,7 @@ class Session:
         keep = keys.valid
         context = self.model.components[m].context
         if context is not None:
-            keep = keep & (keys.segment > self.tails[m].segments[:, None] - 1 - context)
+            keep = keep & (keys.segment > self.tails[m].segments[:, None] - context)
         return keep.any(dim=0)
 
     def cache_size(self) -> dict[str, int]:

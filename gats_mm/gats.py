@@ -29,11 +29,11 @@ the cross term p(x) . e_j) so the key/value projection runs once per token, not 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
@@ -214,14 +214,16 @@ class GATSLayer(nn.Module):
         layouts: Mapping[str, StreamLayout],
         drop: Mapping[str, Tensor] | None = None,
         memory: Mapping[str, Memory] | None = None,
-    ) -> tuple[dict[str, Tensor], dict[str, Memory]]:
-        """Apply the layer to new tokens ``xs`` laid out by ``layouts``, after ``memory`` (the
-        still-gatherable tokens of earlier calls, for streaming). Returns the updated activations
-        and the memory to pass to the next call (each stream's last N_m valid tokens)."""
+    ) -> tuple[dict[str, Tensor], dict[str, Memory] | None]:
+        """Apply the layer to new tokens ``xs`` laid out by ``layouts``.
+
+        For streaming, ``memory`` holds the still-gatherable tokens of earlier calls (``{}`` on
+        the first call); the layer then also returns the memory for the next call, each stream's
+        last N_m valid tokens. With ``memory=None`` (a parallel forward) it returns None there.
+        """
         unknown = set(xs) - set(self.modalities)
         if unknown:
             raise ValueError(f"GATS has no modality {sorted(unknown)}; it knows {list(self.modalities)}")
-        memory = memory or {}
         drop = drop or {}
         new = {}
         for name, x in xs.items():
@@ -232,7 +234,7 @@ class GATSLayer(nn.Module):
             new[name] = Memory(self.proj[name](x), lay.steps, _gatherable(lay.valid, drop.get(name)))
         sources = {}
         for name in self.modalities:
-            parts = [p for p in (memory.get(name), new.get(name)) if p is not None]
+            parts = [p for p in ((memory or {}).get(name), new.get(name)) if p is not None]
             if parts:
                 sources[name] = parts[0].cat(parts[1]) if len(parts) == 2 else parts[0]
         keys_values = {name: self._keys_values(name, src.u) for name, src in sources.items()}
@@ -240,8 +242,9 @@ class GATSLayer(nn.Module):
         for name, x in xs.items():
             if self.modalities[name].steered and x.shape[1] > 0:
                 out[name] = self._steer(name, x, new[name], sources, keys_values)
-        next_memory = {name: src.last(self.modalities[name].context) for name, src in sources.items()}
-        return out, next_memory
+        if memory is None:
+            return out, None
+        return out, {name: src.last(self.modalities[name].context) for name, src in sources.items()}
 
     def _keys_values(self, name: str, u: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Keys and values of every (token, recency slot) pair of one stream, factored.
@@ -268,37 +271,71 @@ class GATSLayer(nn.Module):
         sources: Mapping[str, Memory],
         keys_values: Mapping[str, tuple[Tensor, Tensor, Tensor, Tensor]],
     ) -> Tensor:
-        """Update the new tokens x [B, T, D] of steered stream ``name`` (the tail of its source)."""
-        b, t, _ = x.shape
+        """Update the new tokens x [B, T, D] of steered stream ``name`` (the tail of its source).
+
+        Queries of one step share one gathered set, so keys and values are built once per
+        *unit* (a run of same-step queries, cut into pieces of at most ``L`` queries) and each
+        unit's queries attend to them together: [B * U, H, L, c] against [B * U, H, N, c].
+        """
+        b = x.shape[0]
+        unit, place, unit_steps, length = query_units(query.steps)
         batch = torch.arange(b, device=x.device)[:, None, None]
         kvs, oks = [], []
         for m, src in sources.items():
             n = self.modalities[m].context
-            idx, ok = gather_windows(src.steps, src.valid, query.steps, n)
+            idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
             kv_token, kv_slot, kv_bias, inv_std = keys_values[m]
             slot = torch.arange(n, device=x.device)
             kvs.append(inv_std[batch, idx, slot][..., None] * (kv_token[batch, idx] + kv_slot) + kv_bias)
             oks.append(ok)
-        kv, ok = torch.cat(kvs, dim=2), torch.cat(oks, dim=2)  # [B, T, N, 2d], [B, T, N]
+        kv, ok = torch.cat(kvs, dim=2), torch.cat(oks, dim=2)  # [B, U, N, 2d], [B, U, N]
+        k, v = rearrange(kv, "b u n (two h c) -> two (b u) h n c", two=2, h=self.heads)
+        ok = ok | ~ok.any(-1, keepdim=True)  # a unit with no keys holds only padding: keep it finite
 
         # Is each query inside its own window, and at which recency rank?
         src = sources[name]
         n_self = self.modalities[name].context
-        rank = torch.cumsum(src.valid.long(), dim=1)[:, -t:] - 1  # of each new token among valid ones
+        rank = torch.cumsum(src.valid.long(), dim=1)[:, -x.shape[1] :] - 1  # of each new token among valid ones
         recency = window_ends(src.steps, src.valid, query.steps)[0] - 1 - rank
         selected = query.valid & (recency < n_self)
 
         h = query.u + self.recency[name][recency.clamp(0, n_self - 1)]
-        q = rearrange(self.query(self.ln1(h)), "b t (h c) -> b t h c", h=self.heads)
-        k, v = rearrange(kv, "b t n (two h c) -> two b t n h c", two=2, h=self.heads)
-        scores = torch.einsum("bthc,btnhc->bthn", q, k) / math.sqrt(q.shape[-1])
-        scores = scores.masked_fill(~ok[:, :, None, :], float("-inf"))
-        scores = torch.where(ok.any(-1)[:, :, None, None], scores, 0.0)  # rows with no keys stay finite
-        attended = torch.einsum("bthn,btnhc->bthc", scores.softmax(-1), v)
-        a = h + self.out(rearrange(attended, "b t h c -> b t (h c)"))
+        rows = torch.arange(b, device=x.device)[:, None].expand_as(unit)
+        q = self.query(self.ln1(h))
+        q = q.new_zeros(b, unit_steps.shape[1], length, q.shape[-1]).index_put((rows, unit, place), q)
+        q = rearrange(q, "b u l (h c) -> (b u) h l c", h=self.heads)
+        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=rearrange(ok, "b u n -> (b u) 1 1 n"))
+        attended = rearrange(attended, "(b u) h l c -> b u l (h c)", b=b)[rows, unit, place]
+        # Only selected queries are updated: finish the block and scatter for those alone.
+        picked = selected.nonzero(as_tuple=True)
+        a = h[picked] + self.out(attended[picked])  # [M, d]
         z = a + self.mlp(self.ln2(a))
         update = torch.sigmoid(self.gate[name](self.gate_norm[name](z))) * self.readout[name](z)
-        return torch.where(selected[..., None], x + update, x)
+        return x.index_put(picked, x[picked] + update)
+
+
+def query_units(steps: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
+    """Group queries [B, T] by step into units of at most ``L`` queries that share a gathered set.
+
+    A run of equal steps is one gathered set; runs are cut into pieces of L = ceil(T / R)
+    queries (R: the most runs a sample has), so units hold at most 2 R and padded slots at most
+    about 4 T whatever the mix of long and short runs. Returns unit [B, T], place [B, T] (a
+    query's index inside its unit), unit_steps [B, U] and L.
+    """
+    b, t = steps.shape
+    arange = torch.arange(t, device=steps.device).expand(b, t)
+    change = torch.ones_like(steps, dtype=torch.bool)
+    change[:, 1:] = steps[:, 1:] != steps[:, :-1]
+    run = torch.cumsum(change.long(), dim=1) - 1
+    runs = int(run.max()) + 1
+    length = -(-t // runs)
+    offset = arange - torch.cummax(torch.where(change, arange, 0), dim=1).values  # place inside the run
+    run_length = torch.zeros(b, runs, dtype=torch.long, device=steps.device).scatter_add_(1, run, torch.ones_like(run))
+    units_per_run = -(-run_length // length)
+    first_unit = torch.cumsum(units_per_run, dim=1) - units_per_run
+    unit = first_unit.gather(1, run) + offset // length
+    unit_steps = steps.new_zeros(b, int(unit.max()) + 1).scatter_(1, unit, steps)
+    return unit, offset % length, unit_steps, length
 
 
 class GATS(nn.Module):

@@ -205,7 +205,8 @@ def test_session_caches_are_bounded():
     for t in range(5, 45):
         session.step({"image": torch.randint(0, 40, (1, 4)), "action": torch.randn(1, 2, 16)}, step=t)
         sizes.append(session.cache_size())
-    assert sizes[-1] == sizes[10] == {"text": 5, "image": 2 * 4, "action": 3 * 2}
+    # A query at step t sees its own step and the previous context - 1: that is what stays cached.
+    assert sizes[-1] == sizes[10] == {"text": 5, "image": (2 - 1) * 4, "action": (3 - 1) * 2}
     for layer_memory in session.memory:
         assert {n: m.u.shape[1] for n, m in layer_memory.items()} == {"text": 4, "image": 6, "action": 3}
 
