@@ -246,12 +246,14 @@ class GATSLayer(nn.Module):
             return out, None
         return out, {name: src.last(self.modalities[name].context) for name, src in sources.items()}
 
-    def _keys_values(self, name: str, u: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _keys_values(self, name: str, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Keys and values of every (token, recency slot) pair of one stream, factored.
 
-        u: [B, S, d]. Returns kv_token [B, S, 2d], kv_slot [N, 2d], kv_bias [2d] and
-        inv_std [B, S, N] such that key_value(LN1(u_t + e_j)) = inv_std[t, j] * (kv_token[t] +
-        kv_slot[j]) + kv_bias: the layer norm of a sum, expanded exactly.
+        u: [B, S, d]. Returns kv_token [B, S, 2d], kv_slot [N, 2d] and inv_std [B, S, N] such that
+        key_value(LN1(u_t + e_j)) = inv_std[t, j] * (kv_token[t] + kv_slot[j]) + bias: the layer
+        norm of a sum, expanded exactly. The constant ``bias`` (:meth:`_value_bias`) is left out:
+        a key bias shifts every score of a query alike, which softmax ignores, and a value bias
+        comes out of the attention unchanged (its weights sum to 1), so it is added after it.
         """
         e = self.recency[name]
         d = u.shape[-1]
@@ -260,8 +262,11 @@ class GATSLayer(nn.Module):
         var = uc.pow(2).mean(-1, keepdim=True) + ec.pow(2).mean(-1) + 2 * (uc @ ec.T) / d
         inv_std = torch.rsqrt(var.clamp(min=0) + self.ln1.eps)
         w = self.key_value.weight * self.ln1.weight  # [2d, d]: W diag(gamma)
-        kv_bias = self.key_value.weight @ self.ln1.bias + self.key_value.bias
-        return uc @ w.T, ec @ w.T, kv_bias, inv_std
+        return uc @ w.T, ec @ w.T, inv_std
+
+    def _value_bias(self) -> Tensor:
+        """[d]: the constant part of every value, W_v beta + b_v."""
+        return (self.key_value.weight @ self.ln1.bias + self.key_value.bias)[self.width :]
 
     def _steer(
         self,
@@ -269,7 +274,7 @@ class GATSLayer(nn.Module):
         x: Tensor,
         query: Memory,
         sources: Mapping[str, Memory],
-        keys_values: Mapping[str, tuple[Tensor, Tensor, Tensor, Tensor]],
+        keys_values: Mapping[str, tuple[Tensor, Tensor, Tensor]],
     ) -> Tensor:
         """Update the new tokens x [B, T, D] of steered stream ``name`` (the tail of its source).
 
@@ -279,14 +284,17 @@ class GATSLayer(nn.Module):
         """
         b = x.shape[0]
         unit, place, unit_steps, length = query_units(query.steps)
-        batch = torch.arange(b, device=x.device)[:, None, None]
         kvs, oks = [], []
         for m, src in sources.items():
             n = self.modalities[m].context
             idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
-            kv_token, kv_slot, kv_bias, inv_std = keys_values[m]
-            slot = torch.arange(n, device=x.device)
-            kvs.append(inv_std[batch, idx, slot][..., None] * (kv_token[batch, idx] + kv_slot) + kv_bias)
+            kv_token, kv_slot, inv_std = keys_values[m]
+            flat = (idx + src.steps.shape[1] * torch.arange(b, device=x.device)[:, None, None]).flatten()
+            gathered = kv_token.flatten(0, 1).index_select(0, flat).view(*idx.shape, -1)  # [B, U, n, 2d]
+            scale = inv_std.flatten().index_select(
+                0, flat * n + torch.arange(n, device=x.device).repeat(flat.numel() // n)
+            )
+            kvs.append(scale.view(*idx.shape, 1) * (gathered + kv_slot))
             oks.append(ok)
         kv, ok = torch.cat(kvs, dim=2), torch.cat(oks, dim=2)  # [B, U, N, 2d], [B, U, N]
         k, v = rearrange(kv, "b u n (two h c) -> two (b u) h n c", two=2, h=self.heads)
@@ -305,7 +313,7 @@ class GATSLayer(nn.Module):
         q = q.new_zeros(b, unit_steps.shape[1], length, q.shape[-1]).index_put((rows, unit, place), q)
         q = rearrange(q, "b u l (h c) -> (b u) h l c", h=self.heads)
         attended = F.scaled_dot_product_attention(q, k, v, attn_mask=rearrange(ok, "b u n -> (b u) 1 1 n"))
-        attended = rearrange(attended, "(b u) h l c -> b u l (h c)", b=b)[rows, unit, place]
+        attended = rearrange(attended, "(b u) h l c -> b u l (h c)", b=b)[rows, unit, place] + self._value_bias()
         # Only selected queries are updated: finish the block and scatter for those alone.
         picked = selected.nonzero(as_tuple=True)
         a = h[picked] + self.out(attended[picked])  # [M, d]
