@@ -17,28 +17,15 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import torch
+from timing import time_ms
 from torch import nn
 
 from gats_mm import GATSLayer, Modality
 from gats_mm.reference import dense_gats_layer
 
 STREAMS = {"text": (48, 16, 0.25), "image": (96, 16, 0.5), "action": (32, 8, 0.25)}  # width, N_m, share of T
-
-
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def time_ms(fn, device: str) -> float:
-    sync(device)
-    start = time.perf_counter()
-    fn()
-    sync(device)
-    return 1000 * (time.perf_counter() - start)
 
 
 def make_inputs(total: int, device: str) -> tuple[dict, dict]:

@@ -18,16 +18,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import torch
+from timing import time_ms
 
 from gats_mm import GATS, Composite, Modality, Transformer
-
-
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
 
 
 def main() -> None:
@@ -75,12 +70,9 @@ def main() -> None:
     with torch.inference_mode():
         for repeat in range(2 + args.repeats):  # the first 2 are warm-up
             for name, fn in rows.items():
-                sync(dev)
-                start = time.perf_counter()
-                fn()
-                sync(dev)
+                ms = time_ms(fn, dev)
                 if repeat >= 2:
-                    times[name].append(1000 * (time.perf_counter() - start))
+                    times[name].append(ms)
     ms = {name: statistics.median(t) for name, t in times.items()}
     base = ms["components alone (text + image)"]
 

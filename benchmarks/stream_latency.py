@@ -19,17 +19,13 @@ N_m tokens per stream, so caches stop growing after 4 steps and t(1000)/t(10) sh
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
-import time
 
 import torch
+from timing import time_ms
 
 from gats_mm import GATS, Composite, Modality, Transformer
-
-
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
 
 
 def main() -> None:
@@ -81,12 +77,8 @@ def main() -> None:
                 session.step(frame(), step=first, commit=False)
         for i in range(window):
             for session, first, centre in zip(sessions, firsts, centres, strict=True):
-                inputs = frame()
-                sync(dev)
-                start = time.perf_counter()
-                session.step(inputs, step=first + i)
-                sync(dev)
-                times[centre].append(1000 * (time.perf_counter() - start))
+                step = functools.partial(session.step, frame(), step=first + i)
+                times[centre].append(time_ms(step, dev))
     rows = [
         (c, f, f + window - 1, statistics.median(times[c]), s.cache_size())
         for c, f, s in zip(centres, firsts, sessions, strict=True)

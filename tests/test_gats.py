@@ -3,6 +3,7 @@ import torch
 from helpers import randomize_scatter
 
 from gats_mm import GATSLayer, Modality
+from gats_mm.gats import query_units
 from gats_mm.reference import dense_gats_layer
 
 # Figure 2 (bottom) of the paper, in our terms: three modalities, every N_m = 2, arrivals
@@ -115,3 +116,15 @@ def test_gate_is_a_scalar_in_unit_interval_and_identity_gate_starts_nearly_close
     assert isinstance(layer.proj["t"], torch.nn.Identity) and isinstance(layer.readout["t"], torch.nn.Identity)
     with pytest.raises(ValueError, match="identity"):
         GATSLayer([Modality("t", 12, 1, identity=True)], 8, 2, 16)
+
+
+def test_query_units_group_same_step_queries_and_stay_small():
+    # One sample: 6 one-token steps then a 12-token image at one step; R = 7 runs, L = ceil(18 / 7) = 3.
+    steps = torch.tensor([[0, 1, 2, 3, 4, 5] + [6] * 12])
+    unit, place, unit_steps, length = query_units(steps)
+    assert length == 3
+    assert unit[0].tolist() == [0, 1, 2, 3, 4, 5, 6, 6, 6, 7, 7, 7, 8, 8, 8, 9, 9, 9]
+    assert place[0].tolist() == [0] * 6 + [0, 1, 2] * 4
+    assert unit_steps[0].tolist() == [0, 1, 2, 3, 4, 5, 6, 6, 6, 6]
+    # Every (unit, place) pair is used once: no two queries collide.
+    assert len(set(zip(unit[0].tolist(), place[0].tolist(), strict=True))) == 18
