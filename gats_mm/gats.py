@@ -24,7 +24,10 @@ Cost. A layer never builds a T x T matrix: windows are found by binary search ov
 steps and gathered, O(T * sum N_m * d). Keys and values of a gathered token depend on its recency
 rank through the layer norm, LN(p(x) + e_j); we expand that layer norm exactly (mean, variance and
 the cross term p(x) . e_j) so the key/value projection runs once per token, not once per
-(query, slot) pair. :mod:`gats_mm.reference` computes the same layer the direct, quadratic way.
+(query, slot) pair. Queries of one step share one gathered set (a whole image, a whole frame):
+its keys and values are built once and the step's queries attend to them together. Only queries
+inside their own window finish the block. :mod:`gats_mm.reference` computes the same layer the
+direct, quadratic way.
 """
 
 from __future__ import annotations
@@ -289,12 +292,11 @@ class GATSLayer(nn.Module):
             n = self.modalities[m].context
             idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
             kv_token, kv_slot, inv_std = keys_values[m]
-            flat = (idx + src.steps.shape[1] * torch.arange(b, device=x.device)[:, None, None]).flatten()
-            gathered = kv_token.flatten(0, 1).index_select(0, flat).view(*idx.shape, -1)  # [B, U, n, 2d]
-            scale = inv_std.flatten().index_select(
-                0, flat * n + torch.arange(n, device=x.device).repeat(flat.numel() // n)
-            )
-            kvs.append(scale.view(*idx.shape, 1) * (gathered + kv_slot))
+            token = idx + src.steps.shape[1] * torch.arange(b, device=x.device)[:, None, None]  # into B * S
+            gathered = kv_token.flatten(0, 1).index_select(0, token.flatten()).view(*idx.shape, -1)  # [B, U, n, 2d]
+            slot = token * n + torch.arange(n, device=x.device)  # into B * S * n
+            scale = inv_std.flatten().index_select(0, slot.flatten()).view(*idx.shape, 1)
+            kvs.append(scale * (gathered + kv_slot))
             oks.append(ok)
         kv, ok = torch.cat(kvs, dim=2), torch.cat(oks, dim=2)  # [B, U, N, 2d], [B, U, N]
         k, v = rearrange(kv, "b u n (two h c) -> two (b u) h n c", two=2, h=self.heads)
