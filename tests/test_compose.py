@@ -5,6 +5,7 @@ import torch
 from helpers import agent_episode, randomize_scatter, three_streams
 
 from gats_mm import GATS, Composite, Modality, Transformer, placement
+from gats_mm.streams import StreamLayout
 
 
 def test_placement_paper_formula():
@@ -24,24 +25,25 @@ def test_placement_single_block_is_zero():
 
 def test_placement_collisions_run_in_order():
     assert placement(4, 2) == [1, 1, 1, 1]
-    # Two GATS layers after the same block: the second sees the first one's update.
+    # Two GATS layers after the same block run in order k, the second on the first one's update.
     torch.manual_seed(0)
     comp = Transformer(vocab_size=20, width=8, depth=2, heads=2)
     gats = GATS([Modality("x", 8, 3)], depth=2, width=8, heads=2)
     randomize_scatter(gats)
     model = Composite({"x": comp}, gats, placement={"x": [1, 1]})
     ids = torch.randint(0, 20, (1, 4))
-    ctx_layout = model.components["x"]
-    h = comp.embed(ids)
-    from gats_mm.streams import StreamLayout
+    layout = StreamLayout.build(1, 4)
+    ctx = comp.attention_context(layout, layout)
 
-    lay = StreamLayout.build(1, 4)
-    ctx = ctx_layout.attention_context(lay, lay)
-    h, _ = comp.blocks[0](h, ctx)
-    h = gats.layers[0]({"x": h})["x"]
-    h = gats.layers[1]({"x": h})["x"]
-    h, _ = comp.blocks[1](h, ctx)
-    assert torch.allclose(model({"x": ids})["x"], comp.norm(h), atol=1e-6)
+    def by_hand(order):
+        h, _ = comp.blocks[0](comp.embed(ids), ctx)
+        for k in order:
+            h = gats.layers[k]({"x": h})["x"]
+        return comp.norm(comp.blocks[1](h, ctx)[0])
+
+    out = model({"x": ids})["x"]
+    assert torch.allclose(out, by_hand([0, 1]), atol=1e-6)
+    assert not torch.allclose(out, by_hand([1, 0]), atol=1e-3)
     with pytest.raises(ValueError, match="mode"):
         placement(2, 4, "proportional")
 
