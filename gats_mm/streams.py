@@ -75,6 +75,8 @@ class StreamLayout:
                counting on from ``after``. mask: [B, T] bool, True for real tokens.
         Raises ValueError when steps decrease along the stream or go back before ``after``.
         """
+        if device is None and isinstance(steps, Tensor):
+            device = steps.device
         tail = after if after is not None else StreamTail.empty(batch_size, device)
         if steps is None:
             start = torch.where(tail.segments > 0, tail.last_step + 1, torch.zeros_like(tail.last_step))
