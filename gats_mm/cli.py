@@ -1,29 +1,109 @@
-"""The ``gats-mm`` command line."""
+"""The ``gats-mm`` command line. Every error is one line on stderr and exit code 2."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
+
+DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gats-mm", description="GATS: Gather-Attend-Scatter (Zolna et al., 2024).")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
     example = commands.add_parser("example", help="compose three components through GATS and print what it did")
     example.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     example.add_argument("--train-steps", type=int, default=30, help="training steps of the toy task (default 30)")
+
+    data = commands.add_parser("data", help="build the tabletop world's datasets")
+    data = data.add_subparsers(dest="action", metavar="ACTION", required=True)
+    build = data.add_parser("build", help="render scenes into a sharded, resumable dataset folder")
+    build.add_argument("--out", type=Path, required=True, help="dataset folder (created; rerun to resume)")
+    build.add_argument("--images", type=int, required=True, help="number of images")
+    build.add_argument("--seed", type=int, default=0, help="seed of the split's scene stream (default 0)")
+    build.add_argument("--split", choices=("train", "val", "test"), default="train", help="default train")
+    build.add_argument("--size", type=int, default=64, help="image size in pixels (default 64, at most 256)")
+    build.add_argument("--max-blocks", type=int, default=4, help="blocks per scene, 1 to this (default 4, at most 8)")
+    build.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+
+    train = commands.add_parser("train", help="train a stage")
+    train = train.add_subparsers(dest="action", metavar="STAGE", required=True)
+    vq = train.add_parser("vq", help="the VQ image tokenizer")
+    vq.add_argument("--data", type=Path, required=True, help="a dataset folder from `gats-mm data build`")
+    vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
+    vq.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
+    vq.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    vq.add_argument("--batch-size", type=int, default=64, help="images per step (default 64)")
+    vq.add_argument(
+        "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
+    )
+
+    evaluate = commands.add_parser("eval", help="evaluate on held-out data")
+    evaluate = evaluate.add_subparsers(dest="action", metavar="WHAT", required=True)
+    vq_eval = evaluate.add_parser("vq", help="VQ reconstructions: PSNR, codebook use, detector agreement")
+    vq_eval.add_argument("--checkpoint", type=Path, default=DEFAULT_VQ, help=f"tokenizer folder (default {DEFAULT_VQ})")
+    detector = evaluate.add_parser("detector", help="the scene detector on ground-truth renders")
+    for sub in (vq_eval, detector):
+        sub.add_argument("--n", type=int, default=1000, help="held-out test-split images (default 1000)")
+        sub.add_argument("--seed", type=int, default=0, help="seed of the test split's scene stream (default 0)")
+        sub.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
+    return parser
+
+
+def _run(args: argparse.Namespace) -> dict | None:
+    if args.command == "example":
+        from gats_mm.example import run
+
+        if args.train_steps < 0:
+            raise ValueError("--train-steps must be >= 0")
+        run(seed=args.seed, train_steps=args.train_steps)
+    elif args.command == "data":
+        from gats_mm.world.dataset import build
+
+        if not 1 <= args.size <= 256:
+            raise ValueError("--size must lie in 1..256")
+        build(args.out, args.images, args.seed, args.split, args.size, args.max_blocks, workers=args.workers)
+        print(f"dataset ready in {args.out}")
+    elif args.command == "train":
+        from gats_mm.train.vq import train_vq
+
+        train_vq(args.data, args.out, args.steps, args.seed, args.batch_size, log=args.log)
+        print(f"tokenizer saved in {args.out}; log in {args.log}")
+    elif args.command == "eval" and args.action == "vq":
+        from gats_mm.evaluate.vq import evaluate_vq
+        from gats_mm.vq import VQTokenizer
+
+        return evaluate_vq(VQTokenizer.from_pretrained(args.checkpoint), args.n, args.seed)
+    elif args.command == "eval":
+        from gats_mm.world.detector import evaluate_detector
+
+        if args.n < 1:
+            raise ValueError("--n must be >= 1")
+        return evaluate_detector(args.n, args.seed)
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
     args = parser.parse_args(argv)
     if args.command is None:
-        parser.print_help()
+        parser.print_help(sys.stderr)
         return 2
     try:
-        if args.command == "example":
-            from gats_mm.example import run
-
-            if args.train_steps < 0:
-                raise ValueError("--train-steps must be >= 0")
-            run(seed=args.seed, train_steps=args.train_steps)
-    except (ValueError, OSError) as error:
+        result = _run(args)
+        if result is not None:
+            text = json.dumps(result, indent=2)
+            print(text)
+            if args.json is not None:
+                args.json.parent.mkdir(parents=True, exist_ok=True)
+                args.json.write_text(text + "\n")
+    except KeyboardInterrupt:
+        print(f"gats-mm {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, RuntimeError) as error:
         print(f"gats-mm {args.command}: error: {error}", file=sys.stderr)
         return 2
     return 0

@@ -1,0 +1,85 @@
+"""Checkpoints: a folder with ``config.json`` and ``model.safetensors``, nothing else executable.
+
+Writing is atomic (a temporary folder beside the target, fsync, rename), so an interrupted save
+never leaves a half-written checkpoint under the real name. Loading is strict: a missing file, a
+broken JSON, a tensor missing, unexpected or of the wrong shape is a ``CheckpointError`` naming
+the file or tensor, never a partial load. No pickle is ever read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+CONFIG, WEIGHTS = "config.json", "model.safetensors"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that cannot be loaded as asked."""
+
+
+def save_checkpoint(model: nn.Module, config: dict, directory: str | Path) -> Path:
+    """Write ``config`` and ``model.state_dict()`` to ``directory`` atomically."""
+    directory = Path(directory)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    try:
+        (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+        tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+        save_file(tensors, str(tmp / WEIGHTS))
+        for name in (CONFIG, WEIGHTS):
+            with open(tmp / name, "rb") as f:
+                os.fsync(f.fileno())
+        if directory.exists():
+            shutil.rmtree(directory)
+        os.replace(tmp, directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return directory
+
+
+def read_config(directory: str | Path) -> dict:
+    """The ``config.json`` of a checkpoint folder."""
+    path = Path(directory) / CONFIG
+    if not Path(directory).is_dir():
+        raise CheckpointError(f"{directory}: not a checkpoint folder (expected {CONFIG} and {WEIGHTS})")
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CheckpointError(f"{path}: not valid JSON ({error})") from None
+
+
+def load_weights(model: nn.Module, directory: str | Path) -> nn.Module:
+    """Load ``model.safetensors`` into ``model``, strictly (names, shapes and dtypes must match)."""
+    path = Path(directory) / WEIGHTS
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing")
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise CheckpointError(f"{path}: unreadable safetensors file ({error})") from None
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: tensors missing {missing[:5]} / unexpected {unexpected[:5]}")
+    for name, tensor in tensors.items():
+        if tensor.shape != expected[name].shape or tensor.dtype != expected[name].dtype:
+            raise CheckpointError(
+                f"{path}: tensor {name} is {tuple(tensor.shape)} {tensor.dtype}, "
+                f"the model expects {tuple(expected[name].shape)} {expected[name].dtype}"
+            )
+    with torch.no_grad():
+        model.load_state_dict(tensors, strict=True)
+    return model

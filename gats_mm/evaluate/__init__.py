@@ -1,0 +1,1 @@
+"""Evaluations: each reads held-out data only and returns a JSON-ready dict."""

@@ -1,0 +1,52 @@
+"""How well the VQ tokenizer keeps what matters (DESIGN.md section 6): PSNR says little about
+blocks covering a few percent of an image, so the scene detector reads each held-out render and
+its reconstruction, and we count the blocks it reads the same way in both."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from gats_mm.vq import VQTokenizer, psnr
+from gats_mm.world.detector import detect
+from gats_mm.world.scene import render
+from gats_mm.world.splits import split_scene
+
+
+def evaluate_vq(tokenizer: VQTokenizer, n: int, seed: int = 0, batch_size: int = 100) -> dict:
+    """Reconstruct ``n`` held-out test-split renders (seed ``seed``) through the codes.
+
+    Returns psnr_db (mean over images), codebook_usage (distinct codes used / codebook size),
+    detector_agreement_color_cell and detector_agreement_shape (over the blocks the detector
+    finds in the originals: the fraction it finds in the reconstruction with the same colour and
+    cell, and with the same colour, cell and shape), n, blocks, seed.
+    """
+    if n < 1:
+        raise ValueError("--n must be >= 1")
+    size = tokenizer.config.image_size
+    used = torch.zeros(tokenizer.config.codebook_size, dtype=torch.bool)
+    psnrs, blocks, same_cell, same_shape = [], 0, 0, 0
+    for start in range(0, n, batch_size):
+        originals = np.stack(
+            [render(split_scene("test", seed, i), size) for i in range(start, min(n, start + batch_size))]
+        )
+        codes = tokenizer.encode(torch.from_numpy(originals))
+        used[codes.flatten()] = True
+        decoded = tokenizer.decode(codes)
+        psnrs.append(psnr(decoded, VQTokenizer.to_float(torch.from_numpy(originals))))
+        for original, reconstruction in zip(originals, VQTokenizer.to_uint8(decoded).numpy(), strict=True):
+            seen = {(b.color, b.cell): b.shape for b in detect(reconstruction).blocks}
+            for block in detect(original).blocks:
+                blocks += 1
+                if (block.color, block.cell) in seen:
+                    same_cell += 1
+                    same_shape += seen[(block.color, block.cell)] == block.shape
+    return {
+        "psnr_db": torch.cat(psnrs).mean().item(),
+        "codebook_usage": used.float().mean().item(),
+        "detector_agreement_color_cell": same_cell / max(blocks, 1),
+        "detector_agreement_shape": same_shape / max(blocks, 1),
+        "n": n,
+        "blocks": blocks,
+        "seed": seed,
+    }

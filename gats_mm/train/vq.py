@@ -1,0 +1,90 @@
+"""Recipe: train the VQ image tokenizer on a rendered dataset (``gats-mm train vq``).
+
+Adam with a linear warm-up and cosine decay; loss = block-weighted reconstruction MSE +
+commitment. Every ``log_every`` steps one JSON line (step, losses, PSNR, codebook use over the
+last ``log_every`` batches, learning rate, images/s) goes to ``log`` (outside the checkpoint
+folder, which holds only config.json and model.safetensors); the checkpoint is written
+atomically every ``save_every`` steps and at the end, so an interrupted run keeps its last
+checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from gats_mm.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
+from gats_mm.world.dataset import load
+
+
+def train_vq(
+    data: str | Path,
+    out: str | Path,
+    steps: int = 3000,
+    seed: int = 0,
+    batch_size: int = 64,
+    lr: float = 2e-3,
+    warmup: int = 100,
+    config: VQConfig | None = None,
+    log_every: int = 50,
+    save_every: int = 500,
+    log: str | Path = "runs/vq/log.jsonl",
+    progress: bool = True,
+) -> VQTokenizer:
+    if steps < 1 or batch_size < 1:
+        raise ValueError("--steps and --batch-size must be >= 1")
+    config = config or VQConfig()
+    images, _ = load(data)
+    if images.shape[1] != config.image_size:
+        raise ValueError(
+            f"{data} holds {images.shape[1]}px images, the tokenizer is configured for {config.image_size}px"
+        )
+    log = Path(log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = VQTokenizer(config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps))
+    )
+    used = torch.zeros(config.codebook_size, dtype=torch.bool)
+    window = {"loss": 0.0, "commit": 0.0, "psnr": 0.0}
+    start = time.perf_counter()
+    with open(log, "w") as log_file:
+        for step in tqdm(range(1, steps + 1), disable=not progress, unit="step"):
+            batch = torch.from_numpy(images[rng.integers(len(images), size=batch_size)])
+            target = VQTokenizer.to_float(batch)
+            reconstruction, codes, commit = model(batch)
+            loss = reconstruction_loss(reconstruction, target) + commit
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss is {loss.item()} at step {step}; the last checkpoint in {out} is kept")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            schedule.step()
+            used[codes.flatten()] = True
+            window["loss"] += loss.item()
+            window["commit"] += commit.item()
+            window["psnr"] += psnr(reconstruction.detach(), target).mean().item()
+            if step % log_every == 0 or step == steps:
+                n = log_every if step % log_every == 0 else step % log_every
+                record = {k: v / n for k, v in window.items()} | {
+                    "step": step,
+                    "codebook_usage": used.float().mean().item(),
+                    "lr": schedule.get_last_lr()[0],
+                    "images_per_s": step * batch_size / (time.perf_counter() - start),
+                }
+                log_file.write(json.dumps(record) + "\n")
+                log_file.flush()
+                used.zero_()
+                window = dict.fromkeys(window, 0.0)
+            if step % save_every == 0 or step == steps:
+                model.save_pretrained(out)
+    return model.eval()

@@ -1,0 +1,162 @@
+"""The VQ image tokenizer: 64 x 64 RGB renders <-> a grid of discrete codes.
+
+The paper's image model works on Parti's VQ tokens (section 5); we train our own small
+convolutional VQ autoencoder on renders of the tabletop world. The quantiser is
+``vector_quantize_pytorch.VectorQuantize`` with EMA codebook updates, k-means (data-dependent)
+initialisation and dead-code restart, the three things that keep a codebook alive.
+
+Images go in as uint8 [B, H, W, 3] (what renders and PNGs are) or float [B, 3, H, W] in [0, 1];
+codes are long [B, h, w] with h = H / 2**downsample.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from vector_quantize_pytorch import VectorQuantize
+
+from gats_mm.checkpoint import load_weights, read_config, save_checkpoint
+
+
+@dataclass(frozen=True)
+class VQConfig:
+    """image_size: H = W; downsample: number of stride-2 stages (3: 64 -> 8 x 8 codes);
+    channels: width after each stage; code_dim: codebook vector width; codebook_size: K;
+    decay: EMA decay of the codebook; commitment: weight of the commitment loss;
+    dead_code_ratio: codes used less than this fraction of the mean are restarted."""
+
+    image_size: int = 64
+    downsample: int = 3
+    channels: tuple[int, ...] = (32, 64, 128)
+    code_dim: int = 32
+    codebook_size: int = 512
+    decay: float = 0.95
+    commitment: float = 0.25
+    dead_code_ratio: float = 0.1
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // 2**self.downsample
+
+
+class ResBlock(nn.Module):
+    def __init__(self, channels: int):
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.GroupNorm(8, channels), nn.SiLU(), nn.Conv2d(channels, channels, 3, padding=1),
+            nn.GroupNorm(8, channels), nn.SiLU(), nn.Conv2d(channels, channels, 3, padding=1),
+        )  # fmt: skip
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.body(x)
+
+
+class VQTokenizer(nn.Module):
+    """Encoder (stride-2 convolutions + residual blocks) -> VectorQuantize -> mirrored decoder."""
+
+    def __init__(self, config: VQConfig | None = None):
+        super().__init__()
+        config = config or VQConfig()
+        if len(config.channels) != config.downsample:
+            raise ValueError(f"need one channel width per downsampling stage, got {config.channels}")
+        self.config = config
+        widths = (3, *config.channels)
+        encoder: list[nn.Module] = []
+        for cin, cout in itertools.pairwise(widths):
+            encoder += [nn.Conv2d(cin, cout, 4, stride=2, padding=1), ResBlock(cout)]
+        top, bottom = widths[-1], widths[1]
+        self.encoder = nn.Sequential(*encoder, nn.GroupNorm(8, top), nn.SiLU(), nn.Conv2d(top, config.code_dim, 1))
+        decoder: list[nn.Module] = [nn.Conv2d(config.code_dim, top, 3, padding=1)]
+        for cin, cout in zip(widths[:0:-1], (*widths[-2:0:-1], bottom), strict=True):
+            decoder += [ResBlock(cin), nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1)]
+        self.decoder = nn.Sequential(*decoder, nn.GroupNorm(8, bottom), nn.SiLU(), nn.Conv2d(bottom, 3, 3, padding=1))
+        self.quantizer = VectorQuantize(
+            dim=config.code_dim,
+            codebook_size=config.codebook_size,
+            decay=config.decay,
+            commitment_weight=config.commitment,
+            kmeans_init=True,
+            kmeans_iters=10,
+            dead_code_threshold_ratio=config.dead_code_ratio,
+            accept_image_fmap=True,
+        )
+
+    @staticmethod
+    def to_float(images: Tensor) -> Tensor:
+        """uint8 [B, H, W, 3] -> float [B, 3, H, W] in [0, 1]; float input passes through."""
+        if images.dtype == torch.uint8:
+            return images.permute(0, 3, 1, 2).float() / 255.0
+        return images
+
+    @staticmethod
+    def to_uint8(images: Tensor) -> Tensor:
+        """float [B, 3, H, W] -> uint8 [B, H, W, 3], clamped and rounded."""
+        return (images.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1)
+
+    def forward(self, images: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """images [B, H, W, 3] uint8 or [B, 3, H, W] float -> (reconstruction [B, 3, H, W] float,
+        codes [B, h, w], commitment loss scalar)."""
+        x = self.to_float(images)
+        self._check(x)
+        quantized, codes, commit = self.quantizer(self.encoder(x * 2 - 1))
+        return self.decoder(quantized) * 0.5 + 0.5, codes, commit.sum()
+
+    @torch.no_grad()
+    def encode(self, images: Tensor) -> Tensor:
+        """images -> codes long [B, h, w] (no codebook update)."""
+        x = self.to_float(images)
+        self._check(x)
+        was_training = self.training
+        self.eval()
+        codes = self.quantizer(self.encoder(x * 2 - 1))[1]
+        self.train(was_training)
+        return codes
+
+    @torch.no_grad()
+    def decode(self, codes: Tensor) -> Tensor:
+        """codes long [B, h, w] -> images float [B, 3, H, W] in [0, 1]."""
+        if codes.dim() != 3 or codes.is_floating_point():
+            raise ValueError(f"codes must be integer [B, h, w], got {codes.dtype} {tuple(codes.shape)}")
+        if codes.numel() and (int(codes.min()) < 0 or int(codes.max()) >= self.config.codebook_size):
+            raise ValueError(f"codes must lie in [0, {self.config.codebook_size})")
+        vectors = self.quantizer.get_output_from_indices(codes)  # [B, D, h, w]
+        return (self.decoder(vectors) * 0.5 + 0.5).clamp(0, 1)
+
+    def _check(self, x: Tensor) -> None:
+        size = self.config.image_size
+        if x.dim() != 4 or x.shape[1:] != (3, size, size):
+            raise ValueError(
+                f"images must be [B, {size}, {size}, 3] uint8 or [B, 3, {size}, {size}] float, got {tuple(x.shape)}"
+            )
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        return save_checkpoint(self, {"kind": "vq", **asdict(self.config)}, directory)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> VQTokenizer:
+        config = read_config(directory)
+        config.pop("kind", None)
+        config["channels"] = tuple(config["channels"])
+        return load_weights(cls(VQConfig(**config)), directory).eval()
+
+
+def reconstruction_loss(reconstruction: Tensor, target: Tensor, block_weight: float = 10.0) -> Tensor:
+    """Mean squared error with saturated (block) pixels weighted ``block_weight`` times.
+
+    Blocks cover a few percent of a render; unweighted, the autoencoder learns the grey table
+    and washes colours out (DESIGN.md section 6). target: float [B, 3, H, W] in [0, 1].
+    """
+    saturation = target.amax(1, keepdim=True) - target.amin(1, keepdim=True)
+    weight = 1 + (block_weight - 1) * (saturation > 0.2).float()
+    return (weight * (reconstruction - target) ** 2).mean() / weight.mean()
+
+
+def psnr(reconstruction: Tensor, target: Tensor) -> Tensor:
+    """Per-image PSNR in dB of float images in [0, 1]: [B]."""
+    mse = F.mse_loss(reconstruction.clamp(0, 1), target, reduction="none").flatten(1).mean(1)
+    return 10 * torch.log10(1 / mse.clamp(min=1e-10))
