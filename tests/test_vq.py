@@ -1,0 +1,86 @@
+import json
+
+import pytest
+import torch
+
+from gats_mm.checkpoint import CheckpointError
+from gats_mm.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
+
+TINY = VQConfig(image_size=16, downsample=2, channels=(16, 16), code_dim=8, codebook_size=32)
+
+
+def squares(n: int, seed: int = 0) -> torch.Tensor:
+    """uint8 [n, 16, 16, 3]: grey tables with one coloured 6 x 6 square each."""
+    g = torch.Generator().manual_seed(seed)
+    images = torch.full((n, 16, 16, 3), 128, dtype=torch.uint8)
+    colours = torch.tensor([[220, 30, 30], [30, 60, 230], [30, 170, 40], [235, 215, 30]], dtype=torch.uint8)
+    for i in range(n):
+        y, x = torch.randint(0, 10, (2,), generator=g).tolist()
+        images[i, y : y + 6, x : x + 6] = colours[torch.randint(0, 4, (1,), generator=g)]
+    return images
+
+
+def test_encode_decode_shapes_and_dtypes():
+    torch.manual_seed(0)
+    model = VQTokenizer(TINY)
+    codes = model.encode(squares(3))
+    assert codes.shape == (3, 4, 4) and codes.dtype == torch.long
+    images = model.decode(codes)
+    assert images.shape == (3, 3, 16, 16) and images.min() >= 0 and images.max() <= 1
+    assert VQTokenizer.to_uint8(images).shape == (3, 16, 16, 3)
+    with pytest.raises(ValueError, match="images must be"):
+        model.encode(torch.zeros(1, 32, 32, 3, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="codes must lie"):
+        model.decode(torch.full((1, 4, 4), 32))
+
+
+def test_a_few_training_steps_lower_the_loss():
+    torch.manual_seed(0)
+    model = VQTokenizer(TINY)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    images = squares(64)
+    losses = []
+    for _ in range(40):
+        reconstruction, _, commit = model(images)
+        loss = reconstruction_loss(reconstruction, VQTokenizer.to_float(images)) + commit
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert sum(losses[-5:]) / 5 < 0.5 * sum(losses[:5]) / 5
+    assert psnr(model.decode(model.encode(images)), VQTokenizer.to_float(images)).mean() > 15
+
+
+def test_saturated_pixels_weigh_more():
+    target = VQTokenizer.to_float(squares(1))
+    grey_error, block_error = target.clone(), target.clone()
+    grey_error[..., 0, 0] += 0.1  # a table pixel (the square never covers the corner of seed 0)
+    mask = (target.amax(1) - target.amin(1)) > 0.2
+    y, x = mask[0].nonzero()[0].tolist()
+    block_error[..., y, x] -= 0.1
+    assert reconstruction_loss(block_error, target) > 5 * reconstruction_loss(grey_error, target)
+
+
+def test_checkpoint_round_trip_and_strict_loading(tmp_path):
+    torch.manual_seed(0)
+    model = VQTokenizer(TINY)
+    model.encode(squares(8))  # initialises the codebook
+    model.save_pretrained(tmp_path / "vq")
+    assert sorted(p.name for p in (tmp_path / "vq").iterdir()) == ["config.json", "model.safetensors"]
+    loaded = VQTokenizer.from_pretrained(tmp_path / "vq")
+    assert torch.equal(loaded.encode(squares(4, seed=1)), model.encode(squares(4, seed=1)))
+
+    with pytest.raises(CheckpointError, match="not a checkpoint folder"):
+        VQTokenizer.from_pretrained(tmp_path / "missing")
+    config = json.loads((tmp_path / "vq" / "config.json").read_text())
+    (tmp_path / "vq" / "config.json").write_text(json.dumps(config | {"code_dim": 4}))
+    with pytest.raises(CheckpointError, match=r"tensor .* is"):
+        VQTokenizer.from_pretrained(tmp_path / "vq")
+    (tmp_path / "vq" / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match=r"config\.json: not valid JSON"):
+        VQTokenizer.from_pretrained(tmp_path / "vq")
+    (tmp_path / "vq" / "config.json").write_text(json.dumps(config))
+    weights = tmp_path / "vq" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match=r"model\.safetensors: unreadable"):
+        VQTokenizer.from_pretrained(tmp_path / "vq")
