@@ -28,6 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--size", type=int, default=64, help="image size in pixels (default 64, at most 256)")
     build.add_argument("--max-blocks", type=int, default=4, help="blocks per scene, 1 to this (default 4, at most 8)")
     build.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    build.add_argument("--shard-size", type=int, default=1000, help="images per shard file (default 1000)")
 
     train = commands.add_parser("train", help="train a stage")
     train = train.add_subparsers(dest="action", metavar="STAGE", required=True)
@@ -65,7 +66,7 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         if not 1 <= args.size <= 256:
             raise ValueError("--size must lie in 1..256")
-        build(args.out, args.images, args.seed, args.split, args.size, args.max_blocks, workers=args.workers)
+        build(args.out, args.images, args.seed, args.split, args.size, args.max_blocks, args.shard_size, args.workers)
         print(f"dataset ready in {args.out}")
     elif args.command == "train":
         from gats_mm.train.vq import train_vq

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from gats_mm.world.description import Scene
+from gats_mm.world.description import MAX_BLOCKS, Scene
 from gats_mm.world.splits import split_scene
 
 MANIFEST = "dataset.json"
@@ -39,6 +39,8 @@ def build(
     one per core), resuming a build of the same request that was interrupted."""
     if images < 1 or shard_size < 1:
         raise ValueError("--images and the shard size must be >= 1")
+    if not 1 <= max_blocks <= MAX_BLOCKS:
+        raise ValueError(f"a scene holds 1 to {MAX_BLOCKS} blocks, got --max-blocks {max_blocks}")
     out = Path(out)
     request = {
         "split": split,
