@@ -30,8 +30,18 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     build.add_argument("--shard-size", type=int, default=1000, help="images per shard file (default 1000)")
 
+    corpus = data.add_parser("corpus", help="write the language model's text corpus (grammar only, no images)")
+    corpus.add_argument("--out", type=Path, required=True, help="text file, one caption or instruction per line")
+    corpus.add_argument("--n", type=int, default=50_000, help="number of texts (default 50000)")
+    corpus.add_argument("--seed", type=int, default=0, help="seed of the training split's scenes (default 0)")
+    corpus.add_argument("--max-blocks", type=int, default=4, help="blocks per scene, 1 to this (default 4)")
+
     train = commands.add_parser("train", help="train a stage")
     train = train.add_subparsers(dest="action", metavar="STAGE", required=True)
+    text = train.add_parser("tokenizer", help="the text tokenizer (HuggingFace tokenizers, BPE)")
+    text.add_argument("--out", type=Path, default=None, help="tokenizer.json path (default: the shipped one)")
+    text.add_argument("--n", type=int, default=None, help="corpus texts to train on (default: the shipped recipe's)")
+    text.add_argument("--seed", type=int, default=0, help="seed of the corpus (default 0)")
     vq = train.add_parser("vq", help="the VQ image tokenizer")
     vq.add_argument("--data", type=Path, required=True, help="a dataset folder from `gats-mm data build`")
     vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
@@ -61,6 +71,15 @@ def _run(args: argparse.Namespace) -> dict | None:
         if args.train_steps < 0:
             raise ValueError("--train-steps must be >= 0")
         run(seed=args.seed, train_steps=args.train_steps)
+    elif args.command == "data" and args.action == "corpus":
+        from gats_mm.world.language import corpus
+
+        if args.n < 1:
+            raise ValueError("--n must be >= 1")
+        texts = corpus(args.n, args.seed, args.max_blocks)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text("\n".join(texts) + "\n")
+        print(f"{len(texts)} texts written to {args.out}")
     elif args.command == "data":
         from gats_mm.world.dataset import build
 
@@ -68,6 +87,11 @@ def _run(args: argparse.Namespace) -> dict | None:
             raise ValueError("--size must lie in 1..256")
         build(args.out, args.images, args.seed, args.split, args.size, args.max_blocks, args.shard_size, args.workers)
         print(f"dataset ready in {args.out}")
+    elif args.command == "train" and args.action == "tokenizer":
+        from gats_mm import text
+
+        out = text.build_default_tokenizer(args.out or text.DEFAULT_PATH, args.n or text.DEFAULT_CORPUS_SIZE, args.seed)
+        print(f"tokenizer saved at {out}")
     elif args.command == "train":
         from gats_mm.train.vq import train_vq
 
