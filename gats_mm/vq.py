@@ -66,15 +66,19 @@ class VQTokenizer(nn.Module):
             raise ValueError(f"need one channel width per downsampling stage, got {config.channels}")
         self.config = config
         widths = (3, *config.channels)
+        # Convolutions at the higher resolutions cost most on a CPU: the first encoder stage and
+        # the last decoder stage are a single strided (transposed) convolution each.
         encoder: list[nn.Module] = []
-        for cin, cout in itertools.pairwise(widths):
-            encoder += [nn.Conv2d(cin, cout, 4, stride=2, padding=1), ResBlock(cout)]
-        top, bottom = widths[-1], widths[1]
+        for stage, (cin, cout) in enumerate(itertools.pairwise(widths)):
+            encoder += [nn.Conv2d(cin, cout, 4, stride=2, padding=1)] + ([ResBlock(cout)] if stage else [])
+        top = widths[-1]
         self.encoder = nn.Sequential(*encoder, nn.GroupNorm(8, top), nn.SiLU(), nn.Conv2d(top, config.code_dim, 1))
         decoder: list[nn.Module] = [nn.Conv2d(config.code_dim, top, 3, padding=1)]
-        for cin, cout in zip(widths[:0:-1], (*widths[-2:0:-1], bottom), strict=True):
-            decoder += [ResBlock(cin), nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1)]
-        self.decoder = nn.Sequential(*decoder, nn.GroupNorm(8, bottom), nn.SiLU(), nn.Conv2d(bottom, 3, 3, padding=1))
+        for cin, cout in itertools.pairwise(widths[::-1]):
+            last = cout == 3
+            decoder += [nn.GroupNorm(8, cin), nn.SiLU()] if last else [ResBlock(cin)]
+            decoder.append(nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1))
+        self.decoder = nn.Sequential(*decoder)
         self.quantizer = VectorQuantize(
             dim=config.code_dim,
             codebook_size=config.codebook_size,
