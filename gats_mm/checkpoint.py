@@ -38,6 +38,8 @@ def save_checkpoint(model: nn.Module, config: dict, directory: str | Path) -> Pa
         for name in (CONFIG, WEIGHTS):
             with open(tmp / name, "rb") as f:
                 os.fsync(f.fileno())
+            os.chmod(tmp / name, 0o644)
+        os.chmod(tmp, 0o755)  # mkdtemp makes it private; a checkpoint is an ordinary folder
         if directory.exists():
             shutil.rmtree(directory)
         os.replace(tmp, directory)
