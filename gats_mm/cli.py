@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+# gats_mm.vq.DEFAULT_PATH, named here so that `--help` does not import torch.
 DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
 
 
@@ -45,9 +46,10 @@ def _parser() -> argparse.ArgumentParser:
     vq = train.add_parser("vq", help="the VQ image tokenizer")
     vq.add_argument("--data", type=Path, required=True, help="a dataset folder from `gats-mm data build`")
     vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
-    vq.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
+    vq.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
     vq.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    vq.add_argument("--batch-size", type=int, default=64, help="images per step (default 64)")
+    vq.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
+    vq.add_argument("--grid", type=int, choices=(8, 16), default=16, help="codes per side of a 64px image (default 16)")
     vq.add_argument(
         "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
     )
@@ -94,8 +96,9 @@ def _run(args: argparse.Namespace) -> dict | None:
         print(f"tokenizer saved at {out}")
     elif args.command == "train":
         from gats_mm.train.vq import train_vq
+        from gats_mm.vq import GRIDS
 
-        train_vq(args.data, args.out, args.steps, args.seed, args.batch_size, log=args.log)
+        train_vq(args.data, args.out, args.steps, args.seed, args.batch_size, config=GRIDS[args.grid], log=args.log)
         print(f"tokenizer saved in {args.out}; log in {args.log}")
     elif args.command == "eval" and args.action == "vq":
         from gats_mm.evaluate.vq import evaluate_vq

@@ -44,6 +44,14 @@ class VQConfig:
         return self.image_size // 2**self.downsample
 
 
+DEFAULT_PATH = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"  # the shipped tokenizer
+
+GRIDS = {  # codes per side of a 64 x 64 image -> configuration
+    8: VQConfig(downsample=3, channels=(32, 64, 128)),
+    16: VQConfig(downsample=2, channels=(48, 96)),
+}
+
+
 class ResBlock(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
@@ -142,7 +150,7 @@ class VQTokenizer(nn.Module):
         return save_checkpoint(self, {"kind": "vq", **asdict(self.config)}, directory)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> VQTokenizer:
+    def from_pretrained(cls, directory: str | Path = DEFAULT_PATH) -> VQTokenizer:
         config = read_config(directory)
         config.pop("kind", None)
         config["channels"] = tuple(config["channels"])

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from gats_mm.checkpoint import CheckpointError
-from gats_mm.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
+from gats_mm.vq import GRIDS, VQConfig, VQTokenizer, psnr, reconstruction_loss
 
 TINY = VQConfig(image_size=16, downsample=2, channels=(16, 16), code_dim=8, codebook_size=32)
 
@@ -84,3 +84,10 @@ def test_checkpoint_round_trip_and_strict_loading(tmp_path):
     weights.write_bytes(weights.read_bytes()[:100])
     with pytest.raises(CheckpointError, match=r"model\.safetensors: unreadable"):
         VQTokenizer.from_pretrained(tmp_path / "vq")
+
+
+def test_shipped_grid_configurations():
+    for grid, config in GRIDS.items():
+        model = VQTokenizer(config)
+        assert config.grid == grid
+        assert model.encode(torch.zeros(1, 64, 64, 3, dtype=torch.uint8)).shape == (1, grid, grid)

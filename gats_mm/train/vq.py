@@ -26,9 +26,9 @@ from gats_mm.world.dataset import load
 def train_vq(
     data: str | Path,
     out: str | Path,
-    steps: int = 3000,
+    steps: int = 1500,
     seed: int = 0,
-    batch_size: int = 64,
+    batch_size: int = 32,
     lr: float = 2e-3,
     warmup: int = 100,
     config: VQConfig | None = None,
