@@ -68,7 +68,7 @@ def load_tokenizer(path: str | Path | None = None) -> Tokenizer:
     """The tokenizer saved at ``path`` (default: the shipped ``tokenizers/text/tokenizer.json``)."""
     path = Path(DEFAULT_PATH if path is None else path)
     if not path.is_file():
-        raise FileNotFoundError(f"no text tokenizer at {path} (build it with gats_mm.text.build_default_tokenizer)")
+        raise FileNotFoundError(f"no text tokenizer at {path} (build it with `gats-mm train tokenizer`)")
     try:
         tokenizer = Tokenizer.from_file(str(path))
     except Exception as error:  # the library raises a bare Exception carrying a serde message
