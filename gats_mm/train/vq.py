@@ -37,6 +37,7 @@ def train_vq(
     log: str | Path = "runs/vq/log.jsonl",
     progress: bool = True,
 ) -> VQTokenizer:
+    """Train a tokenizer of ``config`` on the dataset folder ``data``; save it in ``out``."""
     if steps < 1 or batch_size < 1:
         raise ValueError("--steps and --batch-size must be >= 1")
     config = config or VQConfig()
