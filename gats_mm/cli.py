@@ -9,6 +9,7 @@ from pathlib import Path
 
 # gats_mm.vq.DEFAULT_PATH, named here so that `--help` does not import torch.
 DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
+DEFAULT_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -43,6 +44,13 @@ def _parser() -> argparse.ArgumentParser:
     text.add_argument("--out", type=Path, default=None, help="tokenizer.json path (default: the shipped one)")
     text.add_argument("--n", type=int, default=None, help="corpus texts to train on (default: the shipped recipe's)")
     text.add_argument("--seed", type=int, default=0, help="seed of the corpus (default 0)")
+    lm = train.add_parser("lm", help="the language model, on the world's text alone")
+    lm.add_argument("--out", type=Path, default=DEFAULT_LM, help=f"checkpoint folder (default {DEFAULT_LM})")
+    lm.add_argument("--steps", type=int, default=2000, help="optimiser steps (default 2000)")
+    lm.add_argument("--seed", type=int, default=0, help="random seed of the corpus and training (default 0)")
+    lm.add_argument("--texts", type=int, default=50_000, help="training texts (default 50000)")
+    lm.add_argument("--log", type=Path, default=Path("runs/lm/log.jsonl"), help="JSON-lines log (default %(default)s)")
+    lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
     vq = train.add_parser("vq", help="the VQ image tokenizer")
     vq.add_argument("--data", type=Path, required=True, help="a dataset folder from `gats-mm data build`")
     vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
@@ -94,6 +102,10 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         out = text.build_default_tokenizer(args.out or text.DEFAULT_PATH, args.n or text.DEFAULT_CORPUS_SIZE, args.seed)
         print(f"tokenizer saved at {out}")
+    elif args.command == "train" and args.action == "lm":
+        from gats_mm.train.lm import train_lm
+
+        return train_lm(args.out, args.steps, args.seed, args.texts, log=args.log)[1]
     elif args.command == "train":
         from gats_mm.train.vq import train_vq
         from gats_mm.vq import GRIDS

@@ -14,12 +14,14 @@ and values, which streaming sessions keep as a KV cache.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
+from gats_mm.checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
 from gats_mm.streams import StreamLayout, as_batch
 
 KV = tuple[Tensor, Tensor]
@@ -140,6 +142,18 @@ class Transformer(nn.Module):
         self.blocks = nn.ModuleList(Block(width, heads, self.config["mlp_width"]) for _ in range(depth))
         self.norm = nn.LayerNorm(width)
         self.apply(_init)
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` + ``model.safetensors`` (atomically) to ``directory``."""
+        return save_checkpoint(self, {"kind": "transformer", **self.config}, directory)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> Transformer:
+        """A model saved by :meth:`save_pretrained`, loaded strictly (no pickle)."""
+        config = read_config(directory)
+        if config.pop("kind", None) != "transformer":
+            raise CheckpointError(f"{directory}: not a Transformer checkpoint")
+        return load_weights(cls(**config), directory)
 
     def embed(self, inputs: Tensor) -> Tensor:
         """Token ids [B, T] or embeddings [B, T, D] -> embeddings [B, T, D]."""

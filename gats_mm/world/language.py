@@ -473,17 +473,17 @@ def vocabulary() -> list[str]:
     return sorted({w for p in phrases for w in _tokens(re.sub(r"\{\w+\}", " ", p.lower()))})
 
 
-def corpus(n: int, seed: int, max_blocks: int = 4) -> list[str]:
+def corpus(n: int, seed: int, max_blocks: int = 4, split: str = "train") -> list[str]:
     """``n`` texts for the language model, from the grammar alone: text ``i`` describes scene ``i``
-    of the training split (``split_scene("train", seed, i, max_blocks)``, so no held-out colour x
-    shape pair ever appears), a caption for even ``i`` and an instruction of a family drawn among
-    those the scene allows for odd ``i``. The wording is drawn from its own stream
-    ``default_rng([seed, SPLIT_IDS["train"], i, 1])``, so the texts are reproducible and do not
-    change the scenes."""
+    of ``split`` (``split_scene(split, seed, i, max_blocks)``; the training split holds no
+    held-out colour x shape pair, ``val`` and ``test`` give held-out texts), a caption for even
+    ``i`` and an instruction of a family drawn among those the scene allows for odd ``i``. The
+    wording is drawn from its own stream ``default_rng([seed, SPLIT_IDS[split], i, 1])``, so the
+    texts are reproducible and do not change the scenes."""
     texts = []
     for i in range(n):
-        scene = split_scene("train", seed, i, max_blocks)
-        rng = np.random.default_rng([seed, SPLIT_IDS["train"], i, 1])
+        scene = split_scene(split, seed, i, max_blocks)
+        rng = np.random.default_rng([seed, SPLIT_IDS[split], i, 1])
         if i % 2 == 0:
             texts.append(caption(scene, rng))
         else:

@@ -1,0 +1,109 @@
+"""Recipe: pretrain the language model on the world's text alone (``gats-mm train lm``).
+
+The paper's language models are pretrained on text and then frozen (sections 3.2, 5.2); ours is
+a causal :class:`Transformer` trained with next-token loss on the grammar's corpus (captions and
+instructions of training-split scenes, never an image). Held-out perplexity is measured on texts
+of the ``val`` split (other scenes and wordings) and of the ``test`` split (which also names the
+held-out colour x shape combinations). One JSON line per ``log_every`` steps goes to ``log``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from gats_mm.language_model import next_token_loss, tied_logits
+from gats_mm.text import PAD_ID, encode, load_tokenizer
+from gats_mm.transformer import Transformer
+from gats_mm.world.language import corpus
+
+
+def tokenize(texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Texts -> ids [N, L] ([BOS] text [EOS], right-padded with [PAD]) and mask [N, L]."""
+    tokenizer = load_tokenizer()
+    rows = [encode(tokenizer, text) for text in texts]
+    length = max(map(len, rows))
+    ids = torch.full((len(rows), length), PAD_ID, dtype=torch.long)
+    for i, row in enumerate(rows):
+        ids[i, : len(row)] = torch.tensor(row)
+    return ids, ids != PAD_ID
+
+
+@torch.no_grad()
+def perplexity(model: Transformer, ids: torch.Tensor, mask: torch.Tensor, batch_size: int = 256) -> float:
+    """exp of the mean next-token cross-entropy over every real token pair of ``ids``."""
+    model.eval()
+    total, count = 0.0, 0
+    for start in range(0, len(ids), batch_size):
+        x, m = ids[start : start + batch_size], mask[start : start + batch_size]
+        pairs = int((m[:, 1:] & m[:, :-1]).sum())
+        total += next_token_loss(tied_logits(model, model(x, mask=m)), x, m).item() * pairs
+        count += pairs
+    model.train()
+    return math.exp(total / count)
+
+
+def train_lm(
+    out: str | Path,
+    steps: int = 2000,
+    seed: int = 0,
+    texts: int = 50_000,
+    batch_size: int = 64,
+    lr: float = 1e-3,
+    width: int = 128,
+    depth: int = 4,
+    heads: int = 4,
+    held_out: int = 2000,
+    log_every: int = 100,
+    log: str | Path = "runs/lm/log.jsonl",
+    progress: bool = True,
+) -> tuple[Transformer, dict]:
+    """Train, save the model in ``out`` and return it with its held-out figures."""
+    if steps < 1 or batch_size < 1 or texts < 1:
+        raise ValueError("--steps, --batch-size and --texts must be >= 1")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    ids, mask = tokenize(corpus(texts, seed))
+    val, test = (tokenize(corpus(held_out, seed, split=split)) for split in ("val", "test"))
+    model = Transformer(vocab_size=load_tokenizer().get_vocab_size(), width=width, depth=depth, heads=heads)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps))
+    )
+    log = Path(log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start, window = time.perf_counter(), 0.0
+    with open(log, "w") as log_file:
+        for step in tqdm(range(1, steps + 1), disable=not progress, unit="step"):
+            batch = torch.from_numpy(rng.integers(len(ids), size=batch_size))
+            x, m = ids[batch], mask[batch]
+            loss = next_token_loss(tied_logits(model, model(x, mask=m)), x, m)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss is {loss.item()} at step {step}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            schedule.step()
+            window += loss.item()
+            if step % log_every == 0 or step == steps:
+                record = {
+                    "step": step,
+                    "loss": window / (log_every if step % log_every == 0 else step % log_every),
+                    "val_perplexity": perplexity(model, *val),
+                    "lr": schedule.get_last_lr()[0],
+                    "seconds": time.perf_counter() - start,
+                }
+                log_file.write(json.dumps(record) + "\n")
+                log_file.flush()
+                window = 0.0
+    model.eval()
+    results = {"val_perplexity": perplexity(model, *val), "test_perplexity": perplexity(model, *test)}
+    results |= {"steps": steps, "seed": seed, "texts": texts, "held_out_texts": held_out}
+    model.save_pretrained(out)
+    return model, results

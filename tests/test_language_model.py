@@ -1,0 +1,46 @@
+import json
+
+import pytest
+import torch
+
+from gats_mm import Transformer
+from gats_mm.checkpoint import CheckpointError
+from gats_mm.language_model import next_token_loss, tied_logits
+from gats_mm.text import load_tokenizer
+from gats_mm.train.lm import tokenize, train_lm
+
+
+def test_transformer_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    model = Transformer(vocab_size=30, width=16, depth=2, heads=2, context=3)
+    model.save_pretrained(tmp_path / "m")
+    ids = torch.randint(0, 30, (2, 6))
+    assert torch.equal(Transformer.from_pretrained(tmp_path / "m")(ids), model(ids))
+    config = json.loads((tmp_path / "m" / "config.json").read_text())
+    (tmp_path / "m" / "config.json").write_text(json.dumps(config | {"kind": "vq"}))
+    with pytest.raises(CheckpointError, match="not a Transformer"):
+        Transformer.from_pretrained(tmp_path / "m")
+
+
+def test_next_token_loss_ignores_padding():
+    torch.manual_seed(0)
+    vocabulary = load_tokenizer().get_vocab_size()
+    model = Transformer(vocab_size=vocabulary, width=16, depth=1, heads=2)
+    ids, mask = tokenize(["An image of a red cube in the center.", "push the red cube left"])
+    assert mask[0].all() and not mask[1].all()
+    loss = next_token_loss(tied_logits(model, model(ids, mask=mask) * 0), ids, mask)
+    assert torch.allclose(loss, torch.log(torch.tensor(float(vocabulary))))  # zero logits: uniform over the vocabulary
+    garbage = ids.masked_fill(~mask, 7)
+    assert next_token_loss(tied_logits(model, model(garbage, mask=mask)), garbage, mask) == next_token_loss(
+        tied_logits(model, model(ids, mask=mask)), ids, mask
+    )
+
+
+def test_a_few_lm_steps_beat_the_uniform_model(tmp_path):
+    model, results = train_lm(
+        tmp_path / "lm", steps=40, texts=400, held_out=100, log=tmp_path / "log.jsonl", log_every=20, progress=False
+    )
+    vocabulary = model.tokens.num_embeddings
+    assert results["val_perplexity"] < vocabulary / 2 and results["test_perplexity"] < vocabulary / 2
+    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == 2
+    assert (tmp_path / "lm" / "model.safetensors").is_file()
