@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from gats_mm.language_model import next_token_loss, tied_logits
 from gats_mm.text import PAD_ID, encode, load_tokenizer
+from gats_mm.train.optim import optimizer_step, warmup_cosine
 from gats_mm.transformer import Transformer
 from gats_mm.world.language import corpus
 
@@ -73,9 +74,7 @@ def train_lm(
     val, test = (tokenize(corpus(held_out, seed, split=split)) for split in ("val", "test"))
     model = Transformer(vocab_size=load_tokenizer().get_vocab_size(), width=width, depth=depth, heads=heads)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps))
-    )
+    schedule = warmup_cosine(optimizer, 100, steps)
     log = Path(log)
     log.parent.mkdir(parents=True, exist_ok=True)
     start, window = time.perf_counter(), 0.0
@@ -84,12 +83,7 @@ def train_lm(
             batch = torch.from_numpy(rng.integers(len(ids), size=batch_size))
             x, m = ids[batch], mask[batch]
             loss = next_token_loss(tied_logits(model, model(x, mask=m)), x, m)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"loss is {loss.item()} at step {step}")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            schedule.step()
+            optimizer_step(loss, optimizer, schedule, step)
             window += loss.item()
             if step % log_every == 0 or step == steps:
                 record = {

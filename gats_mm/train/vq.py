@@ -11,7 +11,6 @@ checkpoint intact.
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from gats_mm.train.optim import optimizer_step, warmup_cosine
 from gats_mm.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
 from gats_mm.world.dataset import load
 
@@ -52,9 +52,7 @@ def train_vq(
     rng = np.random.default_rng(seed)
     model = VQTokenizer(config)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps))
-    )
+    schedule = warmup_cosine(optimizer, warmup, steps)
     used = torch.zeros(config.codebook_size, dtype=torch.bool)
     window = {"loss": 0.0, "commit": 0.0, "psnr": 0.0}
     start = time.perf_counter()
@@ -64,12 +62,7 @@ def train_vq(
             target = VQTokenizer.to_float(batch)
             reconstruction, codes, commit = model(batch)
             loss = reconstruction_loss(reconstruction, target) + commit
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"loss is {loss.item()} at step {step}; the last checkpoint in {out} is kept")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            schedule.step()
+            optimizer_step(loss, optimizer, schedule, step)
             used[codes.flatten()] = True
             window["loss"] += loss.item()
             window["commit"] += commit.item()
