@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
-from gats_mm.gats import GATS, Memory
+from gats_mm.gats import GATS, Memory, layouts_for
 from gats_mm.streams import StreamLayout, StreamTail, as_batch
 from gats_mm.transformer import KV, AttentionContext
 
@@ -90,12 +90,8 @@ class Composite(nn.Module):
         True for real tokens; drop: {name: [B] bool}, remove the modality from a sample's gathers.
         Returns {name: final hidden states [B, T_m, D_m]}, zero at padding.
         """
-        steps, mask = steps or {}, mask or {}
-        batch = _batch_size(inputs, self.components)
-        layouts = {
-            m: StreamLayout.build(batch, x.shape[1], steps.get(m), mask.get(m), device=x.device, name=m)
-            for m, x in inputs.items()
-        }
+        _batch_size(inputs, self.components)  # one batch size, known streams
+        layouts = layouts_for(inputs, steps, mask)
         contexts = {m: self.components[m].attention_context(lay, lay) for m, lay in layouts.items()}
         return self.interleave(inputs, layouts, contexts, drop)[0]
 

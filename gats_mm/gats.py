@@ -374,7 +374,7 @@ class GATS(nn.Module):
 def layouts_for(
     xs: Mapping[str, Tensor], steps: Mapping[str, Tensor] | None, mask: Mapping[str, Tensor] | None
 ) -> dict[str, StreamLayout]:
-    """Lay out each stream of ``xs`` ([B, T, ...]) from optional steps and masks."""
+    """Lay out each stream of ``xs`` (ids [B, T] or activations [B, T, D]) from optional steps and masks."""
     steps, mask = steps or {}, mask or {}
     return {
         m: StreamLayout.build(x.shape[0], x.shape[1], steps.get(m), mask.get(m), device=x.device, name=m)

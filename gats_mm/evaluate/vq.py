@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from gats_mm.vq import VQTokenizer, psnr
-from gats_mm.world.detector import detect
+from gats_mm.world.detector import detect, match_blocks
 from gats_mm.world.scene import render
 from gats_mm.world.splits import split_scene
 
@@ -18,8 +18,9 @@ def evaluate_vq(tokenizer: VQTokenizer, n: int, seed: int = 0, batch_size: int =
 
     Returns psnr_db (mean over images), codebook_usage (distinct codes used / codebook size),
     detector_agreement_color_cell and detector_agreement_shape (over the blocks the detector
-    finds in the originals: the fraction it finds in the reconstruction with the same colour and
-    cell, and with the same colour, cell and shape), n, blocks, seed.
+    finds in the originals: the fraction it finds again in the reconstruction, paired by
+    ``detector.match_blocks`` (same colour, centre within BLOCK_RADIUS), in the same cell, and
+    in the same cell with the same shape), n, blocks, seed.
     """
     if n < 1:
         raise ValueError("--n must be >= 1")
@@ -35,12 +36,11 @@ def evaluate_vq(tokenizer: VQTokenizer, n: int, seed: int = 0, batch_size: int =
         decoded = tokenizer.decode(codes)
         psnrs.append(psnr(decoded, VQTokenizer.to_float(torch.from_numpy(originals))))
         for original, reconstruction in zip(originals, VQTokenizer.to_uint8(decoded).numpy(), strict=True):
-            seen = {(b.color, b.cell): b.shape for b in detect(reconstruction).blocks}
-            for block in detect(original).blocks:
+            for block, read in match_blocks(detect(original), detect(reconstruction)):
                 blocks += 1
-                if (block.color, block.cell) in seen:
+                if read is not None and read.cell == block.cell:
                     same_cell += 1
-                    same_shape += seen[(block.color, block.cell)] == block.shape
+                    same_shape += read.shape == block.shape
     return {
         "psnr_db": torch.cat(psnrs).mean().item(),
         "codebook_usage": used.float().mean().item(),
