@@ -10,6 +10,7 @@ from pathlib import Path
 # gats_mm.vq.DEFAULT_PATH, named here so that `--help` does not import torch.
 DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
 DEFAULT_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
+DEFAULT_VIT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "vit"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -61,6 +62,24 @@ def _parser() -> argparse.ArgumentParser:
     vq.add_argument(
         "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
     )
+    vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
+    vit.add_argument("--data", type=Path, required=True, help="training dataset folder (`gats-mm data build`)")
+    vit.add_argument("--val-data", type=Path, required=True, help="validation dataset folder (a `--split val` build)")
+    vit.add_argument("--out", type=Path, default=DEFAULT_VIT, help=f"checkpoint folder (default {DEFAULT_VIT})")
+    vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
+    vit.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
+    vit.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
+    vit.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    vit.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
+    vit.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    vit.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
+    vit.add_argument("--width", type=int, default=128, help="vision model width (default 128)")
+    vit.add_argument("--depth", type=int, default=4, help="vision model blocks (default 4)")
+    vit.add_argument("--gats-width", type=int, default=64, help="GATS width (default 64)")
+    vit.add_argument("--gats-depth", type=int, default=2, help="GATS layers (default 2)")
+    vit.add_argument(
+        "--log", type=Path, default=Path("runs/vit/log.jsonl"), help="JSON-lines log (default %(default)s)"
+    )
 
     evaluate = commands.add_parser("eval", help="evaluate on held-out data")
     evaluate = evaluate.add_subparsers(dest="action", metavar="WHAT", required=True)
@@ -106,6 +125,25 @@ def _run(args: argparse.Namespace) -> dict | None:
         from gats_mm.train.lm import train_lm
 
         return train_lm(args.out, args.steps, args.seed, args.texts, log=args.log)[1]
+    elif args.command == "train" and args.action == "vit":
+        from gats_mm.train.vit import train_vit
+
+        train_vit(
+            args.data,
+            args.val_data,
+            args.out,
+            args.lm,
+            args.vq,
+            args.steps,
+            args.seed,
+            args.batch_size,
+            args.lr,
+            caption_drop=args.caption_drop,
+            vision={"width": args.width, "depth": args.depth},
+            gats={"width": args.gats_width, "depth": args.gats_depth},
+            log=args.log,
+        )
+        print(f"ViT saved in {args.out}; log in {args.log}")
     elif args.command == "train":
         from gats_mm.train.vq import train_vq
         from gats_mm.vq import GRIDS

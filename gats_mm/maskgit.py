@@ -60,12 +60,14 @@ def decode(
     choice_temperature: float = 4.5,
     generator: torch.Generator | None = None,
     device: torch.device | str | None = None,
+    on_iteration: Callable[[Tensor], None] | None = None,
 ) -> Tensor:
     """Parallel decoding: start fully masked; each iteration samples every masked token from
     ``predict(tokens)`` ([B, N] -> logits [B, N, V]), keeps the most confident samples and
     re-masks the rest so that cos(pi / 2 (t + 1) / T) of the tokens stay masked. Confidence is
     the sampled token's log-probability plus Gumbel noise scaled by ``choice_temperature``
-    * (1 - (t + 1) / T), annealed to zero. Returns codes long [B, N], none masked.
+    * (1 - (t + 1) / T), annealed to zero. ``on_iteration``, if given, sees the codes after each
+    iteration (``mask_id`` where still masked). Returns codes long [B, N], none masked.
     """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
@@ -83,6 +85,8 @@ def decode(
         confidence = log_probs.gather(-1, sampled[..., None])[..., 0]
         still = math.floor(length * float(cosine_schedule((t + 1) / iterations)))
         if still == 0:
+            if on_iteration is not None:
+                on_iteration(sampled)
             return sampled
         uniform = torch.rand(batch_size, length, generator=generator, device=tokens.device).clamp(1e-20, 1)
         gumbel = -torch.log(-torch.log(uniform))
@@ -92,4 +96,6 @@ def decode(
         still = min(still, int(masked.sum(1).min()) - 1)
         remask = confidence.argsort(dim=1)[:, : max(still, 0)]
         tokens = sampled.scatter(1, remask, mask_id)
+        if on_iteration is not None:
+            on_iteration(tokens)
     return tokens

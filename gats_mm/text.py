@@ -16,9 +16,10 @@ Special tokens have fixed ids: ``[PAD]`` 0, ``[BOS]`` 1, ``[EOS]`` 2, ``[MASK]``
 from __future__ import annotations
 
 import string
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+import torch
 from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
 
 from gats_mm.world import language
@@ -82,6 +83,17 @@ def load_tokenizer(path: str | Path | None = None) -> Tokenizer:
 def encode(tokenizer: Tokenizer, text: str, add_special: bool = True) -> list[int]:
     """Token ids of ``text``, framed by ``[BOS]`` ... ``[EOS]`` when ``add_special``."""
     return tokenizer.encode(text, add_special_tokens=add_special).ids
+
+
+def tokenize(texts: Sequence[str], tokenizer: Tokenizer | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch of texts -> ids [N, L] ([BOS] text [EOS], right-padded with [PAD]) and mask [N, L]
+    (True for real tokens), with ``tokenizer`` (default: the shipped one)."""
+    tokenizer = tokenizer or load_tokenizer()
+    rows = [encode(tokenizer, text) for text in texts]
+    ids = torch.full((len(rows), max(map(len, rows), default=0)), PAD_ID, dtype=torch.long)
+    for i, row in enumerate(rows):
+        ids[i, : len(row)] = torch.tensor(row)
+    return ids, ids != PAD_ID
 
 
 def decode(tokenizer: Tokenizer, ids: Iterable[int]) -> str:

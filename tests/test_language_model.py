@@ -6,8 +6,8 @@ import torch
 from gats_mm import Transformer
 from gats_mm.checkpoint import CheckpointError
 from gats_mm.language_model import next_token_loss, tied_logits
-from gats_mm.text import load_tokenizer
-from gats_mm.train.lm import tokenize, train_lm
+from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.train.lm import train_lm
 
 
 def test_transformer_checkpoint_round_trip(tmp_path):

@@ -19,21 +19,10 @@ import torch
 from tqdm import tqdm
 
 from gats_mm.language_model import next_token_loss, tied_logits
-from gats_mm.text import PAD_ID, encode, load_tokenizer
+from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.train.optim import optimizer_step, warmup_cosine
 from gats_mm.transformer import Transformer
 from gats_mm.world.language import corpus
-
-
-def tokenize(texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Texts -> ids [N, L] ([BOS] text [EOS], right-padded with [PAD]) and mask [N, L]."""
-    tokenizer = load_tokenizer()
-    rows = [encode(tokenizer, text) for text in texts]
-    length = max(map(len, rows))
-    ids = torch.full((len(rows), length), PAD_ID, dtype=torch.long)
-    for i, row in enumerate(rows):
-        ids[i, : len(row)] = torch.tensor(row)
-    return ids, ids != PAD_ID
 
 
 @torch.no_grad()
