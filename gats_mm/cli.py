@@ -11,6 +11,7 @@ from pathlib import Path
 DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
 DEFAULT_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 DEFAULT_VIT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "vit"
+DEFAULT_GUIDANCE = 3.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -81,16 +82,58 @@ def _parser() -> argparse.ArgumentParser:
         "--log", type=Path, default=Path("runs/vit/log.jsonl"), help="JSON-lines log (default %(default)s)"
     )
 
+    generate = commands.add_parser("generate", help="text to image: MaskGIT decoding through GATS, saved as a PNG")
+    generate.add_argument("prompt", help='e.g. "An image of a red star in the top left corner."')
+    generate.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
+    _generation_arguments(generate)
+    generate.add_argument("--seed", type=int, default=0, help="random seed (default 0): same seed, same image")
+    generate.add_argument(
+        "--grid", type=int, default=1, help="N samples of the prompt tiled in one picture (default 1)"
+    )
+    generate.add_argument("--scale", type=int, default=4, help="enlarge each 64px image this many times (default 4)")
+
+    curves = commands.add_parser("plot", help="plot learning curves from training logs (JSON lines)")
+    curves.add_argument(
+        "--log", action="append", required=True, metavar="LABEL=PATH", help="a run's log; repeat for several runs"
+    )
+    curves.add_argument("--key", action="append", required=True, help="a logged value to plot, e.g. val_loss; repeat")
+    curves.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
+    curves.add_argument("--title", default="", help="plot title")
+
     evaluate = commands.add_parser("eval", help="evaluate on held-out data")
     evaluate = evaluate.add_subparsers(dest="action", metavar="WHAT", required=True)
     vq_eval = evaluate.add_parser("vq", help="VQ reconstructions: PSNR, codebook use, detector agreement")
     vq_eval.add_argument("--checkpoint", type=Path, default=DEFAULT_VQ, help=f"tokenizer folder (default {DEFAULT_VQ})")
     detector = evaluate.add_parser("detector", help="the scene detector on ground-truth renders")
-    for sub in (vq_eval, detector):
-        sub.add_argument("--n", type=int, default=1000, help="held-out test-split images (default 1000)")
+    t2i = evaluate.add_parser("t2i", help="text to image: held-out prompts, images read back by the scene detector")
+    _generation_arguments(t2i)
+    for sub in (vq_eval, detector, t2i):
+        n = 500 if sub is t2i else 1000
+        sub.add_argument("--n", type=int, default=n, help=f"held-out test-split scenes (default {n})")
         sub.add_argument("--seed", type=int, default=0, help="seed of the test split's scene stream (default 0)")
         sub.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
     return parser
+
+
+def _generation_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_VIT, help=f"model folder (default {DEFAULT_VIT})")
+    parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    parser.add_argument("--steps", type=int, default=8, help="MaskGIT iterations (default 8)")
+    parser.add_argument(
+        "--guidance",
+        type=float,
+        default=DEFAULT_GUIDANCE,
+        help=f"classifier-free guidance λ (default {DEFAULT_GUIDANCE})",
+    )
+
+
+def _load_generator(args: argparse.Namespace):
+    from gats_mm.vit import ViT
+    from gats_mm.vq import VQTokenizer
+
+    if args.steps < 1:
+        raise ValueError("--steps must be >= 1")
+    return ViT.from_pretrained(args.checkpoint), VQTokenizer.from_pretrained(args.vq)
 
 
 def _run(args: argparse.Namespace) -> dict | None:
@@ -150,6 +193,33 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         train_vq(args.data, args.out, args.steps, args.seed, args.batch_size, config=GRIDS[args.grid], log=args.log)
         print(f"tokenizer saved in {args.out}; log in {args.log}")
+    elif args.command == "generate":
+        from PIL import Image
+
+        from gats_mm.text_to_image import generate_images, tile
+
+        if not 1 <= args.grid <= 64 or not 1 <= args.scale <= 16:
+            raise ValueError("--grid must lie in 1..64 and --scale in 1..16")
+        model, vq = _load_generator(args)
+        images = generate_images(model, vq, [args.prompt] * args.grid, args.steps, args.guidance, args.seed)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        partial = args.out.with_name(f".{args.out.stem}.partial{args.out.suffix}")  # never a half-written image
+        Image.fromarray(tile(images, args.scale)).save(partial)
+        partial.replace(args.out)
+        print(f"{args.grid} image{'s' if args.grid > 1 else ''} of {args.prompt!r} saved to {args.out}")
+    elif args.command == "plot":
+        from gats_mm.curves import plot, read_log
+
+        runs = []
+        for spec in args.log:
+            label, _, path = spec.rpartition("=")
+            runs.append((label or Path(path).parent.name, read_log(path)))
+        print(f"curves saved to {plot(runs, args.key, args.out, args.title)}")
+    elif args.command == "eval" and args.action == "t2i":
+        from gats_mm.evaluate.t2i import evaluate_t2i
+
+        model, vq = _load_generator(args)
+        return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.steps)
     elif args.command == "eval" and args.action == "vq":
         from gats_mm.evaluate.vq import evaluate_vq
         from gats_mm.vq import VQTokenizer

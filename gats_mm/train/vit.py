@@ -36,7 +36,9 @@ from gats_mm.world.dataset import load
 from gats_mm.world.language import caption
 
 
-def image_codes(data: str | Path, vq: str | Path = DEFAULT_VQ, batch_size: int = 500) -> tuple[np.ndarray, list]:
+def image_codes(
+    data: str | Path, vq: str | Path = DEFAULT_VQ, batch_size: int = 500, progress: bool = True
+) -> tuple[np.ndarray, list]:
     """VQ codes (int16 [N, grid * grid]) and scenes of a dataset folder. The codes are cached in
     the folder, keyed by the tokenizer's weights, so a second run does not re-encode."""
     data, vq = Path(data), Path(vq)
@@ -52,7 +54,9 @@ def image_codes(data: str | Path, vq: str | Path = DEFAULT_VQ, batch_size: int =
         codes = np.concatenate(
             [
                 tokenizer.encode(torch.from_numpy(images[i : i + batch_size])).flatten(1).to(torch.int16).numpy()
-                for i in tqdm(range(0, len(images), batch_size), desc="VQ codes", unit="batch", leave=False)
+                for i in tqdm(
+                    range(0, len(images), batch_size), desc="VQ codes", unit="batch", leave=False, disable=not progress
+                )
             ]
         )
     tmp = cache.with_name(f".{cache.name}.tmp")
@@ -78,11 +82,11 @@ def validation_loss(vit: ViT, batches: list[tuple[torch.Tensor, ...]], drop: boo
 
 
 def validation_batches(
-    data: str | Path, vq: str | Path, n: int, seed: int, batch_size: int = 64
+    data: str | Path, vq: str | Path, n: int, seed: int, batch_size: int = 64, progress: bool = True
 ) -> list[tuple[torch.Tensor, ...]]:
     """The first ``n`` images of a dataset folder, each with one caption and one masking drawn
     from ``seed``: (text, text_mask, inputs, targets, masked) batches."""
-    codes, scenes = image_codes(data, vq)
+    codes, scenes = image_codes(data, vq, progress=progress)
     n = min(n, len(codes))
     rng = np.random.default_rng([seed, 1])
     generator = torch.Generator().manual_seed(seed)
@@ -123,8 +127,8 @@ def train_vit(
         raise ValueError("--steps and --batch-size must be >= 1")
     if not 0 <= caption_drop <= 1:
         raise ValueError(f"the caption drop probability must lie in [0, 1], got {caption_drop}")
-    codes, scenes = image_codes(data, vq)
-    val = validation_batches(val_data, vq, val_images, seed)
+    codes, scenes = image_codes(data, vq, progress=progress)
+    val = validation_batches(val_data, vq, val_images, seed, progress=progress)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     language_model = Transformer.from_pretrained(lm)

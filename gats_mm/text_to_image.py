@@ -1,0 +1,97 @@
+"""Text to image: prompts -> MaskGIT codes (through GATS) -> pixels (through the VQ decoder).
+
+What ``gats-mm generate``, ``gats-mm eval t2i`` and the demo share: checking and tokenizing
+prompts, seeded generation in batches, and tiling samples into one picture.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.vit import TEXT, ViT
+from gats_mm.vq import VQTokenizer
+
+DEFAULT_GUIDANCE = 3.0  # picked by the sweep in docs/text_to_image.md
+MAX_PROMPT_CHARACTERS = 1000
+
+
+def encode_prompts(model: ViT, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Check and tokenize prompts: ids and mask [B, L]. An empty prompt, or one longer than the
+    GATS text context (what the image can attend to), is a ``ValueError`` saying so."""
+    context = model.gats.modalities[TEXT].context
+    for prompt in prompts:
+        if not prompt.strip():
+            raise ValueError("the prompt is empty; describe the image, e.g. 'An image of a red cube in the center.'")
+        if len(prompt) > MAX_PROMPT_CHARACTERS:
+            raise ValueError(f"the prompt is {len(prompt)} characters; at most {MAX_PROMPT_CHARACTERS} are accepted")
+    ids, mask = tokenize(prompts, load_tokenizer())
+    longest = int(mask.sum(1).max())
+    if longest > context:
+        raise ValueError(f"the prompt is {longest} tokens; this model reads at most {context}")
+    return ids, mask
+
+
+def generate_images(
+    model: ViT,
+    vq: VQTokenizer,
+    prompts: Sequence[str],
+    iterations: int = 8,
+    guidance: float = DEFAULT_GUIDANCE,
+    seed: int = 0,
+    unconditional: bool = False,
+    batch_size: int = 50,
+    on_iteration: Callable[[np.ndarray], None] | None = None,
+) -> np.ndarray:
+    """One image per prompt: uint8 [B, H, W, 3]. The same seed and prompts give the same images.
+    ``on_iteration`` (single batch only) gets the partly decoded images after each iteration,
+    masked codes drawn as the decoder renders code 0."""
+    device = next(model.parameters()).device
+    generator = torch.Generator(device=device).manual_seed(seed)
+    if on_iteration is not None and len(prompts) > batch_size:
+        raise ValueError("on_iteration needs all prompts in one batch")
+    images = []
+    for start in range(0, len(prompts), batch_size):
+        ids, mask = encode_prompts(model, prompts[start : start + batch_size])
+
+        def show(codes: torch.Tensor) -> None:
+            on_iteration(decode_codes(vq, codes.clamp(max=vq.config.codebook_size - 1)))
+
+        codes = model.generate(
+            ids.to(device),
+            mask.to(device),
+            iterations=iterations,
+            guidance=guidance,
+            generator=generator,
+            unconditional=unconditional,
+            on_iteration=show if on_iteration is not None else None,
+        )
+        images.append(decode_codes(vq, codes))
+    return np.concatenate(images)
+
+
+@torch.inference_mode()
+def decode_codes(vq: VQTokenizer, codes: torch.Tensor) -> np.ndarray:
+    """Codes [B, grid * grid] -> uint8 images [B, H, W, 3]."""
+    grid = vq.config.grid
+    pixels = vq.decode(codes.view(-1, grid, grid).to(next(vq.parameters()).device))
+    return VQTokenizer.to_uint8(pixels).cpu().numpy()
+
+
+def tile(images: np.ndarray, scale: int = 1) -> np.ndarray:
+    """uint8 [N, H, W, 3] -> one picture, ceil(sqrt(N)) columns, 2-pixel white gutters, each
+    image enlarged ``scale`` times (nearest neighbour)."""
+    images = images.repeat(scale, axis=1).repeat(scale, axis=2)
+    n, h, w, _ = images.shape
+    columns = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / columns)
+    gutter = 2 if n > 1 else 0
+    out = np.full((rows * h + (rows - 1) * gutter, columns * w + (columns - 1) * gutter, 3), 255, np.uint8)
+    for i, image in enumerate(images):
+        r, c = divmod(i, columns)
+        out[r * (h + gutter) : r * (h + gutter) + h, c * (w + gutter) : c * (w + gutter) + w] = image
+    return out

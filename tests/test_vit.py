@@ -1,0 +1,213 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from helpers import randomize_scatter
+
+from gats_mm.checkpoint import CheckpointError
+from gats_mm.cli import DEFAULT_GUIDANCE as CLI_GUIDANCE
+from gats_mm.cli import DEFAULT_LM, main
+from gats_mm.evaluate.t2i import color_cell_match, prompts, score, shape_hits
+from gats_mm.text import tokenize
+from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images, tile
+from gats_mm.train.vit import train_vit
+from gats_mm.transformer import Transformer
+from gats_mm.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, ViT, vision_model, vit_gats
+from gats_mm.vq import VQTokenizer
+from gats_mm.world.dataset import build
+from gats_mm.world.description import Block, Scene
+from gats_mm.world.detector import detect
+from gats_mm.world.scene import render
+
+PROMPTS = ["An image of a red cube in the center.", "An image of a blue moon at the top left and a green star."]
+
+
+def tiny_vit(seed: int = 0) -> ViT:
+    """The shipped LM (frozen) with a small random vision model and a GATS that does real work."""
+    torch.manual_seed(seed)
+    lm = Transformer.from_pretrained(DEFAULT_LM)
+    vision = vision_model(width=32, depth=2, heads=2)
+    vit = ViT(lm, vision, vit_gats(lm.width, vision.width, depth=2, width=16, heads=2), lm_path=DEFAULT_LM)
+    randomize_scatter(vit.gats, std=0.1)
+    return vit.eval()
+
+
+@pytest.fixture(scope="module")
+def vq():
+    return VQTokenizer.from_pretrained()
+
+
+def test_only_the_vision_model_and_gats_train():
+    vit = tiny_vit()
+    assert not any(p.requires_grad for p in vit.lm.parameters())
+    assert all(p.requires_grad for p in [*vit.vision.parameters(), *vit.gats.parameters()])
+    assert not vit.gats.modalities[TEXT].steered and vit.gats.modalities[IMAGE].steered
+
+
+def test_session_decoding_step_equals_the_parallel_pass():
+    """The image step evaluated (uncommitted) in a session over the cached caption gives the
+    parallel forward's logits, with and without the caption dropped, however often it is re-run."""
+    vit = tiny_vit()
+    text, mask = tokenize(PROMPTS)
+    codes = torch.randint(0, CODEBOOK, (2, 256), generator=torch.Generator().manual_seed(0))
+    codes[:, ::3] = MASK_CODE
+    for dropped in (False, True):
+        drop = torch.tensor([dropped, dropped])
+        with torch.no_grad():
+            expected = vit(text, mask, codes, drop)
+        session = vit.model.session(2, drop={TEXT: drop})
+        session.step({TEXT: text}, steps={TEXT: torch.arange(text.shape[1])}, mask={TEXT: mask})
+        for _ in range(2):
+            with torch.no_grad():
+                hidden = session.step({IMAGE: codes}, step=text.shape[1], commit=False)[IMAGE]
+            torch.testing.assert_close(vit.image_logits(hidden), expected, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(vit(text, mask, codes), vit(text, mask, codes, torch.tensor([True, True])))
+
+
+def test_the_prompt_runs_through_the_lm_once_per_generation(vq):
+    vit = tiny_vit()
+    calls = []
+    vit.lm.embed = lambda x, embed=vit.lm.embed: calls.append(x.shape) or embed(x)
+    vision_calls = []
+    vit.vision.embed = lambda x, embed=vit.vision.embed: vision_calls.append(x.shape) or embed(x)
+    generate_images(vit, vq, PROMPTS, iterations=6, guidance=2.0)
+    assert len(calls) == 1 and len(vision_calls) == 6
+    assert calls[0][0] == 4  # conditional and unconditional halves, in one batch
+
+
+def test_generation_is_seeded_and_fills_the_image(vq):
+    vit = tiny_vit()
+    seen = []
+    a = generate_images(vit, vq, PROMPTS, iterations=4, guidance=1.0, seed=3, on_iteration=seen.append)
+    b = generate_images(vit, vq, PROMPTS, iterations=4, guidance=1.0, seed=3)
+    c = generate_images(vit, vq, PROMPTS, iterations=4, guidance=1.0, seed=4)
+    assert a.shape == (2, 64, 64, 3) and a.dtype == np.uint8
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert len(seen) == 4 and np.array_equal(seen[-1], a)
+
+
+def test_guidance_zero_is_the_conditional_model():
+    vit = tiny_vit()
+    text, mask = tokenize(PROMPTS)
+    plain = vit.generate(text, mask, iterations=4, guidance=0.0, generator=torch.Generator().manual_seed(0))
+    again = vit.generate(text, mask, iterations=4, guidance=0.0, generator=torch.Generator().manual_seed(0))
+    guided = vit.generate(text, mask, iterations=4, guidance=3.0, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(plain, again) and not torch.equal(plain, guided)
+    assert plain.shape == (2, 256) and int(plain.max()) < CODEBOOK
+
+
+def test_prompts_are_checked():
+    vit = tiny_vit()
+    with pytest.raises(ValueError, match="empty"):
+        encode_prompts(vit, ["  "])
+    with pytest.raises(ValueError, match="characters"):
+        encode_prompts(vit, ["red " * 25_000])
+    with pytest.raises(ValueError, match="at most 64"):
+        encode_prompts(vit, ["An image of " + "a red cube, " * 20])
+
+
+def test_checkpoint_round_trip_is_exact_and_checks_the_lm(tmp_path):
+    vit = tiny_vit()
+    vit.save_pretrained(tmp_path / "vit")
+    loaded = ViT.from_pretrained(tmp_path / "vit")
+    text, mask = tokenize(PROMPTS)
+    codes = torch.full((2, 256), MASK_CODE)
+    with torch.no_grad():
+        assert torch.equal(vit(text, mask, codes), loaded(text, mask, codes))
+    other = Transformer(vocab_size=256, width=128, depth=4, heads=4)
+    other.save_pretrained(tmp_path / "other_lm")
+    with pytest.raises(CheckpointError, match="not the language model"):
+        ViT.from_pretrained(tmp_path / "vit", lm=tmp_path / "other_lm")
+    with pytest.raises(CheckpointError, match="not a ViT checkpoint"):
+        ViT.from_pretrained(DEFAULT_LM)
+
+
+def test_a_few_vit_steps_lower_the_maskgit_loss(tmp_path):
+    build(tmp_path / "train", 48, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 16, seed=0, split="val", workers=1, progress=False)
+    vit = train_vit(
+        tmp_path / "train",
+        tmp_path / "val",
+        tmp_path / "vit",
+        DEFAULT_LM,
+        steps=30,
+        batch_size=8,
+        lr=3e-3,
+        warmup=5,
+        vision={"width": 32, "depth": 2, "heads": 2},
+        gats={"width": 16, "heads": 2},
+        val_images=16,
+        log_every=10,
+        log=tmp_path / "log.jsonl",
+        progress=False,
+    )
+    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [10, 20, 30]
+    assert records[-1]["val_loss"] < np.log(CODEBOOK) - 0.5  # the uniform model's loss is ln 512
+    assert records[-1]["val_loss"] < records[0]["val_loss"]
+    loaded = ViT.from_pretrained(tmp_path / "vit")
+    assert all(torch.equal(a, b) for a, b in zip(vit.vision.parameters(), loaded.vision.parameters(), strict=True))
+
+
+def test_scoring_reads_colour_cell_and_shape():
+    red = Block("red", "cube", -0.6, 0.6)
+    blue = Block("blue", "moon", 0.6, -0.6)
+    truth = Scene((red, blue))
+    assert color_cell_match(truth, Scene((blue, red)))
+    assert not color_cell_match(truth, Scene((red,)))
+    assert not color_cell_match(truth, Scene((red, blue, Block("green", "star", 0.0, 0.0))))
+    assert shape_hits(truth, Scene((red, Block("blue", "star", 0.6, -0.6)))) == 1
+
+
+def test_ground_truth_renders_score_perfectly():
+    """The metric can reach 1.0: the detector reads rendered prompt scenes back exactly."""
+    cases = prompts(40, seed=0)
+    assert {len(s.blocks) for s, _ in cases} == {1, 2}
+    figures = score([(scene, detect(render(scene, 64))) for scene, _ in cases])
+    assert figures["one_block_color_cell"] == figures["two_block_color_cell"] == 1.0
+    assert figures["shape_accuracy"] == 1.0 and figures["heldout_combo_color_cell"] == 1.0
+
+
+def test_tile_lays_out_a_grid():
+    images = np.zeros((5, 4, 4, 3), np.uint8)
+    assert tile(images).shape == (3 * 4 + 2 * 2, 3 * 4 + 2 * 2, 3)
+    assert tile(images[:1], scale=3).shape == (12, 12, 3)
+
+
+def test_cli_generates_a_png_and_refuses_bad_prompts(tmp_path, capsys):
+    from PIL import Image
+
+    tiny_vit().save_pretrained(tmp_path / "vit")
+    out = tmp_path / "out" / "grid.png"
+    args = ["--checkpoint", str(tmp_path / "vit"), "--steps", "2", "--scale", "1"]
+    assert main(["generate", PROMPTS[0], "-o", str(out), "--grid", "4", *args]) == 0
+    assert Image.open(out).size == (2 * 64 + 2, 2 * 64 + 2)
+    assert main(["generate", "", "-o", str(tmp_path / "empty.png"), *args]) == 2
+    assert main(["generate", "x" * 100_000, "-o", str(tmp_path / "huge.png"), *args]) == 2
+    errors = capsys.readouterr().err.splitlines()
+    assert "empty" in errors[0] and "characters" in errors[1]
+    assert not (tmp_path / "empty.png").exists() and not (tmp_path / "huge.png").exists()
+    assert CLI_GUIDANCE == DEFAULT_GUIDANCE
+
+
+def test_cli_eval_t2i_writes_every_key(tmp_path, capsys):
+    tiny_vit().save_pretrained(tmp_path / "vit")
+    out = tmp_path / "t2i.json"
+    assert (
+        main(["eval", "t2i", "--checkpoint", str(tmp_path / "vit"), "--n", "6", "--steps", "2", "--json", str(out)])
+        == 0
+    )
+    result = json.loads(out.read_text())
+    for key in (
+        "one_block_color_cell",
+        "two_block_color_cell",
+        "shape_accuracy",
+        "heldout_combo_color_cell",
+        "unconditional_color_cell",
+        "guidance",
+        "steps",
+        "n",
+    ):
+        assert key in result
+    assert result["n"] == 6 and result["steps"] == 2
