@@ -69,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     vit.add_argument("--out", type=Path, default=DEFAULT_VIT, help=f"checkpoint folder (default {DEFAULT_VIT})")
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
     vit.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
-    vit.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
+    vit.add_argument("--steps", type=int, default=1400, help="optimiser steps (default 1400, the shipped run)")
     vit.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     vit.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
     vit.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")

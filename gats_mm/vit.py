@@ -71,9 +71,12 @@ class ViT(nn.Module):
         lm_path: where ``lm`` was loaded from, recorded in the checkpoint (with its hash).
     """
 
+    kind = "vit"  # the checkpoint kind this class saves and loads
+    frozen = (TEXT,)  # the components it never trains
+
     def __init__(self, lm: Transformer, vision: Transformer, gats: GATS, lm_path: str | Path | None = None):
         super().__init__()
-        self.model = Composite({TEXT: lm, IMAGE: vision}, gats, placement="paper", frozen=(TEXT,))
+        self.model = Composite({TEXT: lm, IMAGE: vision}, gats, placement="paper", frozen=self.frozen)
         self.lm_path = Path(lm_path) if lm_path is not None else None
         self.image_tokens = gats.modalities[IMAGE].context
 
@@ -176,7 +179,7 @@ class ViT(nn.Module):
             raise ValueError("save_pretrained needs the LM's folder (pass lm_path when building the ViT)")
         directory = Path(directory)
         config = {
-            "kind": "vit",
+            "kind": self.kind,
             "vision": self.vision.config,
             "gats": {**self.gats.config, "modalities": [asdict(m) for m in self.gats.modalities.values()]},
             "lm": {"path": _relative(self.lm_path, directory), "sha256": weights_sha256(self.lm_path)},
@@ -189,8 +192,8 @@ class ViT(nn.Module):
         hold the same weights it was trained with (checked by hash)."""
         directory = Path(directory)
         config = read_config(directory)
-        if config.get("kind") != "vit":
-            raise CheckpointError(f"{directory}: not a ViT checkpoint (kind {config.get('kind')!r})")
+        if config.get("kind") != cls.kind:
+            raise CheckpointError(f"{directory}: not a {cls.kind} checkpoint (kind {config.get('kind')!r})")
         lm_path = Path(lm) if lm is not None else (directory / config["lm"]["path"]).resolve()
         if weights_sha256(lm_path) != config["lm"]["sha256"]:
             raise CheckpointError(f"{lm_path}: not the language model {directory} was trained with (hash differs)")

@@ -119,7 +119,7 @@ def test_checkpoint_round_trip_is_exact_and_checks_the_lm(tmp_path):
     other.save_pretrained(tmp_path / "other_lm")
     with pytest.raises(CheckpointError, match="not the language model"):
         ViT.from_pretrained(tmp_path / "vit", lm=tmp_path / "other_lm")
-    with pytest.raises(CheckpointError, match="not a ViT checkpoint"):
+    with pytest.raises(CheckpointError, match="not a vit checkpoint"):
         ViT.from_pretrained(DEFAULT_LM)
 
 

@@ -1,0 +1,186 @@
+"""What the text-image recipes share (``train vit``, ``train bimodal``): image codes cached per
+dataset, batches of (caption, masked image), the fixed validation set, and the training loop.
+
+A batch samples images uniformly; each gets a caption drawn afresh from the grammar for the scene
+it was rendered from (template and synonyms vary), a MaskGIT masking at a cosine-schedule ratio,
+and a caption-drop flag. The validation set is fixed: the first ``val_images`` images of a
+``val``-split dataset, one caption and one masking each, drawn from the seed, so the ViT run and
+the bimodal run are scored on exactly the same masked images (the swap comparison, Figure 9).
+The loop logs one JSON line per ``log_every`` steps and saves atomically every ``save_every``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from tokenizers import Tokenizer
+from torch import Tensor
+from tqdm import tqdm
+
+from gats_mm.maskgit import mask_tokens, maskgit_loss
+from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.train.optim import optimizer_step, warmup_cosine
+from gats_mm.vit import MASK_CODE, ViT
+from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
+from gats_mm.vq import VQTokenizer
+from gats_mm.world.dataset import load
+from gats_mm.world.language import caption
+
+
+class Batch(NamedTuple):
+    """text, text_mask [B, L]; targets (codes), inputs (masked codes), masked [B, N]; drop [B]."""
+
+    text: Tensor
+    text_mask: Tensor
+    targets: Tensor
+    inputs: Tensor
+    masked: Tensor
+    drop: Tensor
+
+
+def image_codes(
+    data: str | Path, vq: str | Path = DEFAULT_VQ, batch_size: int = 500, progress: bool = True
+) -> tuple[np.ndarray, list]:
+    """VQ codes (int16 [N, grid * grid]) and scenes of a dataset folder. The codes are cached in
+    the folder, keyed by the tokenizer's weights, so a second run does not re-encode."""
+    data, vq = Path(data), Path(vq)
+    images, scenes = load(data)
+    digest = hashlib.sha256((vq / "model.safetensors").read_bytes()).hexdigest()[:16]
+    cache = data / f"codes-{digest}.npy"
+    if cache.is_file():
+        codes = np.load(cache)
+        if len(codes) == len(images):
+            return codes, scenes
+    tokenizer = VQTokenizer.from_pretrained(vq).eval()
+    with torch.inference_mode():
+        codes = np.concatenate(
+            [
+                tokenizer.encode(torch.from_numpy(images[i : i + batch_size])).flatten(1).to(torch.int16).numpy()
+                for i in tqdm(
+                    range(0, len(images), batch_size), desc="VQ codes", unit="batch", leave=False, disable=not progress
+                )
+            ]
+        )
+    tmp = cache.with_name(f".{cache.name}.tmp")
+    with open(tmp, "wb") as f:
+        np.save(f, codes)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, cache)
+    return codes, scenes
+
+
+@torch.no_grad()
+def validation_loss(vit: ViT, batches: list[Batch], drop: bool) -> float:
+    """Mean MaskGIT loss per masked code over the fixed validation batches, the caption kept or
+    dropped from GATS."""
+    vit.eval()
+    total = count = 0.0
+    for b in batches:
+        drops = torch.full((len(b.text),), drop)
+        total += maskgit_loss(vit(b.text, b.text_mask, b.inputs, drops), b.targets, b.masked).item() * int(
+            b.masked.sum()
+        )
+        count += int(b.masked.sum())
+    vit.train()
+    return total / count
+
+
+def validation_batches(
+    data: str | Path, vq: str | Path, n: int, seed: int, batch_size: int = 64, progress: bool = True
+) -> list[Batch]:
+    """The first ``n`` images of a dataset folder, each with one caption and one masking drawn
+    from ``seed`` (none dropped)."""
+    codes, scenes = image_codes(data, vq, progress=progress)
+    n = min(n, len(codes))
+    rng = np.random.default_rng([seed, 1])
+    generator = torch.Generator().manual_seed(seed)
+    tokenizer = load_tokenizer()
+    batches = []
+    for start in range(0, n, batch_size):
+        stop = min(n, start + batch_size)
+        text, text_mask = tokenize([caption(scenes[i], rng) for i in range(start, stop)], tokenizer)
+        targets = torch.from_numpy(codes[start:stop]).long()
+        inputs, masked = mask_tokens(targets, MASK_CODE, generator)
+        batches.append(Batch(text, text_mask, targets, inputs, masked, torch.zeros(len(text), dtype=torch.bool)))
+    return batches
+
+
+def sample(
+    codes: np.ndarray,
+    scenes: list,
+    rng: np.random.Generator,
+    batch_size: int,
+    tokenizer: Tokenizer,
+    caption_drop: float,
+) -> Batch:
+    """A training batch: images drawn by ``rng``, each with a fresh caption, masking (torch's
+    global generator) and a caption-drop flag with probability ``caption_drop``."""
+    index = rng.integers(len(codes), size=batch_size)
+    text, text_mask = tokenize([caption(scenes[i], rng) for i in index], tokenizer)
+    targets = torch.from_numpy(codes[index]).long()
+    inputs, masked = mask_tokens(targets, MASK_CODE)
+    return Batch(text, text_mask, targets, inputs, masked, torch.rand(batch_size) < caption_drop)
+
+
+def fit(
+    model: ViT,
+    out: str | Path,
+    losses: Callable[[Batch], dict[str, Tensor]],
+    validate: Callable[[], dict[str, float]],
+    data: tuple[np.ndarray, list],
+    rng: np.random.Generator,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    warmup: int,
+    caption_drop: float,
+    log: str | Path,
+    log_every: int,
+    save_every: int,
+    progress: bool,
+) -> ViT:
+    """Adam on ``model``'s trainable parameters, warm-up and cosine decay, minimising
+    ``losses(batch)["loss"]``; every ``log_every`` steps one JSON line with the window's mean of
+    each loss, ``validate()``'s figures, the learning rate and throughput. Saves ``model`` to
+    ``out`` every ``save_every`` steps and at the end."""
+    if steps < 1 or batch_size < 1:
+        raise ValueError("--steps and --batch-size must be >= 1")
+    if not 0 <= caption_drop <= 1:
+        raise ValueError(f"the caption drop probability must lie in [0, 1], got {caption_drop}")
+    trained = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(trained, lr=lr)
+    schedule = warmup_cosine(optimizer, warmup, steps)
+    tokenizer = load_tokenizer()
+    log = Path(log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start, window = time.perf_counter(), {}
+    with open(log, "w") as log_file:
+        for step in tqdm(range(1, steps + 1), disable=not progress, unit="step"):
+            parts = losses(sample(*data, rng, batch_size, tokenizer, caption_drop))
+            optimizer_step(parts["loss"], optimizer, schedule, step)
+            for name, value in parts.items():
+                window[name] = window.get(name, 0.0) + value.item()
+            if step % log_every == 0 or step == steps:
+                n = log_every if step % log_every == 0 else step % log_every
+                elapsed = time.perf_counter() - start
+                record = {"step": step, **{k: v / n for k, v in window.items()}, **validate()}
+                record |= {
+                    "lr": schedule.get_last_lr()[0],
+                    "seconds": elapsed,
+                    "images_per_s": step * batch_size / elapsed,
+                }
+                log_file.write(json.dumps(record) + "\n")
+                log_file.flush()
+                window = {}
+            if step % save_every == 0 or step == steps:
+                model.save_pretrained(out)
+    return model.eval()
