@@ -1,0 +1,105 @@
+"""Recipe: the bimodal model, after the GATS swap (``gats-mm train bimodal``, sections 5.1, 5.3).
+
+The pretrained ViT's LM and vision model are kept, both frozen; its GATS is discarded and a new,
+larger one (:func:`gats_mm.bimodal.bimodal_gats`) is trained from scratch. Each batch runs twice
+through the same GATS: (a) caption then masked image, MaskGIT loss (caption dropped with
+probability ``caption_drop``, for guidance); (b) the unmasked image then the caption, next-token
+loss on the caption. loss = ``maskgit_weight`` * (a) + ``caption_weight`` * (b).
+
+Validation: the same fixed masked images as the ViT run (so ``val_loss`` is on one scale with the
+ViT's, the swap comparison of Figure 9), and ``val_caption_loss``, the next-token loss of their
+captions given the image.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gats_mm.bimodal import Bimodal, swap
+from gats_mm.language_model import next_token_loss
+from gats_mm.maskgit import maskgit_loss
+from gats_mm.train.text_image import Batch, fit, image_codes, validation_batches, validation_loss
+from gats_mm.vit import ViT
+from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
+
+
+@torch.no_grad()
+def caption_validation_loss(model: Bimodal, batches: list[Batch]) -> float:
+    """Mean next-token loss per caption token pair over the validation batches, image given."""
+    model.eval()
+    total = count = 0.0
+    for b in batches:
+        pairs = int((b.text_mask[:, 1:] & b.text_mask[:, :-1]).sum())
+        total += (
+            next_token_loss(model.caption_logits(b.targets, b.text, b.text_mask), b.text, b.text_mask).item() * pairs
+        )
+        count += pairs
+    model.train()
+    return total / count
+
+
+def train_bimodal(
+    data: str | Path,
+    val_data: str | Path,
+    out: str | Path,
+    vision: str | Path,
+    lm: str | Path | None = None,
+    vq: str | Path = DEFAULT_VQ,
+    steps: int = 600,
+    seed: int = 0,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    warmup: int = 50,
+    caption_drop: float = 0.1,
+    maskgit_weight: float = 1.0,
+    caption_weight: float = 1.0,
+    gats: dict | None = None,
+    val_images: int = 256,
+    log_every: int = 25,
+    save_every: int = 100,
+    log: str | Path = "runs/bimodal/log.jsonl",
+    progress: bool = True,
+) -> Bimodal:
+    """Swap the GATS of the ViT at ``vision`` (its LM from ``lm``, default the one it names) for
+    a new one (``gats``: :func:`bimodal_gats` arguments), train it in two passes per batch, and
+    save the bimodal model in ``out``."""
+    if maskgit_weight < 0 or caption_weight < 0 or maskgit_weight + caption_weight == 0:
+        raise ValueError("the loss weights must be >= 0 and not both 0")
+    codes, scenes = image_codes(data, vq, progress=progress)
+    val = validation_batches(val_data, vq, val_images, seed, progress=progress)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = swap(ViT.from_pretrained(vision, lm=lm), **(gats or {}))
+
+    def losses(b: Batch) -> dict[str, torch.Tensor]:
+        image = maskgit_loss(model(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked)
+        text = next_token_loss(model.caption_logits(b.targets, b.text, b.text_mask), b.text, b.text_mask)
+        return {"loss": maskgit_weight * image + caption_weight * text, "maskgit_loss": image, "caption_loss": text}
+
+    def validate() -> dict[str, float]:
+        return {
+            "val_loss": validation_loss(model, val, drop=False),
+            "val_loss_unconditional": validation_loss(model, val, drop=True),
+            "val_caption_loss": caption_validation_loss(model, val),
+        }
+
+    return fit(
+        model,
+        out,
+        losses,
+        validate,
+        (codes, scenes),
+        rng,
+        steps,
+        batch_size,
+        lr,
+        warmup,
+        caption_drop,
+        log,
+        log_every,
+        save_every,
+        progress,
+    )
