@@ -15,10 +15,12 @@ token per step against the KV caches.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from gats_mm.checkpoint import CheckpointError, read_config
 from gats_mm.language_model import tied_logits
 from gats_mm.text import BOS_ID, EOS_ID
 from gats_mm.vit import IMAGE, TEXT, ViT, vit_gats
@@ -117,6 +119,16 @@ class Bimodal(ViT):
             TEXT: torch.arange(1, ids.shape[1] + 1, device=ids.device),
         }
         return self.model({TEXT: ids, IMAGE: image}, steps=steps)[TEXT]
+
+
+def load_model(directory: str | Path) -> ViT:
+    """The text-image model saved in ``directory``: a :class:`Bimodal` or a :class:`ViT`,
+    whichever its ``config.json`` says."""
+    kind = read_config(directory).get("kind")
+    for cls in (Bimodal, ViT):
+        if kind == cls.kind:
+            return cls.from_pretrained(directory)
+    raise CheckpointError(f"{directory}: not a text-image model checkpoint (kind {kind!r}; expected vit or bimodal)")
 
 
 def _pick(logits: Tensor, temperature: float, top_k: int | None, generator: torch.Generator | None) -> Tensor:

@@ -11,6 +11,7 @@ from pathlib import Path
 DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
 DEFAULT_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 DEFAULT_VIT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "vit"
+DEFAULT_BIMODAL = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "bimodal"
 DEFAULT_GUIDANCE = 3.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 
 
@@ -81,6 +82,32 @@ def _parser() -> argparse.ArgumentParser:
     vit.add_argument(
         "--log", type=Path, default=Path("runs/vit/log.jsonl"), help="JSON-lines log (default %(default)s)"
     )
+    bimodal = train.add_parser(
+        "bimodal", help="the GATS swap: a new GATS over the frozen LM and vision model, two passes"
+    )
+    bimodal.add_argument("--data", type=Path, required=True, help="training dataset folder (`gats-mm data build`)")
+    bimodal.add_argument(
+        "--val-data", type=Path, required=True, help="validation dataset folder (a `--split val` build)"
+    )
+    bimodal.add_argument("--vision", type=Path, default=DEFAULT_VIT, help=f"the pretrained ViT (default {DEFAULT_VIT})")
+    bimodal.add_argument("--lm", type=Path, default=None, help="the frozen LM (default: the one the ViT names)")
+    bimodal.add_argument(
+        "--out", type=Path, default=DEFAULT_BIMODAL, help=f"checkpoint folder (default {DEFAULT_BIMODAL})"
+    )
+    bimodal.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
+    bimodal.add_argument("--steps", type=int, default=600, help="optimiser steps (default 600, the shipped run)")
+    bimodal.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    bimodal.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
+    bimodal.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    bimodal.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
+    bimodal.add_argument("--maskgit-weight", type=float, default=1.0, help="weight of the text->image loss (default 1)")
+    bimodal.add_argument("--caption-weight", type=float, default=1.0, help="weight of the image->text loss (default 1)")
+    bimodal.add_argument("--gats-width", type=int, default=128, help="GATS width (default 128)")
+    bimodal.add_argument("--gats-depth", type=int, default=2, help="GATS layers (default 2)")
+    bimodal.add_argument("--gats-heads", type=int, default=8, help="GATS attention heads (default 8)")
+    bimodal.add_argument(
+        "--log", type=Path, default=Path("runs/bimodal/log.jsonl"), help="JSON-lines log (default %(default)s)"
+    )
 
     generate = commands.add_parser("generate", help="text to image: MaskGIT decoding through GATS, saved as a PNG")
     generate.add_argument("prompt", help='e.g. "An image of a red star in the top left corner."')
@@ -91,6 +118,15 @@ def _parser() -> argparse.ArgumentParser:
         "--grid", type=int, default=1, help="N samples of the prompt tiled in one picture (default 1)"
     )
     generate.add_argument("--scale", type=int, default=4, help="enlarge each 64px image this many times (default 4)")
+
+    describe = commands.add_parser("caption", help="image to text: caption image files with the bimodal model")
+    describe.add_argument("images", type=Path, nargs="+", help="PNG or JPEG files, any size and mode")
+    _caption_arguments(describe)
+    describe.add_argument("--max-tokens", type=int, default=64, help="most caption tokens (default 64)")
+    describe.add_argument("--temperature", type=float, default=0.0, help="0 is greedy (default 0)")
+    describe.add_argument("--top-k", type=int, default=None, help="sample from the k likeliest tokens only")
+    describe.add_argument("--seed", type=int, default=0, help="random seed of sampling (default 0)")
+    describe.add_argument("--json", action="store_true", help="print JSON with each token's log-probability")
 
     curves = commands.add_parser("plot", help="plot learning curves from training logs (JSON lines)")
     curves.add_argument(
@@ -107,16 +143,27 @@ def _parser() -> argparse.ArgumentParser:
     detector = evaluate.add_parser("detector", help="the scene detector on ground-truth renders")
     t2i = evaluate.add_parser("t2i", help="text to image: held-out prompts, images read back by the scene detector")
     _generation_arguments(t2i)
-    for sub in (vq_eval, detector, t2i):
-        n = 500 if sub is t2i else 1000
+    caption_eval = evaluate.add_parser("caption", help="captions of held-out renders, parsed and compared")
+    _caption_arguments(caption_eval)
+    cycle = evaluate.add_parser("cycle", help="text -> image -> caption: does the caption give back the prompt?")
+    _generation_arguments(cycle, DEFAULT_BIMODAL)
+    for sub in (vq_eval, detector, t2i, caption_eval, cycle):
+        n = {t2i: 500, caption_eval: 500, cycle: 200}.get(sub, 1000)
         sub.add_argument("--n", type=int, default=n, help=f"held-out test-split scenes (default {n})")
         sub.add_argument("--seed", type=int, default=0, help="seed of the test split's scene stream (default 0)")
         sub.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
     return parser
 
 
-def _generation_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_VIT, help=f"model folder (default {DEFAULT_VIT})")
+def _caption_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--checkpoint", type=Path, default=DEFAULT_BIMODAL, help=f"bimodal model folder (default {DEFAULT_BIMODAL})"
+    )
+    parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+
+
+def _generation_arguments(parser: argparse.ArgumentParser, default: Path = DEFAULT_VIT) -> None:
+    parser.add_argument("--checkpoint", type=Path, default=default, help=f"model folder (default {default})")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     parser.add_argument("--steps", type=int, default=8, help="MaskGIT iterations (default 8)")
     parser.add_argument(
@@ -127,13 +174,17 @@ def _generation_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _load_generator(args: argparse.Namespace):
-    from gats_mm.vit import ViT
+def _load(args: argparse.Namespace, captions: bool = False):
+    """(model, VQ tokenizer) named by ``--checkpoint`` and ``--vq``; ``captions``: it must caption."""
+    from gats_mm.bimodal import Bimodal, load_model
     from gats_mm.vq import VQTokenizer
 
-    if args.steps < 1:
+    if getattr(args, "steps", 1) < 1:
         raise ValueError("--steps must be >= 1")
-    return ViT.from_pretrained(args.checkpoint), VQTokenizer.from_pretrained(args.vq)
+    model = load_model(args.checkpoint)
+    if (captions or getattr(args, "action", None) == "cycle") and not isinstance(model, Bimodal):
+        raise ValueError(f"{args.checkpoint} is a {model.kind} checkpoint; captioning needs a bimodal one")
+    return model, VQTokenizer.from_pretrained(args.vq)
 
 
 def _run(args: argparse.Namespace) -> dict | None:
@@ -200,7 +251,7 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         if not 1 <= args.grid <= 64 or not 1 <= args.scale <= 16:
             raise ValueError("--grid must lie in 1..64 and --scale in 1..16")
-        model, vq = _load_generator(args)
+        model, vq = _load(args)
         images = generate_images(model, vq, [args.prompt] * args.grid, args.steps, args.guidance, args.seed)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         partial = args.out.with_name(f".{args.out.stem}.partial{args.out.suffix}")  # never a half-written image
@@ -215,10 +266,61 @@ def _run(args: argparse.Namespace) -> dict | None:
             label, _, path = spec.rpartition("=")
             runs.append((label or Path(path).parent.name, read_log(path)))
         print(f"curves saved to {plot(runs, args.key, args.out, args.title)}")
+    elif args.command == "caption":
+        from dataclasses import asdict
+
+        import numpy as np
+
+        from gats_mm.captioning import caption_images
+        from gats_mm.images import load_image
+
+        if args.max_tokens < 1:
+            raise ValueError("--max-tokens must be >= 1")
+        model, vq = _load(args, captions=True)
+        images = np.stack([load_image(path, vq.config.image_size) for path in args.images])
+        results = caption_images(
+            model, vq, images, "An image of", args.max_tokens, args.temperature, args.top_k, args.seed
+        )
+        for path, result in zip(args.images, results, strict=True):
+            if args.json:
+                print(json.dumps({"image": str(path), **asdict(result)}))
+            else:
+                print(f"{path}: {result.text}" if len(args.images) > 1 else result.text)
+    elif args.command == "eval" and args.action == "caption":
+        from gats_mm.evaluate.caption import evaluate_caption
+
+        model, vq = _load(args, captions=True)
+        return evaluate_caption(model, vq, args.n, args.seed)
+    elif args.command == "eval" and args.action == "cycle":
+        from gats_mm.evaluate.caption import evaluate_cycle
+
+        model, vq = _load(args)
+        return evaluate_cycle(model, vq, args.n, args.seed, args.guidance, args.steps)
+    elif args.command == "train" and args.action == "bimodal":
+        from gats_mm.train.bimodal import train_bimodal
+
+        train_bimodal(
+            args.data,
+            args.val_data,
+            args.out,
+            args.vision,
+            args.lm,
+            args.vq,
+            args.steps,
+            args.seed,
+            args.batch_size,
+            args.lr,
+            caption_drop=args.caption_drop,
+            maskgit_weight=args.maskgit_weight,
+            caption_weight=args.caption_weight,
+            gats={"width": args.gats_width, "depth": args.gats_depth, "heads": args.gats_heads},
+            log=args.log,
+        )
+        print(f"bimodal model saved in {args.out}; log in {args.log}")
     elif args.command == "eval" and args.action == "t2i":
         from gats_mm.evaluate.t2i import evaluate_t2i
 
-        model, vq = _load_generator(args)
+        model, vq = _load(args)
         return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.steps)
     elif args.command == "eval" and args.action == "vq":
         from gats_mm.evaluate.vq import evaluate_vq

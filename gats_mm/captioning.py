@@ -1,0 +1,74 @@
+"""Image to text: pixels -> VQ codes -> a caption decoded by the bimodal model (section 5.1).
+
+The image enters as one step; the prompt ("An image of") follows; the caption is decoded one
+token per step through a session with KV caches (:meth:`Bimodal.caption`). What ``gats-mm
+caption``, ``gats-mm eval caption`` and the demo share.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from gats_mm.bimodal import Bimodal
+from gats_mm.language_model import tied_logits
+from gats_mm.text import BOS_ID, EOS_ID, decode, encode, load_tokenizer
+from gats_mm.vq import VQTokenizer
+
+PROMPT = "An image of"
+
+
+@dataclass(frozen=True)
+class CaptionResult:
+    """A caption: its text (prompt included), its tokens and their log-probabilities."""
+
+    text: str
+    tokens: list[str]
+    log_probs: list[float]
+
+
+def prompt_ids(prompt: str = PROMPT) -> list[int]:
+    """[BOS] and the prompt's tokens (no [EOS]: the caption continues it)."""
+    return [BOS_ID, *encode(load_tokenizer(), prompt, add_special=False)]
+
+
+@torch.inference_mode()
+def caption_images(
+    model: Bimodal,
+    vq: VQTokenizer,
+    images: np.ndarray,
+    prompt: str = PROMPT,
+    max_tokens: int = 64,
+    temperature: float = 0.0,
+    top_k: int | None = None,
+    seed: int = 0,
+    batch_size: int = 100,
+) -> list[CaptionResult]:
+    """Captions of uint8 images [B, H, W, 3] (the VQ tokenizer's size); greedy by default."""
+    device = next(model.parameters()).device
+    generator = torch.Generator(device=device).manual_seed(seed)
+    tokenizer = load_tokenizer()
+    results = []
+    for start in range(0, len(images), batch_size):
+        codes = vq.encode(torch.from_numpy(images[start : start + batch_size]).to(device)).flatten(1)
+        for c in model.caption(codes, prompt_ids(prompt), max_tokens, temperature, top_k, generator):
+            words = [tokenizer.id_to_token(i) for i in c.ids]
+            results.append(CaptionResult(f"{prompt} {decode(tokenizer, c.ids)}".strip(), words, c.log_probs))
+    return results
+
+
+@torch.inference_mode()
+def lm_alone(model: Bimodal, prompt: str = PROMPT, max_tokens: int = 64) -> str:
+    """The frozen LM's own greedy continuation of the prompt, with no image and no GATS: the
+    baseline a captioner must beat (it writes the same caption for every image)."""
+    ids = torch.tensor([prompt_ids(prompt)], device=next(model.parameters()).device)
+    new = []
+    for _ in range(max_tokens):
+        token = int(tied_logits(model.lm, model.lm(ids))[0, -1].argmax())
+        if token == EOS_ID:
+            break
+        new.append(token)
+        ids = torch.cat([ids, ids.new_tensor([[token]])], dim=1)
+    return f"{prompt} {decode(load_tokenizer(), new)}".strip()

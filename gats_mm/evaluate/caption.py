@@ -1,0 +1,113 @@
+"""Captioning evaluation (``gats-mm eval caption``) and the text -> image -> caption loop
+(``gats-mm eval cycle``).
+
+Held-out renders: scenes ``split_scene("test", seed, i, max_blocks=2)`` (one or two blocks;
+about half hold a colour x shape combination never trained on), rendered by the simulator. A
+caption is *exact* when it parses (``world.language.parse``) to the scene's summary: the same
+blocks with the same colours, shapes and cells. Attribute F1: for colour, shape and cell, the F1
+of the multiset of values the caption states against the scene's (an unparsable caption states
+none), pooled over all images; ``attribute_f1`` is their mean. The frozen LM alone decodes the
+same prompt without any image: one caption for every scene, the chance level.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from gats_mm.bimodal import Bimodal
+from gats_mm.captioning import caption_images, lm_alone
+from gats_mm.evaluate.t2i import prompts
+from gats_mm.text_to_image import DEFAULT_GUIDANCE, generate_images
+from gats_mm.vq import VQTokenizer
+from gats_mm.world.description import Scene
+from gats_mm.world.language import ParseError, parse
+from gats_mm.world.scene import render
+from gats_mm.world.splits import has_heldout, split_scene
+
+ATTRIBUTES = ("color", "shape", "cell")
+
+
+def read(text: str) -> list[tuple[str, str, str]] | None:
+    """The (colour, shape, cell) summary a caption states, or None if it does not parse."""
+    try:
+        return parse(text)
+    except ParseError:
+        return None
+
+
+def exact_rate(scenes: list[Scene], stated: list[list | None]) -> float | None:
+    pairs = list(zip(scenes, stated, strict=True))
+    return sum(s is not None and s == scene.summary() for scene, s in pairs) / len(pairs) if pairs else None
+
+
+def attribute_f1(scenes: list[Scene], stated: list[list | None]) -> dict[str, float]:
+    """Pooled F1 per attribute (see the module docstring)."""
+    scores = {}
+    for k, name in enumerate(ATTRIBUTES):
+        hits = predicted = true = 0
+        for scene, summary in zip(scenes, stated, strict=True):
+            truth = Counter(block[k] for block in scene.summary())
+            found = Counter(block[k] for block in summary or [])
+            hits += sum((truth & found).values())
+            predicted += sum(found.values())
+            true += sum(truth.values())
+        precision, recall = hits / max(predicted, 1), hits / max(true, 1)
+        scores[name] = 2 * precision * recall / (precision + recall) if hits else 0.0
+    return scores
+
+
+def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 0) -> dict:
+    """Caption ``n`` held-out renders greedily and score them; see the module docstring."""
+    if n < 1:
+        raise ValueError("--n must be >= 1")
+    scenes = [split_scene("test", seed, i, max_blocks=2) for i in range(n)]
+    images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
+    stated = [read(c.text) for c in caption_images(model, vq, images)]
+    baseline = read(lm_alone(model))
+    f1 = attribute_f1(scenes, stated)
+
+    def subset(keep) -> float | None:
+        chosen = [(s, c) for s, c in zip(scenes, stated, strict=True) if keep(s)]
+        return exact_rate([s for s, _ in chosen], [c for _, c in chosen]) if chosen else None
+
+    return {
+        "one_block_exact": subset(lambda s: len(s.blocks) == 1),
+        "two_block_exact": subset(lambda s: len(s.blocks) == 2),
+        "attribute_f1": sum(f1.values()) / len(f1),
+        "per_attribute_f1": f1,
+        "heldout_combo_exact": subset(has_heldout),
+        "lm_alone_exact": exact_rate(scenes, [baseline] * n),
+        "lm_alone_caption": lm_alone(model),
+        "parsed": sum(s is not None for s in stated) / n,
+        "n": n,
+        "seed": seed,
+    }
+
+
+def evaluate_cycle(
+    model: Bimodal,
+    vq: VQTokenizer,
+    n: int = 200,
+    seed: int = 0,
+    guidance: float = DEFAULT_GUIDANCE,
+    iterations: int = 8,
+) -> dict:
+    """Text -> image -> caption: generate from each held-out prompt, caption the image, and count
+    captions that parse back to the prompt's scene (``cycle_exact``)."""
+    if n < 1:
+        raise ValueError("--n must be >= 1")
+    cases = prompts(n, seed)
+    images = generate_images(model, vq, [text for _, text in cases], iterations, guidance, seed)
+    stated = [read(c.text) for c in caption_images(model, vq, images)]
+    scenes = [scene for scene, _ in cases]
+    one = [k for k, scene in enumerate(scenes) if len(scene.blocks) == 1]
+    return {
+        "cycle_exact": exact_rate(scenes, stated),
+        "one_block_cycle_exact": exact_rate([scenes[k] for k in one], [stated[k] for k in one]),
+        "guidance": guidance,
+        "steps": iterations,
+        "n": n,
+        "seed": seed,
+    }

@@ -1,0 +1,151 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from helpers import randomize_scatter
+from PIL import Image
+from test_vit import tiny_vit
+
+from gats_mm.bimodal import Bimodal, load_model, swap
+from gats_mm.captioning import caption_images, lm_alone, prompt_ids
+from gats_mm.checkpoint import CheckpointError
+from gats_mm.cli import DEFAULT_LM, main
+from gats_mm.evaluate.caption import attribute_f1, exact_rate, read
+from gats_mm.language_model import next_token_loss
+from gats_mm.maskgit import mask_tokens, maskgit_loss
+from gats_mm.text import tokenize
+from gats_mm.train.bimodal import train_bimodal
+from gats_mm.vit import CODEBOOK, MASK_CODE, ViT
+from gats_mm.vq import VQTokenizer
+from gats_mm.world.dataset import build
+from gats_mm.world.description import Block, Scene
+
+CAPTIONS = ["An image of a red cube in the center.", "An image of a blue moon at the top left and a green star."]
+
+
+def tiny_bimodal(seed: int = 0) -> Bimodal:
+    model = swap(tiny_vit(seed), width=32, heads=4)
+    randomize_scatter(model.gats, std=0.05)
+    return model.eval()
+
+
+@pytest.fixture(scope="module")
+def vq():
+    return VQTokenizer.from_pretrained()
+
+
+def test_the_swap_keeps_both_models_frozen_and_builds_a_new_gats():
+    vit = tiny_vit()
+    model = swap(vit, width=32, heads=4)
+    assert model.lm is vit.lm and model.vision is vit.vision and model.gats is not vit.gats
+    assert not any(p.requires_grad for p in [*model.lm.parameters(), *model.vision.parameters()])
+    assert all(m.steered for m in model.gats.modalities.values())
+    assert model.gats.config["width"] == 32 != vit.gats.config["width"]
+
+
+def test_both_passes_move_the_same_gats_parameters():
+    model = tiny_bimodal()
+    text, mask = tokenize(CAPTIONS)
+    codes = torch.randint(0, CODEBOOK, (2, 256), generator=torch.Generator().manual_seed(0))
+    inputs, masked = mask_tokens(codes, MASK_CODE, torch.Generator().manual_seed(1))
+    grads = []
+    for loss in (
+        lambda: maskgit_loss(model(text, mask, inputs), codes, masked),
+        lambda: next_token_loss(model.caption_logits(codes, text, mask), text, mask),
+    ):
+        model.zero_grad()
+        loss().backward()
+        grads.append({n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0})
+    gats = {n for n, _ in model.named_parameters() if n.startswith("model.gats.")}
+    assert grads[0] <= gats and grads[1] <= gats  # only GATS trains
+    shared = grads[0] & grads[1]
+    assert any("key_value" in n for n in shared) and any("mlp" in n for n in shared)
+
+
+def test_caption_decoding_with_and_without_the_cache_agree():
+    model = tiny_bimodal()
+    codes = torch.randint(0, CODEBOOK, (3, 256), generator=torch.Generator().manual_seed(0))
+    cached = model.caption(codes, prompt_ids(), max_tokens=12)
+    direct = model.caption(codes, prompt_ids(), max_tokens=12, cache=False)
+    assert [c.ids for c in cached] == [c.ids for c in direct]
+    for a, b in zip(cached, direct, strict=True):
+        np.testing.assert_allclose(a.log_probs, b.log_probs, atol=1e-4)
+    sampled = model.caption(
+        codes, prompt_ids(), 12, temperature=1.0, top_k=5, generator=torch.Generator().manual_seed(0)
+    )
+    again = model.caption(codes, prompt_ids(), 12, temperature=1.0, top_k=5, generator=torch.Generator().manual_seed(0))
+    assert [c.ids for c in sampled] == [c.ids for c in again]
+
+
+def test_captions_start_with_the_prompt_and_the_lm_alone_ignores_the_image(vq):
+    model = tiny_bimodal()
+    images = np.zeros((2, 64, 64, 3), np.uint8)
+    images[1] = 255
+    results = caption_images(model, vq, images, max_tokens=8)
+    assert all(r.text.startswith("An image of") and len(r.tokens) == len(r.log_probs) <= 8 for r in results)
+    assert lm_alone(model).startswith("An image of")
+
+
+def test_a_few_bimodal_steps_lower_both_losses(tmp_path):
+    build(tmp_path / "train", 48, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 16, seed=0, split="val", workers=1, progress=False)
+    tiny_vit().save_pretrained(tmp_path / "vit")
+    model = train_bimodal(
+        tmp_path / "train",
+        tmp_path / "val",
+        tmp_path / "bimodal",
+        tmp_path / "vit",
+        steps=20,
+        batch_size=8,
+        lr=3e-3,
+        warmup=4,
+        gats={"width": 32, "heads": 4},
+        val_images=16,
+        log_every=10,
+        save_every=10,
+        log=tmp_path / "log.jsonl",
+        progress=False,
+    )
+    first, last = (json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines())
+    assert last["val_loss"] < first["val_loss"] and last["val_caption_loss"] < first["val_caption_loss"]
+    assert {"maskgit_loss", "caption_loss", "val_loss_unconditional"} <= set(last)
+    loaded = load_model(tmp_path / "bimodal")
+    assert isinstance(loaded, Bimodal)
+    assert all(torch.equal(a, b) for a, b in zip(model.gats.parameters(), loaded.gats.parameters(), strict=True))
+    assert type(load_model(tmp_path / "vit")) is ViT
+    with pytest.raises(CheckpointError, match="not a text-image model"):
+        load_model(DEFAULT_LM)
+
+
+def test_caption_scoring():
+    red = Block("red", "cube", -0.6, 0.6)
+    scene = Scene((red,))
+    right = read("An image of a red cube in the top left corner.")
+    wrong_shape = read("An image of a red star in the top left corner.")
+    assert read("An image of a red") is None
+    assert exact_rate([scene, scene], [right, wrong_shape]) == 0.5
+    f1 = attribute_f1([scene, scene], [right, wrong_shape])
+    assert f1["color"] == f1["cell"] == 1.0 and f1["shape"] == 0.5
+    assert attribute_f1([scene], [None]) == {"color": 0.0, "shape": 0.0, "cell": 0.0}
+
+
+def test_cli_captions_files_and_refuses_a_vit(tmp_path, capsys):
+    tiny_bimodal().save_pretrained(tmp_path / "bimodal")
+    tiny_vit().save_pretrained(tmp_path / "vit")
+    Image.new("RGB", (200, 120), (200, 30, 30)).save(tmp_path / "red.jpg")
+    Image.new("RGBA", (64, 64), (0, 0, 255, 255)).save(tmp_path / "blue.png")
+    assert (
+        main(["caption", str(tmp_path / "red.jpg"), "--checkpoint", str(tmp_path / "bimodal"), "--max-tokens", "5"])
+        == 0
+    )
+    assert capsys.readouterr().out.startswith("An image of")
+    args = [str(tmp_path / "red.jpg"), str(tmp_path / "blue.png"), "--checkpoint", str(tmp_path / "bimodal"), "--json"]
+    assert main(["caption", *args, "--max-tokens", "5"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["image"] for r in rows] == [str(tmp_path / "red.jpg"), str(tmp_path / "blue.png")]
+    assert all(len(r["tokens"]) == len(r["log_probs"]) for r in rows)
+    assert main(["caption", str(tmp_path / "red.jpg"), "--checkpoint", str(tmp_path / "vit")]) == 2
+    assert main(["caption", str(tmp_path / "missing.png"), "--checkpoint", str(tmp_path / "bimodal")]) == 2
+    errors = capsys.readouterr().err.splitlines()
+    assert "captioning needs a bimodal" in errors[0] and "no such file" in errors[1]
