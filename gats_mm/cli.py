@@ -57,7 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     vq = train.add_parser("vq", help="the VQ image tokenizer")
     vq.add_argument("--data", type=Path, required=True, help="a dataset folder from `gats-mm data build`")
     vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
-    vq.add_argument("--steps", type=int, default=3200, help="optimiser steps (default 3200, the shipped run)")
+    vq.add_argument("--steps", type=int, default=2400, help="optimiser steps (default 2400, the shipped run)")
     vq.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     vq.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
     vq.add_argument("--grid", type=int, choices=(8, 16), default=16, help="codes per side of a 64px image (default 16)")

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from gats_mm.transformer import Transformer
 CODEBOOK = 512  # VQ codes 0..511 (gats_mm.vq's codebook); the vision model's [MASK] id follows them
 MASK_CODE = CODEBOOK
 TEXT, IMAGE = "text", "image"
+SHIPPED_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 
 
 def vision_model(width: int = 128, depth: int = 4, heads: int = 4) -> Transformer:
@@ -126,7 +128,7 @@ class ViT(nn.Module):
         choice_temperature: float = 4.5,
         generator: torch.Generator | None = None,
         unconditional: bool = False,
-        on_iteration=None,
+        on_iteration: Callable[[Tensor], None] | None = None,
     ) -> Tensor:
         """MaskGIT decoding of one image per caption: text, text_mask [B, L] -> codes [B, N].
 
@@ -194,9 +196,12 @@ class ViT(nn.Module):
         config = read_config(directory)
         if config.get("kind") != cls.kind:
             raise CheckpointError(f"{directory}: not a {cls.kind} checkpoint (kind {config.get('kind')!r})")
-        lm_path = Path(lm) if lm is not None else (directory / config["lm"]["path"]).resolve()
-        if weights_sha256(lm_path) != config["lm"]["sha256"]:
-            raise CheckpointError(f"{lm_path}: not the language model {directory} was trained with (hash differs)")
+        if lm is not None:
+            lm_path = Path(lm)
+            if weights_sha256(lm_path) != config["lm"]["sha256"]:
+                raise CheckpointError(f"{lm_path}: not the language model {directory} was trained with (hash differs)")
+        else:
+            lm_path = _find_lm(directory, config["lm"])
         gats_config = dict(config["gats"])
         modalities = [Modality(**m) for m in gats_config.pop("modalities")]
         vit = cls(
@@ -223,6 +228,19 @@ def weights_sha256(directory: str | Path) -> str:
     if not path.is_file():
         raise CheckpointError(f"{path}: missing")
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _find_lm(directory: Path, reference: dict) -> Path:
+    """The LM a checkpoint names: at its recorded relative path, else the shipped LM, whichever
+    holds the recorded weights (a checkpoint copied elsewhere still finds the shipped LM)."""
+    candidates = [(directory / reference["path"]).resolve(), SHIPPED_LM]
+    for candidate in candidates:
+        if (candidate / "model.safetensors").is_file() and weights_sha256(candidate) == reference["sha256"]:
+            return candidate
+    raise CheckpointError(
+        f"{directory}: its language model (sha256 {reference['sha256'][:12]}...) is not at "
+        f"{' or '.join(map(str, candidates))}; pass its folder explicitly"
+    )
 
 
 def _relative(target: Path, directory: Path) -> str:

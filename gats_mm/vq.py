@@ -28,7 +28,12 @@ class VQConfig:
     """image_size: H = W; downsample: number of stride-2 stages (3: 64 -> 8 x 8 codes);
     channels: width after each stage; code_dim: codebook vector width; codebook_size: K;
     decay: EMA decay of the codebook; commitment: weight of the commitment loss;
-    dead_code_ratio: codes used less than this fraction of the mean are restarted."""
+    dead_code_ratio: codes used less than this fraction of the mean are restarted.
+    local: every code depends only on its own patch and a few pixels around it (strided
+    convolutions then 1 x 1 ones in the encoder, no residual blocks, and normalisation over
+    channels at each position instead of GroupNorm's statistics over the whole image, in encoder
+    and decoder). Without it, GroupNorm makes every code depend on the whole image: identical
+    grey table patches took 420 different codes, which a generator then has to predict."""
 
     image_size: int = 64
     downsample: int = 3
@@ -38,6 +43,7 @@ class VQConfig:
     decay: float = 0.95
     commitment: float = 0.25
     dead_code_ratio: float = 0.1
+    local: bool = False
 
     @property
     def grid(self) -> int:
@@ -48,16 +54,27 @@ DEFAULT_PATH = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"  # the 
 
 GRIDS = {  # codes per side of a 64 x 64 image -> configuration
     8: VQConfig(downsample=3, channels=(32, 64, 128)),
-    16: VQConfig(downsample=2, channels=(48, 96)),
+    16: VQConfig(downsample=2, channels=(48, 96), local=True),
 }
 
 
+class ChannelNorm(nn.LayerNorm):
+    """LayerNorm over the channels of each position of a [B, C, H, W] map (a local norm)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+def _norm(channels: int, local: bool) -> nn.Module:
+    return ChannelNorm(channels) if local else nn.GroupNorm(8, channels)
+
+
 class ResBlock(nn.Module):
-    def __init__(self, channels: int):
+    def __init__(self, channels: int, local: bool = False):
         super().__init__()
         self.body = nn.Sequential(
-            nn.GroupNorm(8, channels), nn.SiLU(), nn.Conv2d(channels, channels, 3, padding=1),
-            nn.GroupNorm(8, channels), nn.SiLU(), nn.Conv2d(channels, channels, 3, padding=1),
+            _norm(channels, local), nn.SiLU(), nn.Conv2d(channels, channels, 3, padding=1),
+            _norm(channels, local), nn.SiLU(), nn.Conv2d(channels, channels, 3, padding=1),
         )  # fmt: skip
 
     def forward(self, x: Tensor) -> Tensor:
@@ -76,15 +93,21 @@ class VQTokenizer(nn.Module):
         widths = (3, *config.channels)
         # Convolutions at the higher resolutions cost most on a CPU: the first encoder stage and
         # the last decoder stage are a single strided (transposed) convolution each.
+        local = config.local
         encoder: list[nn.Module] = []
         for stage, (cin, cout) in enumerate(itertools.pairwise(widths)):
-            encoder += [nn.Conv2d(cin, cout, 4, stride=2, padding=1)] + ([ResBlock(cout)] if stage else [])
+            encoder.append(nn.Conv2d(cin, cout, 4, stride=2, padding=1))
+            if local:
+                encoder.append(nn.SiLU())
+            elif stage:
+                encoder.append(ResBlock(cout))
         top = widths[-1]
-        self.encoder = nn.Sequential(*encoder, nn.GroupNorm(8, top), nn.SiLU(), nn.Conv2d(top, config.code_dim, 1))
+        head = [nn.Conv2d(top, top, 1), ChannelNorm(top)] if local else [nn.GroupNorm(8, top)]
+        self.encoder = nn.Sequential(*encoder, *head, nn.SiLU(), nn.Conv2d(top, config.code_dim, 1))
         decoder: list[nn.Module] = [nn.Conv2d(config.code_dim, top, 3, padding=1)]
         for cin, cout in itertools.pairwise(widths[::-1]):
             last = cout == 3
-            decoder += [nn.GroupNorm(8, cin), nn.SiLU()] if last else [ResBlock(cin)]
+            decoder += [_norm(cin, local), nn.SiLU()] if last else [ResBlock(cin, local)]
             decoder.append(nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1))
         self.decoder = nn.Sequential(*decoder)
         self.quantizer = VectorQuantize(

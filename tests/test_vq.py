@@ -91,3 +91,22 @@ def test_shipped_grid_configurations():
         model = VQTokenizer(config)
         assert config.grid == grid
         assert model.encode(torch.zeros(1, 64, 64, 3, dtype=torch.uint8)).shape == (1, grid, grid)
+
+
+def test_local_codes_see_only_their_neighbourhood():
+    """With ``local`` (the shipped 16 x 16 tokenizer) a code depends on its patch and a few pixels
+    around it; with GroupNorm every code depends on the whole image."""
+    torch.manual_seed(0)
+    image = torch.full((1, 64, 64, 3), 128, dtype=torch.uint8)
+    changed = image.clone()
+    changed[0, :8, :8] = 255  # a white square in the top left corner
+
+    def moved(config):
+        model = VQTokenizer(config)
+        with torch.no_grad():
+            a, b = (model.encoder(VQTokenizer.to_float(x) * 2 - 1) for x in (image, changed))
+        return (a - b).abs().amax(1)[0] > 1e-6  # [grid, grid]: codes whose input moved
+
+    local = moved(GRIDS[16])
+    assert local[:3, :3].all() and not local[3:].any() and not local[:, 3:].any()
+    assert moved(VQConfig(downsample=2, channels=(48, 96))).all()

@@ -26,7 +26,7 @@ from gats_mm.world.dataset import load
 def train_vq(
     data: str | Path,
     out: str | Path,
-    steps: int = 3200,
+    steps: int = 2400,
     seed: int = 0,
     batch_size: int = 32,
     lr: float = 2e-3,
