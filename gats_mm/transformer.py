@@ -113,10 +113,6 @@ class Transformer(nn.Module):
         width, depth, heads: D, number of blocks L, attention heads.
         mlp_width: hidden width of each MLP (default 4 * width).
         context: attention reach in steps of this stream (None: unbounded).
-        patch_positions: if set, a learned embedding of each token's index inside its step is
-            added to its input, for up to this many tokens a step: the absolute patch positions
-            of a ViT, for a stream whose steps are image frames. Rotary attention alone cannot
-            place a token in a frame whose inputs are all alike (a fully masked MaskGIT image).
     """
 
     def __init__(
@@ -127,7 +123,6 @@ class Transformer(nn.Module):
         heads: int,
         mlp_width: int | None = None,
         context: int | None = None,
-        patch_positions: int | None = None,
     ):
         super().__init__()
         if depth < 1:
@@ -141,11 +136,9 @@ class Transformer(nn.Module):
             heads=heads,
             mlp_width=mlp_width or 4 * width,
             context=context,
-            patch_positions=patch_positions,
         )
         self.width, self.depth, self.heads, self.context = width, depth, heads, context
         self.tokens = nn.Embedding(vocab_size, width) if vocab_size is not None else None
-        self.patches = nn.Embedding(patch_positions, width) if patch_positions is not None else None
         self.blocks = nn.ModuleList(Block(width, heads, self.config["mlp_width"]) for _ in range(depth))
         self.norm = nn.LayerNorm(width)
         self.apply(_init)
@@ -162,22 +155,8 @@ class Transformer(nn.Module):
             raise CheckpointError(f"{directory}: not a Transformer checkpoint")
         return load_weights(cls(**config), directory)
 
-    def embed(self, inputs: Tensor, layout: StreamLayout | None = None) -> Tensor:
-        """Token ids [B, T] or embeddings [B, T, D] -> embeddings [B, T, D], plus the patch
-        position embeddings when the model has them (which need the stream's ``layout``)."""
-        x = self._embed_tokens(inputs)
-        if self.patches is None:
-            return x
-        if layout is None:
-            raise ValueError("a model with patch positions needs the stream layout to embed its tokens")
-        index = layout.index_in_step()
-        if index.numel() and int(index.max()) >= self.patches.num_embeddings:
-            raise ValueError(
-                f"a step holds at most {self.patches.num_embeddings} tokens here, got {int(index.max()) + 1}"
-            )
-        return x + self.patches(index)
-
-    def _embed_tokens(self, inputs: Tensor) -> Tensor:
+    def embed(self, inputs: Tensor) -> Tensor:
+        """Token ids [B, T] or embeddings [B, T, D] -> embeddings [B, T, D]."""
         if self.tokens is not None:
             if inputs.dim() != 2 or inputs.is_floating_point():
                 raise ValueError(f"this model takes token ids [B, T], got {inputs.dtype} {tuple(inputs.shape)}")
@@ -198,7 +177,7 @@ class Transformer(nn.Module):
         """The model alone: inputs [B, T] or [B, T, D], steps [T] or [B, T] (default: one per
         token), mask [B, T] (True for real tokens) -> final hidden states [B, T, D] (0 at padding)."""
         layout = StreamLayout.build(as_batch(inputs, "inputs"), inputs.shape[1], steps, mask, device=inputs.device)
-        x = self.embed(inputs, layout)
+        x = self.embed(inputs)
         ctx = self.attention_context(layout, layout)
         for block in self.blocks:
             x, _ = block(x, ctx)

@@ -36,10 +36,9 @@ TEXT, IMAGE = "text", "image"
 SHIPPED_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 
 
-def vision_model(width: int = 128, depth: int = 4, heads: int = 4, image_tokens: int = 256) -> Transformer:
-    """A vision transformer over VQ codes plus ``[MASK]`` (vocabulary 513), trained from scratch,
-    with learned positions of the ``image_tokens`` codes of a frame (a ViT's patch positions)."""
-    return Transformer(vocab_size=CODEBOOK + 1, width=width, depth=depth, heads=heads, patch_positions=image_tokens)
+def vision_model(width: int = 128, depth: int = 4, heads: int = 4) -> Transformer:
+    """A vision transformer over VQ codes plus ``[MASK]`` (vocabulary 513), trained from scratch."""
+    return Transformer(vocab_size=CODEBOOK + 1, width=width, depth=depth, heads=heads)
 
 
 def vit_gats(

@@ -68,9 +68,9 @@ def test_session_decoding_step_equals_the_parallel_pass():
 def test_the_prompt_runs_through_the_lm_once_per_generation(vq):
     vit = tiny_vit()
     calls = []
-    vit.lm.embed = lambda x, layout, embed=vit.lm.embed: calls.append(x.shape) or embed(x, layout)
+    vit.lm.embed = lambda x, embed=vit.lm.embed: calls.append(x.shape) or embed(x)
     vision_calls = []
-    vit.vision.embed = lambda x, layout, embed=vit.vision.embed: vision_calls.append(x.shape) or embed(x, layout)
+    vit.vision.embed = lambda x, embed=vit.vision.embed: vision_calls.append(x.shape) or embed(x)
     generate_images(vit, vq, PROMPTS, iterations=6, guidance=2.0)
     assert len(calls) == 1 and len(vision_calls) == 6
     assert calls[0][0] == 4  # conditional and unconditional halves, in one batch
