@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from gats_mm.text import load_tokenizer, tokenize
-from gats_mm.vit import TEXT, ViT
+from gats_mm.vit import MASK_CODE, TEXT, ViT
 from gats_mm.vq import VQTokenizer
 
 DEFAULT_GUIDANCE = 3.0  # picked by the sweep in docs/text_to_image.md
@@ -59,7 +59,7 @@ def generate_images(
         ids, mask = encode_prompts(model, prompts[start : start + batch_size])
 
         def show(codes: torch.Tensor) -> None:
-            on_iteration(decode_codes(vq, codes.clamp(max=vq.config.codebook_size - 1)))
+            on_iteration(decode_codes(vq, codes.masked_fill(codes == MASK_CODE, 0)))
 
         codes = model.generate(
             ids.to(device),

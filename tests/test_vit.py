@@ -171,7 +171,7 @@ def test_ground_truth_renders_score_perfectly():
 
 def test_tile_lays_out_a_grid():
     images = np.zeros((5, 4, 4, 3), np.uint8)
-    assert tile(images).shape == (3 * 4 + 2 * 2, 3 * 4 + 2 * 2, 3)
+    assert tile(images).shape == (2 * 4 + 2, 3 * 4 + 2 * 2, 3)  # 3 columns, 2 rows
     assert tile(images[:1], scale=3).shape == (12, 12, 3)
 
 

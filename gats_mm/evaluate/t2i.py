@@ -7,6 +7,8 @@ with a random template. An image *matches colour and cell* when the detector fin
 prompt's blocks as (colour, cell) pairs, no more, no fewer. Shape accuracy is per prompted block:
 a found block of the same colour in the same cell with the same shape. The unconditional row
 generates from the same prompts with the caption dropped from GATS: the chance level.
+Two diagnostics: ``no_block_found`` (images in which the detector sees no block at all) and
+``color_found`` (images holding a block of a colour the prompt names, wherever it is).
 """
 
 from __future__ import annotations
@@ -83,6 +85,14 @@ def evaluate_t2i(
     chance = score([(scene, detect(image)) for (scene, _), image in zip(cases, unconditional, strict=True)])
     results["unconditional_color_cell"] = chance["one_block_color_cell"]
     results["unconditional_two_block_color_cell"] = chance["two_block_color_cell"]
+    results["no_block_found"] = sum(not f.blocks for f in found) / n
+    results["color_found"] = (
+        sum(
+            any(b.color in {t.color for t in scene.blocks} for b in f.blocks)
+            for (scene, _), f in zip(cases, found, strict=True)
+        )
+        / n
+    )
     results |= {
         "guidance": guidance,
         "steps": iterations,
