@@ -65,49 +65,19 @@ def _parser() -> argparse.ArgumentParser:
         "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
     )
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
-    vit.add_argument("--data", type=Path, required=True, help="training dataset folder (`gats-mm data build`)")
-    vit.add_argument("--val-data", type=Path, required=True, help="validation dataset folder (a `--split val` build)")
-    vit.add_argument("--out", type=Path, default=DEFAULT_VIT, help=f"checkpoint folder (default {DEFAULT_VIT})")
+    _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1400, gats_width=64)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
-    vit.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
-    vit.add_argument("--steps", type=int, default=1400, help="optimiser steps (default 1400, the shipped run)")
-    vit.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    vit.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
-    vit.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
-    vit.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
     vit.add_argument("--width", type=int, default=128, help="vision model width (default 128)")
     vit.add_argument("--depth", type=int, default=4, help="vision model blocks (default 4)")
-    vit.add_argument("--gats-width", type=int, default=64, help="GATS width (default 64)")
-    vit.add_argument("--gats-depth", type=int, default=2, help="GATS layers (default 2)")
-    vit.add_argument(
-        "--log", type=Path, default=Path("runs/vit/log.jsonl"), help="JSON-lines log (default %(default)s)"
-    )
     bimodal = train.add_parser(
         "bimodal", help="the GATS swap: a new GATS over the frozen LM and vision model, two passes"
     )
-    bimodal.add_argument("--data", type=Path, required=True, help="training dataset folder (`gats-mm data build`)")
-    bimodal.add_argument(
-        "--val-data", type=Path, required=True, help="validation dataset folder (a `--split val` build)"
-    )
+    _text_image_training_arguments(bimodal, "bimodal", DEFAULT_BIMODAL, 600, gats_width=128)
     bimodal.add_argument("--vision", type=Path, default=DEFAULT_VIT, help=f"the pretrained ViT (default {DEFAULT_VIT})")
     bimodal.add_argument("--lm", type=Path, default=None, help="the frozen LM (default: the one the ViT names)")
-    bimodal.add_argument(
-        "--out", type=Path, default=DEFAULT_BIMODAL, help=f"checkpoint folder (default {DEFAULT_BIMODAL})"
-    )
-    bimodal.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
-    bimodal.add_argument("--steps", type=int, default=600, help="optimiser steps (default 600, the shipped run)")
-    bimodal.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    bimodal.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
-    bimodal.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
-    bimodal.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
     bimodal.add_argument("--maskgit-weight", type=float, default=1.0, help="weight of the text->image loss (default 1)")
     bimodal.add_argument("--caption-weight", type=float, default=1.0, help="weight of the image->text loss (default 1)")
-    bimodal.add_argument("--gats-width", type=int, default=128, help="GATS width (default 128)")
-    bimodal.add_argument("--gats-depth", type=int, default=2, help="GATS layers (default 2)")
     bimodal.add_argument("--gats-heads", type=int, default=8, help="GATS attention heads (default 8)")
-    bimodal.add_argument(
-        "--log", type=Path, default=Path("runs/bimodal/log.jsonl"), help="JSON-lines log (default %(default)s)"
-    )
 
     generate = commands.add_parser("generate", help="text to image: MaskGIT decoding through GATS, saved as a PNG")
     generate.add_argument("prompt", help='e.g. "An image of a red star in the top left corner."')
@@ -153,6 +123,27 @@ def _parser() -> argparse.ArgumentParser:
         sub.add_argument("--seed", type=int, default=0, help="seed of the test split's scene stream (default 0)")
         sub.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
     return parser
+
+
+def _text_image_training_arguments(
+    parser: argparse.ArgumentParser, stage: str, out: Path, steps: int, gats_width: int
+) -> None:
+    """The flags ``train vit`` and ``train bimodal`` share."""
+    parser.add_argument("--data", type=Path, required=True, help="training dataset folder (`gats-mm data build`)")
+    parser.add_argument(
+        "--val-data", type=Path, required=True, help="validation dataset folder (a `--split val` build)"
+    )
+    parser.add_argument("--out", type=Path, default=out, help=f"checkpoint folder (default {out})")
+    parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
+    parser.add_argument("--steps", type=int, default=steps, help=f"optimiser steps (default {steps})")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    parser.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
+    parser.add_argument("--gats-width", type=int, default=gats_width, help=f"GATS width (default {gats_width})")
+    parser.add_argument("--gats-depth", type=int, default=2, help="GATS layers (default 2)")
+    log = Path("runs") / stage / "log.jsonl"
+    parser.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
 
 
 def _caption_arguments(parser: argparse.ArgumentParser) -> None:
