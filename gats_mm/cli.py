@@ -229,7 +229,7 @@ def _run(args: argparse.Namespace) -> dict | None:
             log=args.log,
         )
         print(f"ViT saved in {args.out}; log in {args.log}")
-    elif args.command == "train":
+    elif args.command == "train" and args.action == "vq":
         from gats_mm.train.vq import train_vq
         from gats_mm.vq import GRIDS
 

@@ -20,6 +20,9 @@ def test_help_lists_every_command():
     [
         (["train", "vq", "--data", "no/such/folder"], "not a dataset folder"),
         (["eval", "vq", "--checkpoint", "no/such/folder"], "not a checkpoint folder"),
+        (["train", "vit", "--data", "no/such/folder", "--val-data", "no/such/folder"], "not a dataset folder"),
+        (["train", "bimodal", "--data", "no/such/folder", "--val-data", "no/such/folder"], "not a dataset folder"),
+        (["generate", "a red cube", "-o", "x.png", "--checkpoint", "no/such/folder"], "not a checkpoint folder"),
         (["eval", "detector", "--n", "0"], "--n"),
         (["data", "corpus", "--out", "x.txt", "--n", "0"], "--n"),
     ],
