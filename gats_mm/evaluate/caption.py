@@ -65,7 +65,7 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
     scenes = [split_scene("test", seed, i, max_blocks=2) for i in range(n)]
     images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
     stated = [read(c.text) for c in caption_images(model, vq, images)]
-    baseline = read(lm_alone(model))
+    alone = lm_alone(model)
     f1 = attribute_f1(scenes, stated)
 
     def subset(keep) -> float | None:
@@ -78,8 +78,8 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
         "attribute_f1": sum(f1.values()) / len(f1),
         "per_attribute_f1": f1,
         "heldout_combo_exact": subset(has_heldout),
-        "lm_alone_exact": exact_rate(scenes, [baseline] * n),
-        "lm_alone_caption": lm_alone(model),
+        "lm_alone_exact": exact_rate(scenes, [read(alone)] * n),
+        "lm_alone_caption": alone,
         "parsed": sum(s is not None for s in stated) / n,
         "n": n,
         "seed": seed,
