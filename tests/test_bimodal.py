@@ -149,3 +149,15 @@ def test_cli_captions_files_and_refuses_a_vit(tmp_path, capsys):
     assert main(["caption", str(tmp_path / "missing.png"), "--checkpoint", str(tmp_path / "bimodal")]) == 2
     errors = capsys.readouterr().err.splitlines()
     assert "captioning needs a bimodal" in errors[0] and "no such file" in errors[1]
+
+
+def test_caption_and_cycle_evaluations_report_their_keys(vq):
+    from gats_mm.evaluate.caption import evaluate_caption, evaluate_cycle
+
+    model = tiny_bimodal()
+    result = evaluate_caption(model, vq, n=4)
+    keys = {"one_block_exact", "two_block_exact", "attribute_f1", "lm_alone_exact", "heldout_combo_exact", "n"}
+    assert keys <= set(result) and result["n"] == 4
+    assert 0.0 <= result["attribute_f1"] <= 1.0 and result["lm_alone_caption"].startswith("An image of")
+    cycle = evaluate_cycle(model, vq, n=2, iterations=2)
+    assert 0.0 <= cycle["cycle_exact"] <= 1.0 and cycle["n"] == 2
