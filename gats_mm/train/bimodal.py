@@ -15,13 +15,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from gats_mm.bimodal import Bimodal, swap
 from gats_mm.language_model import next_token_loss
 from gats_mm.maskgit import maskgit_loss
-from gats_mm.train.text_image import Batch, fit, image_codes, validation_batches, validation_loss
+from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.vit import ViT
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
 
@@ -68,10 +67,7 @@ def train_bimodal(
     save the bimodal model in ``out``."""
     if maskgit_weight < 0 or caption_weight < 0 or maskgit_weight + caption_weight == 0:
         raise ValueError("the loss weights must be >= 0 and not both 0")
-    codes, scenes = image_codes(data, vq, progress=progress)
-    val = validation_batches(val_data, vq, val_images, seed, progress=progress)
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
+    train_data, val, rng = prepare(data, val_data, vq, val_images, seed, progress)
     model = swap(ViT.from_pretrained(vision, lm=lm), **(gats or {}))
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
@@ -87,19 +83,7 @@ def train_bimodal(
         }
 
     return fit(
-        model,
-        out,
-        losses,
-        validate,
-        (codes, scenes),
-        rng,
-        steps,
-        batch_size,
-        lr,
-        warmup,
-        caption_drop,
-        log,
-        log_every,
-        save_every,
-        progress,
-    )
+        model, out, losses, validate, train_data, rng,
+        steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, caption_drop=caption_drop,
+        log=log, log_every=log_every, save_every=save_every, progress=progress,
+    )  # fmt: skip

@@ -114,6 +114,18 @@ def validation_batches(
     return batches
 
 
+def prepare(
+    data: str | Path, val_data: str | Path, vq: str | Path, val_images: int, seed: int, progress: bool
+) -> tuple[tuple[np.ndarray, list], list[Batch], np.random.Generator]:
+    """What a recipe needs before it builds its model: the training codes and scenes, the fixed
+    validation batches, and its random streams seeded (torch's global one, and the returned
+    numpy generator that draws the batches)."""
+    codes, scenes = image_codes(data, vq, progress=progress)
+    val = validation_batches(val_data, vq, val_images, seed, progress=progress)
+    torch.manual_seed(seed)
+    return (codes, scenes), val, np.random.default_rng(seed)
+
+
 def sample(
     codes: np.ndarray,
     scenes: list,

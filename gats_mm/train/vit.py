@@ -14,11 +14,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from gats_mm.maskgit import maskgit_loss
-from gats_mm.train.text_image import Batch, fit, image_codes, validation_batches, validation_loss
+from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.transformer import Transformer
 from gats_mm.vit import ViT, vision_model, vit_gats
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
@@ -46,10 +45,7 @@ def train_vit(
 ) -> ViT:
     """Train the vision model and a GATS from scratch against the frozen LM at ``lm``; save the
     ViT in ``out``. ``vision``: :func:`vision_model` arguments; ``gats``: :func:`vit_gats` ones."""
-    codes, scenes = image_codes(data, vq, progress=progress)
-    val = validation_batches(val_data, vq, val_images, seed, progress=progress)
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
+    (codes, scenes), val, rng = prepare(data, val_data, vq, val_images, seed, progress)
     language_model = Transformer.from_pretrained(lm)
     vision_transformer = vision_model(**(vision or {}))
     vit = ViT(
@@ -69,19 +65,7 @@ def train_vit(
         }
 
     return fit(
-        vit,
-        out,
-        losses,
-        validate,
-        (codes, scenes),
-        rng,
-        steps,
-        batch_size,
-        lr,
-        warmup,
-        caption_drop,
-        log,
-        log_every,
-        save_every,
-        progress,
-    )
+        vit, out, losses, validate, (codes, scenes), rng,
+        steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, caption_drop=caption_drop,
+        log=log, log_every=log_every, save_every=save_every, progress=progress,
+    )  # fmt: skip
