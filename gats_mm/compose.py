@@ -116,7 +116,7 @@ class Composite(nn.Module):
         states, the keys and values to cache, and the GATS memory to keep (None per layer for a
         parallel forward).
         """
-        xs = {m: self.components[m].embed(x) for m, x in inputs.items()}
+        xs = {m: self.components[m].embed(x, layouts[m]) for m, x in inputs.items()}
         done = dict.fromkeys(xs, 0)
         kv: dict[str, list[KV]] = {m: [] for m in xs}
 

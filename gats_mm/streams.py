@@ -121,6 +121,15 @@ class StreamLayout:
         )
         return StreamTail(last, seg_end, before.tokens + self.valid.long().sum(dim=1))
 
+    def index_in_step(self) -> Tensor:
+        """[B, T] long: each token's index among the valid tokens of its step (a patch's place in
+        its frame), 0 at padding. A step never spans two session calls, so the layout suffices."""
+        b, t = self.segment.shape
+        local = self.segment - self.segment.min(dim=1, keepdim=True).values  # in [0, T)
+        never = torch.full((b, t), torch.iinfo(torch.long).max, dtype=torch.long, device=local.device)
+        first = never.scatter_reduce(1, local, torch.where(self.valid, self.position, never), "amin")
+        return torch.where(self.valid, self.position - first.gather(1, local), torch.zeros_like(self.position))
+
     def cat(self, other: StreamLayout) -> StreamLayout:
         """This layout followed by ``other`` along the token axis."""
         return StreamLayout(*(torch.cat([a, b], dim=1) for a, b in zip(self.fields(), other.fields(), strict=True)))

@@ -113,6 +113,11 @@ class Transformer(nn.Module):
         width, depth, heads: D, number of blocks L, attention heads.
         mlp_width: hidden width of each MLP (default 4 * width).
         context: attention reach in steps of this stream (None: unbounded).
+        patch_grid: if set (a side G), every step of the stream is a G x G frame of patches in
+            raster order, and a fixed 2-D sine-cosine embedding of each token's (row, column)
+            is added to its input: a ViT's absolute patch positions (MAE's fixed form).
+            Rotary attention alone cannot place a token in a frame whose inputs are all alike
+            (a fully masked MaskGIT image), and a row-major 1-D index hides the column.
     """
 
     def __init__(
@@ -123,6 +128,7 @@ class Transformer(nn.Module):
         heads: int,
         mlp_width: int | None = None,
         context: int | None = None,
+        patch_grid: int | None = None,
     ):
         super().__init__()
         if depth < 1:
@@ -136,9 +142,16 @@ class Transformer(nn.Module):
             heads=heads,
             mlp_width=mlp_width or 4 * width,
             context=context,
+            patch_grid=patch_grid,
         )
         self.width, self.depth, self.heads, self.context = width, depth, heads, context
         self.tokens = nn.Embedding(vocab_size, width) if vocab_size is not None else None
+        if patch_grid is not None:
+            if patch_grid < 1 or width % 4:
+                raise ValueError(f"patch_grid needs a side >= 1 and a width divisible by 4, got {patch_grid}, {width}")
+            self.register_buffer("patches", patch_positions(patch_grid, width), persistent=False)
+        else:
+            self.patches = None
         self.blocks = nn.ModuleList(Block(width, heads, self.config["mlp_width"]) for _ in range(depth))
         self.norm = nn.LayerNorm(width)
         self.apply(_init)
@@ -155,8 +168,20 @@ class Transformer(nn.Module):
             raise CheckpointError(f"{directory}: not a Transformer checkpoint")
         return load_weights(cls(**config), directory)
 
-    def embed(self, inputs: Tensor) -> Tensor:
-        """Token ids [B, T] or embeddings [B, T, D] -> embeddings [B, T, D]."""
+    def embed(self, inputs: Tensor, layout: StreamLayout | None = None) -> Tensor:
+        """Token ids [B, T] or embeddings [B, T, D] -> embeddings [B, T, D], plus the patch
+        position embeddings when the model has them (which need the stream's ``layout``)."""
+        x = self._embed_tokens(inputs)
+        if self.patches is None:
+            return x
+        if layout is None:
+            raise ValueError("a model with patch positions needs the stream layout to embed its tokens")
+        index = layout.index_in_step()
+        if index.numel() and int(index.max()) >= len(self.patches):
+            raise ValueError(f"a step holds at most {len(self.patches)} tokens here, got {int(index.max()) + 1}")
+        return x + self.patches[index]
+
+    def _embed_tokens(self, inputs: Tensor) -> Tensor:
         if self.tokens is not None:
             if inputs.dim() != 2 or inputs.is_floating_point():
                 raise ValueError(f"this model takes token ids [B, T], got {inputs.dtype} {tuple(inputs.shape)}")
@@ -177,11 +202,26 @@ class Transformer(nn.Module):
         """The model alone: inputs [B, T] or [B, T, D], steps [T] or [B, T] (default: one per
         token), mask [B, T] (True for real tokens) -> final hidden states [B, T, D] (0 at padding)."""
         layout = StreamLayout.build(as_batch(inputs, "inputs"), inputs.shape[1], steps, mask, device=inputs.device)
-        x = self.embed(inputs)
+        x = self.embed(inputs, layout)
         ctx = self.attention_context(layout, layout)
         for block in self.blocks:
             x, _ = block(x, ctx)
         return self.norm(x).masked_fill(~layout.valid[..., None], 0.0)
+
+
+def patch_positions(grid: int, width: int, scale: float = 0.02) -> Tensor:
+    """Fixed 2-D sine-cosine positions of a grid x grid frame in raster order: [grid**2, width].
+
+    Half the channels encode the row, half the column, each as sin and cos at geometric
+    frequencies (the 1-D transformer positions of Vaswani et al. per axis, as MAE does). Scaled
+    to ``scale`` per channel (RMS), the size of a freshly initialised token embedding, so that
+    neither drowns the other at the start of training."""
+    quarter = width // 4
+    freq = 1.0 / 10000 ** (torch.arange(quarter, dtype=torch.float32) / quarter)
+    row, col = torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij")
+    angles = [axis.flatten().float()[:, None] * freq for axis in (row, col)]
+    table = torch.cat([f(a) for a in angles for f in (torch.sin, torch.cos)], dim=1)
+    return table * (scale * 2**0.5)
 
 
 def _init(module: nn.Module) -> None:

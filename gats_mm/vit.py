@@ -36,9 +36,10 @@ TEXT, IMAGE = "text", "image"
 SHIPPED_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 
 
-def vision_model(width: int = 128, depth: int = 4, heads: int = 4) -> Transformer:
-    """A vision transformer over VQ codes plus ``[MASK]`` (vocabulary 513), trained from scratch."""
-    return Transformer(vocab_size=CODEBOOK + 1, width=width, depth=depth, heads=heads)
+def vision_model(width: int = 128, depth: int = 4, heads: int = 4, grid: int = 16) -> Transformer:
+    """A vision transformer over VQ codes plus ``[MASK]`` (vocabulary 513), trained from scratch,
+    with fixed 2-D positions of a frame's ``grid`` x ``grid`` codes (a ViT's patch positions)."""
+    return Transformer(vocab_size=CODEBOOK + 1, width=width, depth=depth, heads=heads, patch_grid=grid)
 
 
 def vit_gats(

@@ -2,6 +2,8 @@ import pytest
 import torch
 
 from gats_mm import Transformer
+from gats_mm.streams import StreamLayout
+from gats_mm.transformer import patch_positions
 
 
 def test_later_steps_never_seen_and_same_step_bidirectional():
@@ -57,3 +59,46 @@ def test_padding_outputs_zero_and_ignored():
     alone = model(ids[:, [0, 1, 3, 4]])
     assert torch.allclose(out[0, [0, 1, 3, 4]], alone[0], atol=1e-5)
     assert torch.equal(out[0, 2], torch.zeros(16))
+
+
+def test_patch_positions_place_tokens_inside_their_step():
+    """Rotary attention cannot tell apart the tokens of a step whose inputs are all alike (a fully
+    masked image); 2-D patch positions can, and they restart at every step (every frame)."""
+    torch.manual_seed(0)
+    ids = torch.full((1, 8), 3)
+    steps = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])  # two frames of four patches
+    plain = Transformer(vocab_size=5, width=16, depth=2, heads=2)
+    h = plain(ids, steps=torch.zeros(8, dtype=torch.long))
+    torch.testing.assert_close(h, h[:, :1].expand_as(h))
+    patched = Transformer(vocab_size=5, width=16, depth=2, heads=2, patch_grid=2)
+    h = patched(ids, steps=steps)
+    assert not torch.allclose(h[0, 0], h[0, 1])
+    assert torch.equal(
+        patched.embed(ids, StreamLayout.build(1, 8, steps)), patched.tokens(ids) + patched.patches.repeat(2, 1)
+    )
+    with pytest.raises(ValueError, match="at most 4 tokens"):
+        patched(torch.full((1, 5), 3), steps=torch.zeros(5, dtype=torch.long))
+    with pytest.raises(ValueError, match="needs the stream layout"):
+        patched.embed(ids)
+
+
+def test_index_in_step_skips_padding_and_continues_a_stream():
+    steps = torch.tensor([[0, 0, 0, 1, 1, 2, 2], [0, 0, 1, 1, 1, 1, 2]])
+    valid = torch.tensor([[1, 1, 1, 1, 1, 1, 0], [0, 1, 1, 1, 0, 1, 1]]).bool()
+    layout = StreamLayout.build(2, 7, steps, valid)
+    assert layout.index_in_step().tolist() == [[0, 1, 2, 0, 1, 0, 0], [0, 0, 0, 1, 0, 2, 0]]
+    later = StreamLayout.build(2, 3, torch.tensor([5, 5, 5]), after=layout.tail())
+    assert later.index_in_step().tolist() == [[0, 1, 2], [0, 1, 2]]
+
+
+def test_patch_positions_tell_rows_and_columns_apart():
+    """Row and column each own half the channels: two patches of one column share the column
+    half, two of one row the row half; the table is fixed and saved with no weights."""
+    table = patch_positions(3, 8)
+    assert table.shape == (9, 8)
+    same_column, same_row = (0, 3), (0, 1)  # raster order: (0,0), (1,0) and (0,1)
+    assert torch.equal(table[same_column[0], 4:], table[same_column[1], 4:])
+    assert not torch.equal(table[same_column[0], :4], table[same_column[1], :4])
+    assert torch.equal(table[same_row[0], :4], table[same_row[1], :4])
+    assert len({tuple(r.tolist()) for r in table}) == 9
+    assert "patches" not in Transformer(vocab_size=5, width=8, depth=1, heads=2, patch_grid=3).state_dict()

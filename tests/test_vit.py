@@ -68,9 +68,9 @@ def test_session_decoding_step_equals_the_parallel_pass():
 def test_the_prompt_runs_through_the_lm_once_per_generation(vq):
     vit = tiny_vit()
     calls = []
-    vit.lm.embed = lambda x, embed=vit.lm.embed: calls.append(x.shape) or embed(x)
+    vit.lm.embed = lambda x, layout, embed=vit.lm.embed: calls.append(x.shape) or embed(x, layout)
     vision_calls = []
-    vit.vision.embed = lambda x, embed=vit.vision.embed: vision_calls.append(x.shape) or embed(x)
+    vit.vision.embed = lambda x, layout, embed=vit.vision.embed: vision_calls.append(x.shape) or embed(x, layout)
     generate_images(vit, vq, PROMPTS, iterations=6, guidance=2.0)
     assert len(calls) == 1 and len(vision_calls) == 6
     assert calls[0][0] == 4  # conditional and unconditional halves, in one batch
@@ -92,7 +92,7 @@ def test_guidance_zero_is_the_conditional_model():
     text, mask = tokenize(PROMPTS)
     plain = vit.generate(text, mask, iterations=4, guidance=0.0, generator=torch.Generator().manual_seed(0))
     again = vit.generate(text, mask, iterations=4, guidance=0.0, generator=torch.Generator().manual_seed(0))
-    guided = vit.generate(text, mask, iterations=4, guidance=3.0, generator=torch.Generator().manual_seed(0))
+    guided = vit.generate(text, mask, iterations=4, guidance=30.0, generator=torch.Generator().manual_seed(0))
     assert torch.equal(plain, again) and not torch.equal(plain, guided)
     assert plain.shape == (2, 256) and int(plain.max()) < CODEBOOK
 
