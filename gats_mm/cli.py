@@ -106,6 +106,12 @@ def _parser() -> argparse.ArgumentParser:
     curves.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
     curves.add_argument("--title", default="", help="plot title")
 
+    swap = commands.add_parser("swap", help="the GATS swap, measured: bimodal vs ViT MaskGIT validation loss")
+    swap.add_argument("--vit-log", type=Path, required=True, help="the ViT pretraining run's log (JSON lines)")
+    swap.add_argument("--bimodal-log", type=Path, required=True, help="the bimodal run's log (JSON lines)")
+    swap.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
+    swap.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+
     evaluate = commands.add_parser("eval", help="evaluate on held-out data")
     evaluate = evaluate.add_subparsers(dest="action", metavar="WHAT", required=True)
     vq_eval = evaluate.add_parser("vq", help="VQ reconstructions: PSNR, codebook use, detector agreement")
@@ -257,6 +263,12 @@ def _run(args: argparse.Namespace) -> dict | None:
             label, _, path = spec.rpartition("=")
             runs.append((label or Path(path).parent.name, read_log(path)))
         print(f"curves saved to {plot(runs, args.key, args.out, args.title)}")
+    elif args.command == "swap":
+        from gats_mm.curves import read_log, swap_figure, swap_ratio
+
+        vit, bimodal = read_log(args.vit_log), read_log(args.bimodal_log)
+        swap_figure(vit, bimodal, args.out)
+        return {**swap_ratio(vit, bimodal), "figure": str(args.out)}
     elif args.command == "caption":
         from dataclasses import asdict
 
