@@ -8,7 +8,7 @@ from helpers import randomize_scatter
 from gats_mm.checkpoint import CheckpointError
 from gats_mm.cli import DEFAULT_GUIDANCE as CLI_GUIDANCE
 from gats_mm.cli import DEFAULT_LM, main
-from gats_mm.evaluate.t2i import color_cell_match, prompts, score, shape_hits
+from gats_mm.evaluate.t2i import color_cell_match, placement, prompts, score, shape_hits
 from gats_mm.text import tokenize
 from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images, tile
 from gats_mm.train.vit import train_vit
@@ -169,6 +169,21 @@ def test_ground_truth_renders_score_perfectly():
     assert figures["shape_accuracy"] == 1.0 and figures["heldout_combo_color_cell"] == 1.0
 
 
+def test_placement_of_a_caption_blind_model_is_chance():
+    """A fresh GATS (zero readouts) ignores the caption: every prompt gets the same prediction,
+    so over the 9 cells the mass in the prompt's row and column averages exactly a third (the
+    shipped models' figures are in docs/text_to_image.md)."""
+    torch.manual_seed(0)
+    lm = Transformer.from_pretrained(DEFAULT_LM)
+    vision = vision_model(width=32, depth=2, heads=2)
+    blind = placement(ViT(lm, vision, vit_gats(lm.width, vision.width, depth=2, width=16, heads=2)).eval())
+    for key in ("row", "column", "cell"):
+        assert blind[f"placement_{key}"] == pytest.approx(blind[f"placement_{key}_chance"], abs=1e-6)
+    assert blind["placement_row_chance"] == pytest.approx(1 / 3) and blind["placement_cell_chance"] == pytest.approx(
+        1 / 9
+    )
+
+
 def test_tile_lays_out_a_grid():
     images = np.zeros((5, 4, 4, 3), np.uint8)
     assert tile(images).shape == (2 * 4 + 2, 3 * 4 + 2 * 2, 3)  # 3 columns, 2 rows
@@ -205,6 +220,7 @@ def test_cli_eval_t2i_writes_every_key(tmp_path, capsys):
         "shape_accuracy",
         "heldout_combo_color_cell",
         "unconditional_color_cell",
+        "placement_cell",
         "guidance",
         "steps",
         "n",

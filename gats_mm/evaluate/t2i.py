@@ -9,6 +9,11 @@ a found block of the same colour in the same cell with the same shape. The uncon
 generates from the same prompts with the caption dropped from GATS: the chance level.
 Two diagnostics: ``no_block_found`` (images in which the detector sees no block at all) and
 ``color_found`` (images holding a block of a colour the prompt names, wherever it is).
+
+``placement`` looks one step earlier, at the first MaskGIT iteration: for one-block prompts of
+every cell, how much of the fully masked image's predicted non-table probability lies in the
+prompt's row, column and cell of the 3 x 3 grid (a model that ignores the caption's place puts
+about a third in each row and column).
 """
 
 from __future__ import annotations
@@ -16,11 +21,12 @@ from __future__ import annotations
 from collections import Counter
 
 import numpy as np
+import torch
 
-from gats_mm.text_to_image import generate_images
-from gats_mm.vit import ViT
+from gats_mm.text_to_image import encode_prompts, generate_images
+from gats_mm.vit import MASK_CODE, ViT
 from gats_mm.vq import VQTokenizer
-from gats_mm.world.description import Scene
+from gats_mm.world.description import CELLS, Scene
 from gats_mm.world.detector import detect
 from gats_mm.world.language import caption
 from gats_mm.world.splits import HELDOUT_COMBOS, split_scene
@@ -69,6 +75,38 @@ def score(pairs: list[tuple[Scene, Scene]]) -> dict:
     }
 
 
+@torch.inference_mode()
+def placement(model: ViT, colors: tuple[str, ...] = ("red", "blue", "green")) -> dict[str, float]:
+    """Where the fully masked prediction puts a prompted block (see the module docstring).
+
+    Prompts "An image of a {colour} cube in the {cell}." for the 9 cells and ``colors``. Per
+    prompt, every code's probability of not being the table's code (the likeliest code of the
+    image interior over all prompts) is summed over the tokens of the prompt's row, column and
+    cell, over the sum on the whole interior. The outer ring of tokens (the image edge, coded
+    apart) is left out; a token belongs to the cell its centre falls in. Returns the means, and
+    the ``*_chance`` a uniform spread would give."""
+    cases = [(r, c, f"An image of a {color} cube in the {name}.") for r, row in enumerate(CELLS)
+             for c, name in enumerate(row) for color in colors]  # fmt: skip
+    text, mask = encode_prompts(model, [p for _, _, p in cases])
+    side = int(model.image_tokens**0.5)
+    codes = torch.full((len(cases), model.image_tokens), MASK_CODE, device=text.device)
+    probs = model(text.to(codes.device), mask, codes).softmax(-1).view(len(cases), side, side, -1)[:, 1:-1, 1:-1]
+    table = probs.mean((0, 1, 2)).argmax()
+    mass = 1 - probs[..., table]  # [P, side - 2, side - 2]
+    inner = side - 2
+    centre = torch.arange(1, side - 1) + 0.5  # token centres, in tokens
+    third = (centre * 3 / side).long()  # the grid row (or column) each centre falls in
+    sums, chance = {"row": [], "column": [], "cell": []}, {"row": [], "column": [], "cell": []}
+    for k, (r, c, _) in enumerate(cases):
+        rows, cols = (third == r)[:, None].expand(inner, inner), (third == c)[None, :].expand(inner, inner)
+        for key, region in (("row", rows), ("column", cols), ("cell", rows & cols)):
+            sums[key].append(float(mass[k][region].sum() / mass[k].sum()))
+            chance[key].append(float(region.float().mean()))
+    return {f"placement_{k}": float(np.mean(v)) for k, v in sums.items()} | {
+        f"placement_{k}_chance": float(np.mean(v)) for k, v in chance.items()
+    }
+
+
 def evaluate_t2i(
     model: ViT, vq: VQTokenizer, n: int = 500, seed: int = 0, guidance: float = 3.0, iterations: int = 8
 ) -> dict:
@@ -93,6 +131,7 @@ def evaluate_t2i(
         )
         / n
     )
+    results |= placement(model)
     results |= {
         "guidance": guidance,
         "steps": iterations,
