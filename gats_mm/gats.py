@@ -271,6 +271,53 @@ class GATSLayer(nn.Module):
         """[d]: the constant part of every value, W_v beta + b_v."""
         return (self.key_value.weight @ self.ln1.bias + self.key_value.bias)[self.width :]
 
+    def _gather(self, m: str, src: Memory, idx: Tensor, keys_values: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+        """Keys and values [B, U, n, 2d] of source ``m``'s window slots idx [B, U, n]."""
+        kv_token, kv_slot, inv_std = keys_values
+        b, n = idx.shape[0], idx.shape[-1]
+        token = idx + src.steps.shape[1] * torch.arange(b, device=idx.device)[:, None, None]  # into B * S
+        gathered = kv_token.flatten(0, 1).index_select(0, token.flatten()).view(*idx.shape, -1)
+        slot = token * n + torch.arange(n, device=idx.device)  # into B * S * n
+        scale = inv_std.flatten().index_select(0, slot.flatten()).view(*idx.shape, 1)
+        return scale * (gathered + kv_slot)
+
+    def _attend(self, q: Tensor, blocks: list[tuple[Tensor, Tensor]]) -> Tensor:
+        """Queries q [B, U, L, d] of each unit attend to the keys and values of every source's
+        block ([B, U, n, 2d] or [B, 1, n, 2d] when shared by all units). Returns [B, U, L, d].
+
+        Without shared blocks the sources are concatenated for one fused attention call. With
+        them, scores and weighted values are taken per source; a shared block meets all units'
+        queries in one [U * L, n] matmul, so a window every unit gathers (the image, for each
+        caption token) is never copied once per unit."""
+        b, u = q.shape[:2]
+        ok = torch.cat([o.expand(b, u, -1) for _, o in blocks], dim=2)  # [B, U, N]
+        ok = ok | ~ok.any(-1, keepdim=True)  # a unit with no keys holds only padding: keep it finite
+        heads = "b u n (two h c) -> two b u h n c"
+        if all(kv.shape[1] == u for kv, _ in blocks):
+            k, v = rearrange(torch.cat([kv for kv, _ in blocks], dim=2), heads, two=2, h=self.heads)
+            out = F.scaled_dot_product_attention(
+                rearrange(q, "b u l (h c) -> (b u) h l c", h=self.heads),
+                k.flatten(0, 1),
+                v.flatten(0, 1),
+                attn_mask=rearrange(ok, "b u n -> (b u) 1 1 n"),
+            )
+            return rearrange(out, "(b u) h l c -> b u l (h c)", b=b)
+        q = rearrange(q, "b u l (h c) -> b h u l c", h=self.heads) * (self.width // self.heads) ** -0.5
+        scores, values = [], []
+        for kv, _ in blocks:
+            k, v = rearrange(kv, "b u n (two h c) -> two b h u n c", two=2, h=self.heads)
+            if kv.shape[1] == 1:  # shared: the units' queries are one [U * L] matrix, never copied
+                scores.append((q.flatten(2, 3) @ k[:, :, 0].transpose(-1, -2)).unflatten(2, q.shape[2:4]))
+            else:
+                scores.append(q @ k.transpose(-1, -2))
+            values.append(v)
+        mask = rearrange(ok, "b u n -> b 1 u 1 n")
+        weights = torch.cat(scores, dim=-1).masked_fill(~mask, float("-inf")).softmax(-1)  # [B, H, U, L, N]
+        out = 0
+        for w, v in zip(weights.split([v.shape[-2] for v in values], dim=-1), values, strict=True):
+            out = out + ((w.flatten(2, 3) @ v[:, :, 0]).unflatten(2, w.shape[2:4]) if v.shape[2] == 1 else w @ v)
+        return rearrange(out, "b h u l c -> b u l (h c)")
+
     def _steer(
         self,
         name: str,
@@ -283,24 +330,22 @@ class GATSLayer(nn.Module):
 
         Queries of one step share one gathered set, so keys and values are built once per
         *unit* (a run of same-step queries, cut into pieces of at most ``L`` queries) and each
-        unit's queries attend to them together: [B * U, H, L, c] against [B * U, H, N, c].
+        unit's queries attend to them together: [B * U, H, L, c] against [B * U, H, N, c]. A
+        source whose window is the same for every unit is built once for all of them, and one
+        that no unit can see is left out.
         """
         b = x.shape[0]
         unit, place, unit_steps, length = query_units(query.steps)
-        kvs, oks = [], []
+        blocks = []  # per source: keys and values [B, U or 1, n, 2d], and which slots hold a token
         for m, src in sources.items():
-            n = self.modalities[m].context
-            idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
-            kv_token, kv_slot, inv_std = keys_values[m]
-            token = idx + src.steps.shape[1] * torch.arange(b, device=x.device)[:, None, None]  # into B * S
-            gathered = kv_token.flatten(0, 1).index_select(0, token.flatten()).view(*idx.shape, -1)  # [B, U, n, 2d]
-            slot = token * n + torch.arange(n, device=x.device)  # into B * S * n
-            scale = inv_std.flatten().index_select(0, slot.flatten()).view(*idx.shape, 1)
-            kvs.append(scale * (gathered + kv_slot))
-            oks.append(ok)
-        kv, ok = torch.cat(kvs, dim=2), torch.cat(oks, dim=2)  # [B, U, N, 2d], [B, U, N]
-        k, v = rearrange(kv, "b u n (two h c) -> two (b u) h n c", two=2, h=self.heads)
-        ok = ok | ~ok.any(-1, keepdim=True)  # a unit with no keys holds only padding: keep it finite
+            idx, ok = gather_windows(src.steps, src.valid, unit_steps, self.modalities[m].context)  # [B, U, n]
+            if not bool(ok.any()):
+                continue  # no query of this call can see the source (e.g. text before the image)
+            if idx.shape[1] > 1 and bool((idx == idx[:, :1]).all() and (ok == ok[:, :1]).all()):
+                idx, ok = idx[:, :1], ok[:, :1]  # every unit gathers the same window: build it once
+            blocks.append((self._gather(m, src, idx, keys_values[m]), ok))
+        if not blocks:
+            return x  # nothing gatherable: every query is padding
 
         # Is each query inside its own window, and at which recency rank?
         src = sources[name]
@@ -313,9 +358,7 @@ class GATSLayer(nn.Module):
         rows = torch.arange(b, device=x.device)[:, None].expand_as(unit)
         q = self.query(self.ln1(h))
         q = q.new_zeros(b, unit_steps.shape[1], length, q.shape[-1]).index_put((rows, unit, place), q)
-        q = rearrange(q, "b u l (h c) -> (b u) h l c", h=self.heads)
-        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=rearrange(ok, "b u n -> (b u) 1 1 n"))
-        attended = rearrange(attended, "(b u) h l c -> b u l (h c)", b=b)[rows, unit, place] + self._value_bias()
+        attended = self._attend(q, blocks)[rows, unit, place] + self._value_bias()
         # Only selected queries are updated: finish the block and scatter for those alone.
         picked = selected.nonzero(as_tuple=True)
         a = h[picked] + self.out(attended[picked])  # [M, d]

@@ -98,6 +98,24 @@ def test_gather_matches_dense_reference(seed):
         assert (fast[n] - dense[n]).abs().max() <= 1e-5, n
 
 
+@pytest.mark.parametrize("image_first", [True, False])
+def test_shared_and_unseen_windows_match_dense_reference(image_first):
+    """The two passes of the bimodal model: an image at one step and a caption one token a step.
+    Image first: every caption token gathers the same image window (built once, shared by the
+    units); caption first: no caption token can see the image (the source is left out)."""
+    g = torch.Generator().manual_seed(0)
+    layer = GATSLayer([Modality("text", 12, 4), Modality("image", 8, 6)], 16, 4, 32)
+    randomize_scatter(layer)
+    length = 5
+    text_steps = torch.arange(1, length + 1) if image_first else torch.arange(length)
+    steps = {"text": text_steps, "image": torch.full((6,), 0 if image_first else length)}
+    xs = {"text": torch.randn(2, length, 12, generator=g), "image": torch.randn(2, 6, 8, generator=g)}
+    mask = {"text": torch.tensor([[True] * length, [True] * (length - 2) + [False] * 2])}
+    fast, dense = layer(xs, steps, mask), dense_gats_layer(layer, xs, steps, mask)
+    for n in xs:
+        assert (fast[n] - dense[n]).abs().max() <= 1e-5, n
+
+
 def test_query_outside_its_own_window_is_unaltered():
     # Five tokens of b share one step but b's window holds 2: the first three are not in G.
     layer = GATSLayer([Modality("a", 8, 2), Modality("b", 8, 2)], 8, 2, 16)
