@@ -65,7 +65,7 @@ def _parser() -> argparse.ArgumentParser:
         "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
     )
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
-    _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1400, gats_width=64)
+    _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1600, gats_width=64)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
     vit.add_argument("--width", type=int, default=128, help="vision model width (default 128)")
     vit.add_argument("--depth", type=int, default=4, help="vision model blocks (default 4)")

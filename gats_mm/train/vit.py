@@ -29,7 +29,7 @@ def train_vit(
     out: str | Path,
     lm: str | Path,
     vq: str | Path = DEFAULT_VQ,
-    steps: int = 1400,
+    steps: int = 1600,
     seed: int = 0,
     batch_size: int = 32,
     lr: float = 1e-3,
