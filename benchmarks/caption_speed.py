@@ -27,7 +27,7 @@ from transformers import GPT2Config, GPT2LMHeadModel
 from gats_mm.bimodal import swap
 from gats_mm.captioning import PROMPT, prompt_ids
 from gats_mm.checkpoint import read_config
-from gats_mm.text import EOS_ID
+from gats_mm.text import BOS_ID, EOS_ID
 from gats_mm.transformer import Transformer
 from gats_mm.vit import CODEBOOK, ViT, vit_gats
 
@@ -50,6 +50,8 @@ def gpt2(lm_config: dict, device: str) -> GPT2LMHeadModel:
         n_layer=lm_config["depth"],
         n_head=lm_config["heads"],
         n_inner=lm_config["mlp_width"],
+        bos_token_id=BOS_ID,
+        eos_token_id=EOS_ID,
     )
     return GPT2LMHeadModel(config).to(device).eval()
 
