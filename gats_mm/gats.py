@@ -271,8 +271,10 @@ class GATSLayer(nn.Module):
         """[d]: the constant part of every value, W_v beta + b_v."""
         return (self.key_value.weight @ self.ln1.bias + self.key_value.bias)[self.width :]
 
-    def _gather(self, m: str, src: Memory, idx: Tensor, keys_values: tuple[Tensor, Tensor, Tensor]) -> Tensor:
-        """Keys and values [B, U, n, 2d] of source ``m``'s window slots idx [B, U, n]."""
+    @staticmethod
+    def _gather(src: Memory, idx: Tensor, keys_values: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+        """Keys and values [B, U, n, 2d] of a source's window slots idx [B, U, n] (``src`` and its
+        :meth:`_keys_values`)."""
         kv_token, kv_slot, inv_std = keys_values
         b, n = idx.shape[0], idx.shape[-1]
         token = idx + src.steps.shape[1] * torch.arange(b, device=idx.device)[:, None, None]  # into B * S
@@ -343,7 +345,7 @@ class GATSLayer(nn.Module):
                 continue  # no query of this call can see the source (e.g. text before the image)
             if idx.shape[1] > 1 and bool((idx == idx[:, :1]).all() and (ok == ok[:, :1]).all()):
                 idx, ok = idx[:, :1], ok[:, :1]  # every unit gathers the same window: build it once
-            blocks.append((self._gather(m, src, idx, keys_values[m]), ok))
+            blocks.append((self._gather(src, idx, keys_values[m]), ok))
         if not blocks:
             return x  # nothing gatherable: every query is padding
 

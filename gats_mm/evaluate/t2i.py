@@ -79,7 +79,7 @@ def score(pairs: list[tuple[Scene, Scene]]) -> dict:
 def placement(model: ViT, colors: tuple[str, ...] = ("red", "blue", "green")) -> dict[str, float]:
     """Where the fully masked prediction puts a prompted block (see the module docstring).
 
-    Prompts "An image of a {colour} cube at the {cell}." (the grammar's words) for the 9 cells and ``colors``. Per
+    Prompts "An image of a {colour} cube at the {cell}." for the 9 cells and ``colors``. Per
     prompt, every code's probability of not being the table's code (the likeliest code of the
     image interior over all prompts) is summed over the tokens of the prompt's row, column and
     cell, over the sum on the whole interior. The outer ring of tokens (the image edge, coded
@@ -87,10 +87,11 @@ def placement(model: ViT, colors: tuple[str, ...] = ("red", "blue", "green")) ->
     the ``*_chance`` a uniform spread would give."""
     cases = [(r, c, f"An image of a {color} cube at the {name}.") for r, row in enumerate(CELLS)
              for c, name in enumerate(row) for color in colors]  # fmt: skip
-    text, mask = encode_prompts(model, [p for _, _, p in cases])
+    device = next(model.parameters()).device
+    text, mask = (t.to(device) for t in encode_prompts(model, [p for _, _, p in cases]))
     side = int(model.image_tokens**0.5)
-    codes = torch.full((len(cases), model.image_tokens), MASK_CODE, device=text.device)
-    probs = model(text.to(codes.device), mask, codes).softmax(-1).view(len(cases), side, side, -1)[:, 1:-1, 1:-1]
+    codes = torch.full((len(cases), model.image_tokens), MASK_CODE, device=device)
+    probs = model(text, mask, codes).softmax(-1).view(len(cases), side, side, -1)[:, 1:-1, 1:-1]
     table = probs.mean((0, 1, 2)).argmax()
     mass = 1 - probs[..., table]  # [P, side - 2, side - 2]
     inner = side - 2
