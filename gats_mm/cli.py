@@ -72,7 +72,7 @@ def _parser() -> argparse.ArgumentParser:
     bimodal = train.add_parser(
         "bimodal", help="the GATS swap: a new GATS over the frozen LM and vision model, two passes"
     )
-    _text_image_training_arguments(bimodal, "bimodal", DEFAULT_BIMODAL, 600, gats_width=128)
+    _text_image_training_arguments(bimodal, "bimodal", DEFAULT_BIMODAL, 400, gats_width=128)
     bimodal.add_argument("--vision", type=Path, default=DEFAULT_VIT, help=f"the pretrained ViT (default {DEFAULT_VIT})")
     bimodal.add_argument("--lm", type=Path, default=None, help="the frozen LM (default: the one the ViT names)")
     bimodal.add_argument("--maskgit-weight", type=float, default=1.0, help="weight of the text->image loss (default 1)")

@@ -47,7 +47,7 @@ def train_bimodal(
     vision: str | Path,
     lm: str | Path | None = None,
     vq: str | Path = DEFAULT_VQ,
-    steps: int = 600,
+    steps: int = 400,
     seed: int = 0,
     batch_size: int = 32,
     lr: float = 1e-3,
