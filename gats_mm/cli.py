@@ -12,6 +12,7 @@ DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
 DEFAULT_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 DEFAULT_VIT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "vit"
 DEFAULT_BIMODAL = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "bimodal"
+APP = Path(__file__).resolve().parents[1] / "app" / "demo.py"
 DEFAULT_GUIDANCE = 3.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 
 
@@ -97,6 +98,12 @@ def _parser() -> argparse.ArgumentParser:
     describe.add_argument("--top-k", type=int, default=None, help="sample from the k likeliest tokens only")
     describe.add_argument("--seed", type=int, default=0, help="random seed of sampling (default 0)")
     describe.add_argument("--json", action="store_true", help="print JSON with each token's log-probability")
+
+    demo = commands.add_parser("demo", help="the web demo: text -> image -> caption, and caption an upload")
+    _caption_arguments(demo)
+    demo.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    demo.add_argument("--port", type=int, default=7860, help="port (default 7860)")
+    demo.add_argument("--concurrency", type=int, default=1, help="requests on the model at once (default 1)")
 
     curves = commands.add_parser("plot", help="plot learning curves from training logs (JSON lines)")
     curves.add_argument(
@@ -255,6 +262,19 @@ def _run(args: argparse.Namespace) -> dict | None:
         Image.fromarray(tile(images, args.scale)).save(partial)
         partial.replace(args.out)
         print(f"{args.grid} image{'s' if args.grid > 1 else ''} of {args.prompt!r} saved to {args.out}")
+    elif args.command == "demo":
+        import importlib.util
+
+        from gats_mm.loop import Loop
+
+        if not 1 <= args.port <= 65535 or args.concurrency < 1:
+            raise ValueError("--port must lie in 1..65535 and --concurrency be >= 1")
+        if not APP.is_file():
+            raise ValueError(f"{APP}: the demo app is missing (it ships with a source checkout)")
+        spec = importlib.util.spec_from_file_location("gats_mm_demo_app", APP)
+        app = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(app)
+        app.serve(Loop.from_pretrained(args.checkpoint, args.vq), args.host, args.port, args.concurrency)
     elif args.command == "plot":
         from gats_mm.curves import plot, read_log
 
