@@ -15,11 +15,11 @@ import os
 
 os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")  # the demo never calls out
 
-import gradio as gr  # noqa: E402
-import numpy as np  # noqa: E402
+import gradio as gr
+import numpy as np
 
-from gats_mm.loop import MAX_ITERATIONS, MAX_SAMPLES, Loop, compare  # noqa: E402
-from gats_mm.text_to_image import DEFAULT_GUIDANCE, MAX_PROMPT_CHARACTERS, tile  # noqa: E402
+from gats_mm.loop import MAX_ITERATIONS, MAX_SAMPLES, Loop, compare
+from gats_mm.text_to_image import DEFAULT_GUIDANCE, MAX_PROMPT_CHARACTERS, tile
 
 EXAMPLES = [
     "An image of a red star in the top left corner.",
@@ -103,9 +103,7 @@ def build(loop: Loop) -> gr.Blocks:
         with gr.Tab("Text → image → caption"):
             with gr.Row():
                 with gr.Column():
-                    prompt = gr.Textbox(
-                        label="Prompt", value=EXAMPLES[0], max_length=MAX_PROMPT_CHARACTERS, lines=2
-                    )
+                    prompt = gr.Textbox(label="Prompt", value=EXAMPLES[0], max_length=MAX_PROMPT_CHARACTERS, lines=2)
                     gr.Examples(EXAMPLES, inputs=prompt, label="Examples")
                     with gr.Accordion("Controls", open=True):
                         iterations = gr.Slider(1, MAX_ITERATIONS, value=8, step=1, label="MaskGIT iterations")
@@ -134,15 +132,11 @@ def build(loop: Loop) -> gr.Blocks:
                     seen = gr.Image(label="What the model sees (64 x 64)", interactive=False)
                     written = gr.Textbox(label="Caption", interactive=False)
             describe = gr.Button("Caption", variant="primary")
-            describe.click(
-                handlers.caption_upload, upload, [seen, written], api_name="caption", concurrency_id="model"
-            )
+            describe.click(handlers.caption_upload, upload, [seen, written], api_name="caption", concurrency_id="model")
     return page
 
 
-def serve(
-    loop: Loop, host: str = "127.0.0.1", port: int = 7860, concurrency: int = 1, block: bool = True
-) -> gr.Blocks:
+def serve(loop: Loop, host: str = "127.0.0.1", port: int = 7860, concurrency: int = 1, block: bool = True) -> gr.Blocks:
     """Queue the page's requests (at most ``concurrency`` on the model at once) and serve it."""
     page = build(loop).queue(default_concurrency_limit=concurrency, max_size=64)
     page.launch(

@@ -46,7 +46,9 @@ async def _capture(ws_url: str, url: str, width: int, height: int, timeout: floa
 
         target = (await call("Target.createTarget", url="about:blank"))["targetId"]
         session = (await call("Target.attachToTarget", targetId=target, flatten=True))["sessionId"]
-        await call("Emulation.setDeviceMetricsOverride", session, width=width, height=height, deviceScaleFactor=1, mobile=False)
+        await call(
+            "Emulation.setDeviceMetricsOverride", session, width=width, height=height, deviceScaleFactor=1, mobile=False
+        )
         await call("Page.navigate", session, url=url)
         deadline = time.monotonic() + timeout
         while True:
@@ -66,7 +68,14 @@ def screenshot(url: str, out: Path, width: int = 1280, height: int = 960, timeou
         raise SystemExit("screenshot: chromium is not installed (Debian: apt-get install chromium)")
     with tempfile.TemporaryDirectory() as profile:
         process = subprocess.Popen(
-            [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--remote-debugging-port=0", f"--user-data-dir={profile}"],
+            [
+                chromium,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--remote-debugging-port=0",
+                f"--user-data-dir={profile}",
+            ],
             stderr=subprocess.PIPE,
             text=True,
         )

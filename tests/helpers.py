@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
+
+import numpy as np
 import torch
+from PIL import Image
 
 from gats_mm import GATS, Composite, Modality, Transformer
 
@@ -54,3 +59,50 @@ def agent_episode(batch: int, env_steps: int, text_len: int = 5, frame: int = 4,
         "action": torch.arange(first, first + env_steps).repeat_interleave(actions),
     }
     return inputs, steps
+
+
+def png_header_only(path, width, height):
+    """A PNG that declares width x height but holds one compressed row: what a decompression
+    bomb's header looks like, without allocating it here."""
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    idat = zlib.compress(b"\0" * (3 * width + 1))
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+    return path
+
+
+def written(path, data):
+    path.write_bytes(data)
+    return path
+
+
+def saved(path, image, **kwargs):
+    image.save(path, **kwargs)
+    return path
+
+
+def truncated_png(path):
+    """The first half of a valid 64 x 64 PNG."""
+    rng = np.random.default_rng(0)
+    whole = saved(path.with_name("whole.png"), Image.fromarray(rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)))
+    return written(path, whole.read_bytes()[: whole.stat().st_size // 2])
+
+
+# What a user may hand to `gats-mm caption` or the demo's upload (issue 6): name -> (build the
+# file in a folder, the message naming the problem, or None where it must be captioned).
+USER_FILES = {
+    "missing path": (lambda d: d / "missing.png", "no such file"),
+    "directory": (lambda d: d, "not a file"),
+    "zero-byte file": (lambda d: written(d / "empty.png", b""), "empty file"),
+    "truncated PNG": (lambda d: truncated_png(d / "cut.png"), "broken image file"),
+    "text file named .png": (lambda d: written(d / "notes.png", b"hello, not a picture"), "not an image"),
+    "20000x20000 PNG": (lambda d: png_header_only(d / "bomb.png", 20_000, 20_000), "refused"),
+    "16-bit greyscale PNG": (lambda d: saved(d / "g16.png", Image.fromarray(np.full((40, 30), 9e3, np.uint16))), None),
+    "RGBA PNG": (lambda d: saved(d / "rgba.png", Image.new("RGBA", (70, 70), (255, 0, 0, 128))), None),
+    "CMYK JPEG": (lambda d: saved(d / "cmyk.jpg", Image.new("CMYK", (80, 64), (0, 255, 255, 0)), format="JPEG"), None),
+    "1x1 image": (lambda d: saved(d / "dot.png", Image.new("RGB", (1, 1), (0, 0, 255))), None),
+    "palette PNG": (lambda d: saved(d / "palette.png", Image.new("P", (300, 200))), None),
+}
