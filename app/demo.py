@@ -112,7 +112,13 @@ def build(loop: Loop) -> gr.Blocks:
                         samples = gr.Slider(1, MAX_SAMPLES, value=1, step=1, label="Samples")
                     run = gr.Button("Generate", variant="primary")
                 with gr.Column():
-                    picture = gr.Image(label="Generated image", type="numpy", format="png", interactive=False)
+                    picture = gr.Image(
+                        label="Generated image",
+                        type="numpy",
+                        format="png",
+                        interactive=False,
+                        buttons=["download", "fullscreen"],
+                    )
                     caption = gr.Textbox(label="The model's caption of it", interactive=False, elem_id="caption")
                     verdict = gr.Markdown(label="Caption vs prompt")
                     again = gr.Button("Use the caption as the prompt")

@@ -16,8 +16,15 @@ APP = Path(__file__).resolve().parents[1] / "app" / "demo.py"
 DEFAULT_GUIDANCE = 3.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors on one line (and a pointer to ``--help``), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gats-mm", description="GATS: Gather-Attend-Scatter (Zolna et al., 2024).")
+    parser = _Parser(prog="gats-mm", description="GATS: Gather-Attend-Scatter (Zolna et al., 2024).")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     example = commands.add_parser("example", help="compose three components through GATS and print what it did")

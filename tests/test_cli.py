@@ -2,17 +2,60 @@ import subprocess
 import sys
 
 import pytest
+from helpers import USER_FILES
+from test_bimodal import tiny_bimodal
+
+from gats_mm.cli import _parser, main
 
 
 def gats_mm(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "gats_mm.cli", *args], capture_output=True, text=True)
 
 
-def test_help_lists_every_command():
+def _commands(parser, path=()):
+    """Every (sub)command path of the CLI and its argparse parser."""
+    for action in parser._subparsers._group_actions if parser._subparsers else ():
+        for name, sub in action.choices.items():
+            yield (*path, name), sub
+            yield from _commands(sub, (*path, name))
+
+
+def test_help_lists_every_command_with_one_line():
     result = gats_mm("--help")
     assert result.returncode == 0
-    for command in ("example", "data", "train", "eval"):
-        assert command in result.stdout
+    lines = result.stdout.splitlines()
+    top = [path[0] for path, _ in _commands(_parser()) if len(path) == 1]
+    assert {"example", "data", "train", "generate", "caption", "demo", "eval", "plot", "swap"} <= set(top)
+    for command in top:
+        described = [line for line in lines if line.split()[:1] == [command]]
+        assert len(described) == 1 and len(described[0].split()) > 2, command
+
+
+@pytest.mark.parametrize("path", [path for path, _ in _commands(_parser())], ids=" ".join)
+def test_every_command_has_help(path, capsys):
+    with pytest.raises(SystemExit) as done:
+        main([*path, "--help"])
+    assert done.value.code == 0 and f"usage: gats-mm {' '.join(path)}" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def bimodal_folder(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bimodal")
+    tiny_bimodal().save_pretrained(folder)
+    return folder
+
+
+@pytest.mark.parametrize("case", list(USER_FILES))
+def test_caption_captions_a_file_or_names_its_problem(case, bimodal_folder, tmp_path, capsys):
+    make, message = USER_FILES[case]
+    path = make(tmp_path)
+    code = main(["caption", str(path), "--checkpoint", str(bimodal_folder), "--max-tokens", "3"])
+    out, err = capsys.readouterr()
+    if message is None:
+        assert code == 0 and out.startswith("An image of") and not err
+    else:
+        assert code == 2 and not out
+        assert err.count("\n") == 1 and message in err and str(path) in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize(
@@ -32,6 +75,14 @@ def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path):
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and message in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    "args", [["train"], ["generate"], ["generate", "a", "-o", "x.png", "--steps", "many"], ["no-such-command"]]
+)
+def test_usage_errors_are_one_line_and_exit_2(args):
+    result = gats_mm(*args)
+    assert result.returncode == 2 and result.stderr.count("\n") == 1 and "--help" in result.stderr, result.stderr
 
 
 def test_missing_subcommand_exits_2():

@@ -21,6 +21,7 @@ from gats_mm.loop import Loop, compare
 from gats_mm.text_to_image import generate_images, tile
 
 PROMPT = "An image of a red star in the top left corner."
+HEADLESS = ["chromium", "--headless", "--no-sandbox", "--disable-gpu"]
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +149,7 @@ def test_the_page_renders_in_headless_chromium(tmp_path):
                 assert time.monotonic() < deadline, "the demo did not start within 180 s"
                 time.sleep(1)
         dom = subprocess.run(
-            ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=20000", "--dump-dom", url],
+            [*HEADLESS, "--virtual-time-budget=20000", "--dump-dom", url],
             capture_output=True,
             text=True,
             timeout=180,
