@@ -69,35 +69,43 @@ class Modality:
 
 @dataclass(frozen=True)
 class Memory:
-    """The last tokens of one stream that a GATS layer may still gather (streaming sessions).
+    """The tokens of one stream that a GATS layer may still gather, held as their keys and
+    values factored by :meth:`GATSLayer._factors`: a streaming session computes a token's once,
+    when it arrives, however many later steps gather it.
 
-    u: [B, S, d] projected activations p_m(x); steps: [B, S]; valid: [B, S] bool.
+    kv: [B, S, 2d]; inv_std: [B, S, N] (token x recency slot); steps, valid: [B, S]; slot: [N, 2d],
+    the recency slots' share of every key and value (one per layer and stream, not per token).
     """
 
-    u: Tensor
+    kv: Tensor
+    inv_std: Tensor
     steps: Tensor
     valid: Tensor
+    slot: Tensor
 
     def cat(self, other: Memory) -> Memory:
-        return Memory(*(torch.cat([a, b], dim=1) for a, b in zip(self.fields(), other.fields(), strict=True)))
+        tokens = (torch.cat([a, b], dim=1) for a, b in zip(self.tokens(), other.tokens(), strict=True))
+        return Memory(*tokens, self.slot)
 
-    def fields(self) -> tuple[Tensor, Tensor, Tensor]:
-        return self.u, self.steps, self.valid
+    def tokens(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The per-token fields, each [B, S, ...]."""
+        return self.kv, self.inv_std, self.steps, self.valid
 
     def last(self, n: int) -> Memory:
-        """The last ``n`` valid tokens of each sample, compacted to [B, n] (left-padded)."""
+        """The last ``n`` valid tokens of each sample, compacted to [B, n] (left-padded); as it is
+        when it holds no more than ``n`` tokens at all."""
+        if self.valid.shape[1] <= n:
+            return self
         b = self.valid.shape[0]
         from_end = torch.flip(torch.cumsum(torch.flip(self.valid.long(), [1]), dim=1), [1])  # 1 = newest
-        keep = self.valid & (from_end <= n)
-        slot = (n - from_end).clamp(min=0)
-        rows, cols = keep.nonzero(as_tuple=True)
-        u = self.u.new_zeros(b, n, self.u.shape[-1])
-        steps = self.steps.new_zeros(b, n)
-        valid = self.valid.new_zeros(b, n)
-        u[rows, slot[rows, cols]] = self.u[rows, cols]
-        steps[rows, slot[rows, cols]] = self.steps[rows, cols]
-        valid[rows, slot[rows, cols]] = True
-        return Memory(u, steps, valid)
+        rows, cols = (self.valid & (from_end <= n)).nonzero(as_tuple=True)
+        slots = (n - from_end)[rows, cols]
+        kept = []
+        for field in self.tokens():
+            out = field.new_zeros(b, n, *field.shape[2:])
+            out[rows, slots] = field[rows, cols]
+            kept.append(out)
+        return Memory(*kept, self.slot)
 
 
 def window_ends(steps: Tensor, valid: Tensor, query_steps: Tensor) -> tuple[Tensor, Tensor]:
@@ -228,35 +236,38 @@ class GATSLayer(nn.Module):
         if unknown:
             raise ValueError(f"GATS has no modality {sorted(unknown)}; it knows {list(self.modalities)}")
         drop = drop or {}
-        new = {}
+        u, new = {}, {}
         for name, x in xs.items():
             mod = self.modalities[name]
             if x.dim() != 3 or x.shape[-1] != mod.width:
                 raise ValueError(f"{name}: expected activations [B, T, {mod.width}], got {tuple(x.shape)}")
             lay = layouts[name]
-            new[name] = Memory(self.proj[name](x), lay.steps, _gatherable(lay.valid, drop.get(name)))
+            u[name] = self.proj[name](x)
+            kept = (memory or {}).get(name)
+            slot = kept.slot if kept is not None else self._slot(name)
+            new[name] = Memory(*self._factors(name, u[name]), lay.steps, _gatherable(lay.valid, drop.get(name)), slot)
         sources = {}
         for name in self.modalities:
             parts = [p for p in ((memory or {}).get(name), new.get(name)) if p is not None]
             if parts:
                 sources[name] = parts[0].cat(parts[1]) if len(parts) == 2 else parts[0]
-        keys_values = {name: self._keys_values(name, src.u) for name, src in sources.items()}
         out = dict(xs)
         for name, x in xs.items():
             if self.modalities[name].steered and x.shape[1] > 0:
-                out[name] = self._steer(name, x, new[name], sources, keys_values)
+                out[name] = self._steer(name, x, u[name], new[name], sources)
         if memory is None:
             return out, None
         return out, {name: src.last(self.modalities[name].context) for name, src in sources.items()}
 
-    def _keys_values(self, name: str, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _factors(self, name: str, u: Tensor) -> tuple[Tensor, Tensor]:
         """Keys and values of every (token, recency slot) pair of one stream, factored.
 
-        u: [B, S, d]. Returns kv_token [B, S, 2d], kv_slot [N, 2d] and inv_std [B, S, N] such that
-        key_value(LN1(u_t + e_j)) = inv_std[t, j] * (kv_token[t] + kv_slot[j]) + bias: the layer
-        norm of a sum, expanded exactly. The constant ``bias`` (:meth:`_value_bias`) is left out:
-        a key bias shifts every score of a query alike, which softmax ignores, and a value bias
-        comes out of the attention unchanged (its weights sum to 1), so it is added after it.
+        u: [B, S, d]. Returns kv [B, S, 2d] and inv_std [B, S, N] such that, with the stream's
+        :meth:`_slot` [N, 2d], key_value(LN1(u_t + e_j)) = inv_std[t, j] * (kv[t] + slot[j]) + bias:
+        the layer norm of a sum, expanded exactly. The constant ``bias`` (:meth:`_value_bias`) is
+        left out: a key bias shifts every score of a query alike, which softmax ignores, and a
+        value bias comes out of the attention unchanged (its weights sum to 1), so it is added
+        after it. Both depend on the token alone, so a session computes them once per token.
         """
         e = self.recency[name]
         d = u.shape[-1]
@@ -264,24 +275,30 @@ class GATSLayer(nn.Module):
         ec = e - e.mean(-1, keepdim=True)
         var = uc.pow(2).mean(-1, keepdim=True) + ec.pow(2).mean(-1) + 2 * (uc @ ec.T) / d
         inv_std = torch.rsqrt(var.clamp(min=0) + self.ln1.eps)
-        w = self.key_value.weight * self.ln1.weight  # [2d, d]: W diag(gamma)
-        return uc @ w.T, ec @ w.T, inv_std
+        return uc @ self._kv_weight().T, inv_std
+
+    def _slot(self, name: str) -> Tensor:
+        """[N, 2d]: the recency slots' share of the keys and values (see :meth:`_factors`)."""
+        e = self.recency[name]
+        return (e - e.mean(-1, keepdim=True)) @ self._kv_weight().T
+
+    def _kv_weight(self) -> Tensor:
+        """[2d, d]: W diag(gamma), the key/value projection with LN1's scale folded in."""
+        return self.key_value.weight * self.ln1.weight
 
     def _value_bias(self) -> Tensor:
         """[d]: the constant part of every value, W_v beta + b_v."""
         return (self.key_value.weight @ self.ln1.bias + self.key_value.bias)[self.width :]
 
     @staticmethod
-    def _gather(src: Memory, idx: Tensor, keys_values: tuple[Tensor, Tensor, Tensor]) -> Tensor:
-        """Keys and values [B, U, n, 2d] of a source's window slots idx [B, U, n] (``src`` and its
-        :meth:`_keys_values`)."""
-        kv_token, kv_slot, inv_std = keys_values
+    def _gather(src: Memory, idx: Tensor) -> Tensor:
+        """Keys and values [B, U, n, 2d] of a source's window slots idx [B, U, n]."""
         b, n = idx.shape[0], idx.shape[-1]
         token = idx + src.steps.shape[1] * torch.arange(b, device=idx.device)[:, None, None]  # into B * S
-        gathered = kv_token.flatten(0, 1).index_select(0, token.flatten()).view(*idx.shape, -1)
+        gathered = src.kv.flatten(0, 1).index_select(0, token.flatten()).view(*idx.shape, -1)
         slot = token * n + torch.arange(n, device=idx.device)  # into B * S * n
-        scale = inv_std.flatten().index_select(0, slot.flatten()).view(*idx.shape, 1)
-        return scale * (gathered + kv_slot)
+        scale = src.inv_std.flatten().index_select(0, slot.flatten()).view(*idx.shape, 1)
+        return scale * (gathered + src.slot)
 
     def _attend(self, q: Tensor, blocks: list[tuple[Tensor, Tensor]]) -> Tensor:
         """Queries q [B, U, L, d] of each unit attend to the keys and values of every source's
@@ -324,11 +341,12 @@ class GATSLayer(nn.Module):
         self,
         name: str,
         x: Tensor,
+        u: Tensor,
         query: Memory,
         sources: Mapping[str, Memory],
-        keys_values: Mapping[str, tuple[Tensor, Tensor, Tensor]],
     ) -> Tensor:
-        """Update the new tokens x [B, T, D] of steered stream ``name`` (the tail of its source).
+        """Update the new tokens x [B, T, D] of steered stream ``name`` (the tail of its source),
+        whose projections are u [B, T, d] and whose factored keys are ``query``.
 
         Queries of one step share one gathered set, so keys and values are built once per
         *unit* (a run of same-step queries, cut into pieces of at most ``L`` queries) and each
@@ -345,7 +363,7 @@ class GATSLayer(nn.Module):
                 continue  # no query of this call can see the source (e.g. text before the image)
             if idx.shape[1] > 1 and bool((idx == idx[:, :1]).all() and (ok == ok[:, :1]).all()):
                 idx, ok = idx[:, :1], ok[:, :1]  # every unit gathers the same window: build it once
-            blocks.append((self._gather(src, idx, keys_values[m]), ok))
+            blocks.append((self._gather(src, idx), ok))
         if not blocks:
             return x  # nothing gatherable: every query is padding
 
@@ -356,7 +374,7 @@ class GATSLayer(nn.Module):
         recency = window_ends(src.steps, src.valid, query.steps)[0] - 1 - rank
         selected = query.valid & (recency < n_self)
 
-        h = query.u + self.recency[name][recency.clamp(0, n_self - 1)]
+        h = u + self.recency[name][recency.clamp(0, n_self - 1)]
         rows = torch.arange(b, device=x.device)[:, None].expand_as(unit)
         q = self.query(self.ln1(h))
         q = q.new_zeros(b, unit_steps.shape[1], length, q.shape[-1]).index_put((rows, unit, place), q)

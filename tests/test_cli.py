@@ -5,7 +5,7 @@ import pytest
 from helpers import USER_FILES
 from test_bimodal import tiny_bimodal
 
-from gats_mm.cli import _parser, main
+from gats_mm.cli import DEFAULT_VIT, _parser, main
 
 
 def gats_mm(*args: str) -> subprocess.CompletedProcess:
@@ -67,6 +67,8 @@ def test_caption_captions_a_file_or_names_its_problem(case, bimodal_folder, tmp_
         (["train", "bimodal", "--data", "no/such/folder", "--val-data", "no/such/folder"], "not a dataset folder"),
         (["generate", "a red cube", "-o", "x.png", "--checkpoint", "no/such/folder"], "not a checkpoint folder"),
         (["eval", "detector", "--n", "0"], "--n"),
+        (["demo", "--checkpoint", "no/such/folder"], "not a checkpoint folder"),
+        (["demo", "--checkpoint", str(DEFAULT_VIT)], "needs a bimodal checkpoint"),
         (["data", "corpus", "--out", "x.txt", "--n", "0"], "--n"),
     ],
 )

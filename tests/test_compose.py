@@ -210,7 +210,7 @@ def test_session_caches_are_bounded():
     # A query at step t sees its own step and the previous context - 1: that is what stays cached.
     assert sizes[-1] == sizes[10] == {"text": 5, "image": (2 - 1) * 4, "action": (3 - 1) * 2}
     for layer_memory in session.memory:
-        assert {n: m.u.shape[1] for n, m in layer_memory.items()} == {"text": 4, "image": 6, "action": 3}
+        assert {n: m.kv.shape[1] for n, m in layer_memory.items()} == {"text": 4, "image": 6, "action": 3}
 
 
 @pytest.mark.parametrize("side", ["right", "left"])

@@ -116,7 +116,7 @@ def test_served_app_generates_captions_loops_and_survives_bad_uploads(app, loop,
             client.predict(handle_file(str(text)), api_name="/caption")
         huge = tmp_path / "huge.png"
         huge.write_bytes(b"\0" * (11 * 2**20))
-        with pytest.raises(Exception):  # noqa: B017 (refused by the upload route, before any handler)
+        with pytest.raises(ValueError, match="exceeds the maximum file size"):  # the page's own limit
             client.predict(handle_file(str(huge)), api_name="/caption")
         good = saved(tmp_path / "good.png", Image.new("RGB", (100, 80), (200, 30, 30)))
         seen, written = client.predict(handle_file(str(good)), api_name="/caption")
