@@ -12,6 +12,7 @@ handlers only. Run it with ``gats-mm demo`` (or ``python app/demo.py``, the same
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")  # the demo never calls out
 
@@ -27,6 +28,7 @@ EXAMPLES = [
     "An image of a green moon at the bottom right.",
     "An image of a yellow heart in the top right corner and a purple triangle in the bottom left corner.",
 ]
+EXAMPLE_IMAGES = sorted(str(path) for path in (Path(__file__).parent / "examples").glob("*.png"))  # test renders
 SCALE = 4  # each 64px image shown 4x, nearest neighbour
 MAX_UPLOAD = "10mb"
 
@@ -137,6 +139,7 @@ def build(loop: Loop) -> gr.Blocks:
                 with gr.Column():
                     seen = gr.Image(label="What the model sees (64 x 64)", interactive=False)
                     written = gr.Textbox(label="Caption", interactive=False)
+            gr.Examples(EXAMPLE_IMAGES, inputs=upload, label="Renders of held-out test scenes")
             describe = gr.Button("Caption", variant="primary")
             describe.click(handlers.caption_upload, upload, [seen, written], api_name="caption", concurrency_id="model")
     return page

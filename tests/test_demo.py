@@ -17,6 +17,7 @@ from helpers import USER_FILES, saved
 from PIL import Image
 
 from gats_mm.cli import APP, DEFAULT_BIMODAL, DEFAULT_VQ
+from gats_mm.evaluate.caption import read
 from gats_mm.loop import Loop, compare
 from gats_mm.text_to_image import generate_images, tile
 
@@ -94,6 +95,17 @@ def test_uploads_are_captioned_or_refused_by_name(app, loop, tmp_path, case):
         with pytest.raises(gr.Error, match=message) as error:
             handlers.caption_upload(str(path))
         assert str(tmp_path) not in str(error.value)  # the server's paths stay on the server
+
+
+def test_the_shipped_example_images_get_captions_the_parser_accepts(app):
+    """`gats-mm caption` on the renders the demo offers prints a caption of the world's grammar."""
+    assert len(app.EXAMPLE_IMAGES) == 3
+    result = subprocess.run(
+        [sys.executable, "-m", "gats_mm.cli", "caption", *app.EXAMPLE_IMAGES], capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr
+    captions = [line.split(": ", 1)[1] for line in result.stdout.splitlines()]
+    assert len(captions) == 3 and all(read(c) is not None for c in captions), captions
 
 
 def test_the_loop_button_needs_a_caption(app, loop):
