@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -28,17 +29,26 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(model: nn.Module, config: dict, directory: str | Path) -> Path:
     """Write ``config`` and ``model.state_dict()`` to ``directory`` atomically."""
+
+    def write(folder: Path) -> None:
+        (folder / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(folder / WEIGHTS))
+
+    return write_atomically(directory, write)
+
+
+def write_atomically(directory: str | Path, write: Callable[[Path], None]) -> Path:
+    """Make the folder ``directory`` with ``write(folder)`` so that it appears whole or not at
+    all: written under a temporary name beside it, every file fsynced, then renamed over it."""
     directory = Path(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
     try:
-        (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-        tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        save_file(tensors, str(tmp / WEIGHTS))
-        for name in (CONFIG, WEIGHTS):
-            with open(tmp / name, "rb") as f:
+        write(tmp)
+        for path in tmp.iterdir():
+            with open(path, "rb") as f:
                 os.fsync(f.fileno())
-            os.chmod(tmp / name, 0o644)
+            os.chmod(path, 0o644)
         os.chmod(tmp, 0o755)  # mkdtemp makes it private; a checkpoint is an ordinary folder
         if directory.exists():
             shutil.rmtree(directory)

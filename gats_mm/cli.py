@@ -62,6 +62,11 @@ def _parser() -> argparse.ArgumentParser:
     lm.add_argument("--texts", type=int, default=50_000, help="training texts (default 50000)")
     lm.add_argument("--log", type=Path, default=Path("runs/lm/log.jsonl"), help="JSON-lines log (default %(default)s)")
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
+    lm.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run logged at --log from its last saved state (in LOG.states/)",
+    )
     vq = train.add_parser("vq", help="the VQ image tokenizer")
     vq.add_argument("--data", type=Path, required=True, help="a dataset folder from `gats-mm data build`")
     vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
@@ -71,6 +76,11 @@ def _parser() -> argparse.ArgumentParser:
     vq.add_argument("--grid", type=int, choices=(8, 16), default=16, help="codes per side of a 64px image (default 16)")
     vq.add_argument(
         "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
+    )
+    vq.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run logged at --log from its last saved state (in LOG.states/)",
     )
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
     _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1600, gats_width=64)
@@ -164,6 +174,11 @@ def _text_image_training_arguments(
     parser.add_argument("--gats-depth", type=int, default=2, help="GATS layers (default 2)")
     log = Path("runs") / stage / "log.jsonl"
     parser.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run logged at --log from its last saved state (in LOG.states/)",
+    )
 
 
 def _caption_arguments(parser: argparse.ArgumentParser) -> None:
@@ -229,7 +244,7 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "lm":
         from gats_mm.train.lm import train_lm
 
-        return train_lm(args.out, args.steps, args.seed, args.texts, log=args.log)[1]
+        return train_lm(args.out, args.steps, args.seed, args.texts, log=args.log, resume=args.resume)[1]
     elif args.command == "train" and args.action == "vit":
         from gats_mm.train.vit import train_vit
 
@@ -247,13 +262,17 @@ def _run(args: argparse.Namespace) -> dict | None:
             vision={"width": args.width, "depth": args.depth},
             gats={"width": args.gats_width, "depth": args.gats_depth},
             log=args.log,
+            resume=args.resume,
         )
         print(f"ViT saved in {args.out}; log in {args.log}")
     elif args.command == "train" and args.action == "vq":
         from gats_mm.train.vq import train_vq
         from gats_mm.vq import GRIDS
 
-        train_vq(args.data, args.out, args.steps, args.seed, args.batch_size, config=GRIDS[args.grid], log=args.log)
+        config = GRIDS[args.grid]
+        train_vq(
+            args.data, args.out, args.steps, args.seed, args.batch_size, config=config, log=args.log, resume=args.resume
+        )
         print(f"tokenizer saved in {args.out}; log in {args.log}")
     elif args.command == "generate":
         from PIL import Image
@@ -345,6 +364,7 @@ def _run(args: argparse.Namespace) -> dict | None:
             caption_weight=args.caption_weight,
             gats={"width": args.gats_width, "depth": args.gats_depth, "heads": args.gats_heads},
             log=args.log,
+            resume=args.resume,
         )
         print(f"bimodal model saved in {args.out}; log in {args.log}")
     elif args.command == "eval" and args.action == "t2i":

@@ -60,6 +60,7 @@ def train_bimodal(
     log_every: int = 25,
     save_every: int = 100,
     log: str | Path = "runs/bimodal/log.jsonl",
+    resume: bool = False,
     progress: bool = True,
 ) -> Bimodal:
     """Swap the GATS of the ViT at ``vision`` (its LM from ``lm``, default the one it names) for
@@ -85,5 +86,5 @@ def train_bimodal(
     return fit(
         model, out, losses, validate, train_data, rng,
         steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, caption_drop=caption_drop,
-        log=log, log_every=log_every, save_every=save_every, progress=progress,
+        log=log, log_every=log_every, save_every=save_every, progress=progress, resume=resume,
     )  # fmt: skip

@@ -9,18 +9,18 @@ held-out colour x shape combinations). One JSON line per ``log_every`` steps goe
 
 from __future__ import annotations
 
-import json
+import functools
 import math
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from gats_mm.language_model import next_token_loss, tied_logits
 from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.train.optim import optimizer_step, warmup_cosine
+from gats_mm.train.run import Run
 from gats_mm.transformer import Transformer
 from gats_mm.world.language import corpus
 
@@ -51,10 +51,13 @@ def train_lm(
     heads: int = 4,
     held_out: int = 2000,
     log_every: int = 100,
+    save_every: int = 250,
     log: str | Path = "runs/lm/log.jsonl",
+    resume: bool = False,
     progress: bool = True,
 ) -> tuple[Transformer, dict]:
-    """Train, save the model in ``out`` and return it with its held-out figures."""
+    """Train, save the model in ``out`` and return it with its held-out figures; ``resume``
+    continues the run logged at ``log`` from its last saved state (:class:`Run`)."""
     if steps < 1 or batch_size < 1 or texts < 1:
         raise ValueError("--steps, --batch-size and --texts must be >= 1")
     torch.manual_seed(seed)
@@ -64,29 +67,28 @@ def train_lm(
     model = Transformer(vocab_size=load_tokenizer().get_vocab_size(), width=width, depth=depth, heads=heads)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = warmup_cosine(optimizer, 100, steps)
-    log = Path(log)
-    log.parent.mkdir(parents=True, exist_ok=True)
-    start, window = time.perf_counter(), 0.0
-    with open(log, "w") as log_file:
-        for step in tqdm(range(1, steps + 1), disable=not progress, unit="step"):
-            batch = torch.from_numpy(rng.integers(len(ids), size=batch_size))
-            x, m = ids[batch], mask[batch]
-            loss = next_token_loss(tied_logits(model, model(x, mask=m)), x, m)
-            optimizer_step(loss, optimizer, schedule, step)
-            window += loss.item()
-            if step % log_every == 0 or step == steps:
-                record = {
+    save = functools.partial(model.save_pretrained, out)
+    run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
+    start, window = time.perf_counter(), run.extra.get("window", 0.0)
+    for step in run:
+        batch = torch.from_numpy(rng.integers(len(ids), size=batch_size))
+        x, m = ids[batch], mask[batch]
+        loss = next_token_loss(tied_logits(model, model(x, mask=m)), x, m)
+        optimizer_step(loss, optimizer, schedule, step)
+        window += loss.item()
+        if step % log_every == 0 or step == steps:
+            run.record(
+                {
                     "step": step,
                     "loss": window / (log_every if step % log_every == 0 else step % log_every),
                     "val_perplexity": perplexity(model, *val),
                     "lr": schedule.get_last_lr()[0],
                     "seconds": time.perf_counter() - start,
                 }
-                log_file.write(json.dumps(record) + "\n")
-                log_file.flush()
-                window = 0.0
+            )
+            window = 0.0
+        run.end_of(step, {"window": window})
     model.eval()
     results = {"val_perplexity": perplexity(model, *val), "test_perplexity": perplexity(model, *test)}
     results |= {"steps": steps, "seed": seed, "texts": texts, "held_out_texts": held_out}
-    model.save_pretrained(out)
     return model, results

@@ -11,8 +11,8 @@ The loop logs one JSON line per ``log_every`` steps and saves atomically every `
 
 from __future__ import annotations
 
+import functools
 import hashlib
-import json
 import os
 import time
 from collections.abc import Callable
@@ -28,6 +28,7 @@ from tqdm import tqdm
 from gats_mm.maskgit import mask_tokens, maskgit_loss
 from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.train.optim import optimizer_step, warmup_cosine
+from gats_mm.train.run import Run
 from gats_mm.vit import MASK_CODE, ViT
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
 from gats_mm.vq import VQTokenizer
@@ -159,11 +160,13 @@ def fit(
     log_every: int,
     save_every: int,
     progress: bool,
+    resume: bool = False,
 ) -> ViT:
     """Adam on ``model``'s trainable parameters, warm-up and cosine decay, minimising
     ``losses(batch)["loss"]``; every ``log_every`` steps one JSON line with the window's mean of
     each loss, ``validate()``'s figures, the learning rate and throughput. Saves ``model`` to
-    ``out`` every ``save_every`` steps and at the end."""
+    ``out`` (and the run's state, :class:`Run`) every ``save_every`` steps and at the end;
+    ``resume`` continues from the last saved state."""
     if steps < 1 or batch_size < 1:
         raise ValueError("--steps and --batch-size must be >= 1")
     if not 0 <= caption_drop <= 1:
@@ -172,27 +175,24 @@ def fit(
     optimizer = torch.optim.Adam(trained, lr=lr)
     schedule = warmup_cosine(optimizer, warmup, steps)
     tokenizer = load_tokenizer()
-    log = Path(log)
-    log.parent.mkdir(parents=True, exist_ok=True)
-    start, window = time.perf_counter(), {}
-    with open(log, "w") as log_file:
-        for step in tqdm(range(1, steps + 1), disable=not progress, unit="step"):
-            parts = losses(sample(*data, rng, batch_size, tokenizer, caption_drop))
-            optimizer_step(parts["loss"], optimizer, schedule, step)
-            for name, value in parts.items():
-                window[name] = window.get(name, 0.0) + value.item()
-            if step % log_every == 0 or step == steps:
-                n = log_every if step % log_every == 0 else step % log_every
-                elapsed = time.perf_counter() - start
-                record = {"step": step, **{k: v / n for k, v in window.items()}, **validate()}
-                record |= {
-                    "lr": schedule.get_last_lr()[0],
-                    "seconds": elapsed,
-                    "images_per_s": step * batch_size / elapsed,
-                }
-                log_file.write(json.dumps(record) + "\n")
-                log_file.flush()
-                window = {}
-            if step % save_every == 0 or step == steps:
-                model.save_pretrained(out)
+    save = functools.partial(model.save_pretrained, out)
+    run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
+    start, window = time.perf_counter(), run.extra.get("window", {})
+    for step in run:
+        parts = losses(sample(*data, rng, batch_size, tokenizer, caption_drop))
+        optimizer_step(parts["loss"], optimizer, schedule, step)
+        for name, value in parts.items():
+            window[name] = window.get(name, 0.0) + value.item()
+        if step % log_every == 0 or step == steps:
+            n = log_every if step % log_every == 0 else step % log_every
+            elapsed = time.perf_counter() - start
+            record = {"step": step, **{k: v / n for k, v in window.items()}, **validate()}
+            record |= {
+                "lr": schedule.get_last_lr()[0],
+                "seconds": elapsed,
+                "images_per_s": (step - run.first + 1) * batch_size / elapsed,
+            }
+            run.record(record)
+            window = {}
+        run.end_of(step, {"window": window})
     return model.eval()

@@ -41,6 +41,7 @@ def train_vit(
     log_every: int = 50,
     save_every: int = 250,
     log: str | Path = "runs/vit/log.jsonl",
+    resume: bool = False,
     progress: bool = True,
 ) -> ViT:
     """Train the vision model and a GATS from scratch against the frozen LM at ``lm``; save the
@@ -67,5 +68,5 @@ def train_vit(
     return fit(
         vit, out, losses, validate, (codes, scenes), rng,
         steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, caption_drop=caption_drop,
-        log=log, log_every=log_every, save_every=save_every, progress=progress,
+        log=log, log_every=log_every, save_every=save_every, progress=progress, resume=resume,
     )  # fmt: skip

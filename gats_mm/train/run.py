@@ -1,0 +1,104 @@
+"""The bookkeeping every recipe's loop shares: exact resume, the JSON-lines log, periodic saves
+and the progress bar (issue 8).
+
+A recipe builds its model, optimiser, schedule and batch generator from the seed as if starting
+afresh, then hands them to :class:`Run`. With ``resume`` the newest intact state
+(:mod:`gats_mm.train.state`) is restored into them, the log is cut back to that step, and the
+loop continues from the next step: the run ends with exactly the weights an uninterrupted run of
+the same seed reaches. States live in ``<log>.states/`` (``runs/vit/log.states/`` by default),
+never in the checkpoint folder, which holds only ``config.json`` and ``model.safetensors``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from gats_mm.train.state import load_latest, save_state
+
+
+class Run:
+    """One run of ``steps`` optimiser steps.
+
+    Args:
+        model: the module whose ``state_dict`` holds everything trained.
+        optimizer, schedule: as built for a fresh run.
+        rng: the numpy generator that draws the batches (the data position).
+        log: the JSON-lines log; its states folder is ``<log>.states``.
+        resume: restore the newest intact state first (a fresh start if there is none).
+        save_every: save the checkpoint (``save``) and the run's state every this many steps
+            and at the end. keep: how many states to keep.
+    """
+
+    def __init__(
+        self,
+        steps: int,
+        model: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        schedule: torch.optim.lr_scheduler.LRScheduler,
+        rng: np.random.Generator,
+        log: str | Path,
+        save: Callable[[], object],
+        resume: bool = False,
+        save_every: int = 250,
+        keep: int = 3,
+        progress: bool = True,
+    ):
+        if save_every < 1:
+            raise ValueError("save_every must be >= 1")
+        self.steps, self.save_every, self.keep, self.progress = steps, save_every, keep, progress
+        self.model, self.optimizer, self.schedule, self.rng, self.save = model, optimizer, schedule, rng, save
+        self.log = Path(log)
+        self.states = self.log.with_name(self.log.name + ".states")
+        self.done, self.extra = 0, {}  # steps already run (restored), the recipe's saved counters
+        if resume:
+            restored = load_latest(self.states, model, optimizer, schedule, rng)
+            if restored is None:
+                print(f"resume: no saved state in {self.states}; starting from step 0", file=sys.stderr)
+            else:
+                self.done, self.extra = restored
+                if self.done >= steps:
+                    raise ValueError(f"{self.states}: the run already reached step {self.done} of {steps}")
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        kept = [line for line in self._logged() if json.loads(line)["step"] <= self.done] if self.done else []
+        self._file = open(self.log, "w")  # noqa: SIM115 (closed when the loop ends)
+        self._file.writelines(kept)
+        self._file.flush()
+
+    @property
+    def first(self) -> int:
+        """The first step this process runs."""
+        return self.done + 1
+
+    def __iter__(self) -> Iterator[int]:
+        """The steps still to run, 1-based, with a progress bar; the log closes at the end."""
+        steps = range(self.done + 1, self.steps + 1)
+        try:
+            yield from tqdm(steps, initial=self.done, total=self.steps, unit="step") if self.progress else steps
+        finally:
+            self._file.close()
+
+    def record(self, record: dict) -> None:
+        """Append one JSON line to the log."""
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+
+    def end_of(self, step: int, extra: dict | None = None) -> None:
+        """Call after each optimiser step: saves on schedule. ``extra`` (JSON) is what the recipe
+        needs back on resume (e.g. a log window's running sums)."""
+        if step % self.save_every == 0 or step == self.steps:
+            self.save()
+            save_state(self.states, step, self.model, self.optimizer, self.schedule, self.rng, extra, self.keep)
+
+    def _logged(self) -> list[str]:
+        try:
+            return [line for line in self.log.read_text().splitlines(keepends=True) if line.strip()]
+        except FileNotFoundError:
+            return []

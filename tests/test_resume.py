@@ -1,0 +1,97 @@
+"""Exact resume (issue 8): run state saved atomically, verified on load, and a run killed with
+SIGKILL that resumes to the very weights of an uninterrupted run."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from gats_mm.train.optim import warmup_cosine
+from gats_mm.train.state import load_latest, save_state
+
+LM_RUN = """
+import sys
+from gats_mm.train.lm import train_lm
+out, log, resume = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
+train_lm(out, steps=40, texts=300, batch_size=8, width=32, depth=1, heads=2, held_out=20,
+         log_every=4, save_every=6, log=log, resume=resume, progress=False)
+"""
+
+
+def lm_run(tmp_path, name, resume=False):
+    return subprocess.Popen(
+        [sys.executable, "-c", LM_RUN, str(tmp_path / name), str(tmp_path / f"{name}.jsonl"), "1" if resume else "0"]
+    )
+
+
+def test_a_run_killed_with_sigkill_resumes_to_the_same_weights(tmp_path):
+    assert lm_run(tmp_path, "whole").wait() == 0
+    killed = lm_run(tmp_path, "killed")
+    states = tmp_path / "killed.jsonl.states"
+    deadline = time.monotonic() + 300
+    while not (states / "state-00000018").is_dir():  # killed mid-run, after at least three saves
+        assert killed.poll() is None and time.monotonic() < deadline, "the run ended before it was killed"
+        time.sleep(0.05)
+    os.kill(killed.pid, signal.SIGKILL)
+    killed.wait()
+    assert lm_run(tmp_path, "killed", resume=True).wait() == 0
+    whole, resumed = (load_file(tmp_path / name / "model.safetensors") for name in ("whole", "killed"))
+    assert whole.keys() == resumed.keys() and all(torch.equal(whole[k], resumed[k]) for k in whole)
+    logs = [
+        [json.loads(line) for line in (tmp_path / f"{n}.jsonl").read_text().splitlines()] for n in ("whole", "killed")
+    ]
+    assert [r["step"] for r in logs[1]] == [r["step"] for r in logs[0]]
+    assert [r["loss"] for r in logs[1]] == [r["loss"] for r in logs[0]]
+    assert len(list(states.iterdir())) == 3  # the last three kept
+
+
+def tiny_run(seed=0):
+    torch.manual_seed(seed)
+    model = torch.nn.Linear(3, 2)
+    optimizer = torch.optim.Adam(model.parameters(), lr=0.1)
+    return model, optimizer, warmup_cosine(optimizer, 2, 10), np.random.default_rng(seed)
+
+
+def train_steps(model, optimizer, schedule, rng, n):
+    for _ in range(n):
+        x = torch.from_numpy(rng.standard_normal((4, 3)).astype(np.float32)) + torch.randn(4, 3)
+        optimizer.zero_grad()
+        model(x).pow(2).sum().backward()
+        optimizer.step()
+        schedule.step()
+
+
+def test_state_round_trip_continues_exactly(tmp_path):
+    a = tiny_run()
+    train_steps(*a, 3)
+    save_state(tmp_path, 3, *a, extra={"window": 1.5})
+    train_steps(*a, 4)
+    b = tiny_run(seed=1)  # other weights, other random streams: all replaced on load
+    assert load_latest(tmp_path, *b) == (3, {"window": 1.5})
+    train_steps(*b, 4)
+    assert torch.equal(a[0].weight, b[0].weight) and torch.equal(a[0].bias, b[0].bias)
+    assert a[2].get_last_lr() == b[2].get_last_lr()
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "delete"])
+def test_a_broken_state_is_named_and_the_one_before_is_used(tmp_path, capsys, damage):
+    run = tiny_run()
+    save_state(tmp_path, 1, *run)
+    train_steps(*run, 1)
+    newest = save_state(tmp_path, 2, *run) / "optimizer.safetensors"
+    data = newest.read_bytes()
+    if damage == "truncate":
+        newest.write_bytes(data[: len(data) // 2])
+    elif damage == "flip":
+        newest.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    else:
+        newest.unlink()
+    assert load_latest(tmp_path, *tiny_run())[0] == 1
+    assert str(newest) in capsys.readouterr().err
