@@ -95,3 +95,42 @@ def test_a_broken_state_is_named_and_the_one_before_is_used(tmp_path, capsys, da
         newest.unlink()
     assert load_latest(tmp_path, *tiny_run())[0] == 1
     assert str(newest) in capsys.readouterr().err
+
+
+def test_an_interrupted_bimodal_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
+    """The text-image loop (``fit``, both passes): a run stopped after step 5 and resumed from
+    its state at step 4 matches the uninterrupted run, weights and log."""
+    from test_bimodal import tiny_vit
+
+    import gats_mm.train.text_image as text_image
+    from gats_mm.train.bimodal import train_bimodal
+    from gats_mm.world.dataset import build
+
+    build(tmp_path / "train", 24, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
+    tiny_vit().save_pretrained(tmp_path / "vit")
+
+    def run(name, resume=False):
+        return train_bimodal(
+            tmp_path / "train", tmp_path / "val", tmp_path / name, tmp_path / "vit",
+            steps=8, batch_size=4, warmup=2, gats={"width": 16, "heads": 2}, val_images=8,
+            log_every=2, save_every=4, log=tmp_path / f"{name}.jsonl", resume=resume, progress=False,
+        )  # fmt: skip
+
+    run("whole")
+    step = text_image.optimizer_step
+
+    def crash_at_6(loss, optimizer, schedule, at):
+        if at == 6:
+            raise KeyboardInterrupt
+        step(loss, optimizer, schedule, at)
+
+    monkeypatch.setattr(text_image, "optimizer_step", crash_at_6)
+    with pytest.raises(KeyboardInterrupt):
+        run("stopped")
+    monkeypatch.setattr(text_image, "optimizer_step", step)
+    run("stopped", resume=True)
+    whole, resumed = (load_file(tmp_path / name / "model.safetensors") for name in ("whole", "stopped"))
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
+    logs = [[json.loads(line)["loss"] for line in (tmp_path / f"{n}.jsonl").open()] for n in ("whole", "stopped")]
+    assert len(logs[0]) == 4 and logs[0] == logs[1]
