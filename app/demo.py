@@ -26,7 +26,7 @@ EXAMPLES = [
     "An image of a red star in the top left corner.",
     "An image of a blue cube in the center.",
     "An image of a green moon at the bottom right.",
-    "An image of a yellow heart in the top right corner and a purple triangle in the bottom left corner.",
+    "An image of a yellow star in the top right corner and a purple triangle in the bottom left corner.",
 ]
 EXAMPLE_IMAGES = sorted(str(path) for path in (Path(__file__).parent / "examples").glob("*.png"))  # test renders
 SCALE = 4  # each 64px image shown 4x, nearest neighbour

@@ -61,6 +61,10 @@ def test_generation_streams_each_iteration_then_captions(app, loop):
     assert np.array_equal(again[0], picture) and again[1] == caption  # same seed, same loop
 
 
+def test_the_example_prompts_are_in_the_grammar(app):
+    assert all(read(prompt) is not None for prompt in app.EXAMPLES)
+
+
 def test_caption_and_prompt_are_compared_as_parsed_scenes():
     assert compare(PROMPT, "an image of a red star at the top left.").matches
     assert compare(PROMPT, "An image of a red star in the bottom left corner.").matches is False
