@@ -83,19 +83,19 @@ def _parser() -> argparse.ArgumentParser:
         help="continue the run logged at --log from its last saved state (in LOG.states/)",
     )
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
-    _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1600, gats_width=64)
+    _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1600)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
-    vit.add_argument("--width", type=int, default=128, help="vision model width (default 128)")
-    vit.add_argument("--depth", type=int, default=4, help="vision model blocks (default 4)")
+    vit.add_argument("--width", type=int, default=None, help="vision model width (default: the preset's)")
+    vit.add_argument("--depth", type=int, default=None, help="vision model blocks (default: the preset's)")
     bimodal = train.add_parser(
         "bimodal", help="the GATS swap: a new GATS over the frozen LM and vision model, two passes"
     )
-    _text_image_training_arguments(bimodal, "bimodal", DEFAULT_BIMODAL, 400, gats_width=128)
+    _text_image_training_arguments(bimodal, "bimodal", DEFAULT_BIMODAL, 400)
     bimodal.add_argument("--vision", type=Path, default=DEFAULT_VIT, help=f"the pretrained ViT (default {DEFAULT_VIT})")
     bimodal.add_argument("--lm", type=Path, default=None, help="the frozen LM (default: the one the ViT names)")
     bimodal.add_argument("--maskgit-weight", type=float, default=1.0, help="weight of the text->image loss (default 1)")
     bimodal.add_argument("--caption-weight", type=float, default=1.0, help="weight of the image->text loss (default 1)")
-    bimodal.add_argument("--gats-heads", type=int, default=8, help="GATS attention heads (default 8)")
+    bimodal.add_argument("--gats-heads", type=int, default=None, help="GATS attention heads (default: the preset's)")
 
     generate = commands.add_parser("generate", help="text to image: MaskGIT decoding through GATS, saved as a PNG")
     generate.add_argument("prompt", help='e.g. "An image of a red star in the top left corner."')
@@ -155,9 +155,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _text_image_training_arguments(
-    parser: argparse.ArgumentParser, stage: str, out: Path, steps: int, gats_width: int
-) -> None:
+def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, out: Path, steps: int) -> None:
     """The flags ``train vit`` and ``train bimodal`` share."""
     parser.add_argument("--data", type=Path, required=True, help="training dataset folder (`gats-mm data build`)")
     parser.add_argument(
@@ -170,8 +168,11 @@ def _text_image_training_arguments(
     parser.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
     parser.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
-    parser.add_argument("--gats-width", type=int, default=gats_width, help=f"GATS width (default {gats_width})")
-    parser.add_argument("--gats-depth", type=int, default=2, help="GATS layers (default 2)")
+    parser.add_argument(
+        "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
+    )
+    parser.add_argument("--gats-width", type=int, default=None, help="GATS width (default: the preset's)")
+    parser.add_argument("--gats-depth", type=int, default=None, help="GATS layers (default: the preset's)")
     log = Path("runs") / stage / "log.jsonl"
     parser.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
     parser.add_argument(
@@ -179,6 +180,13 @@ def _text_image_training_arguments(
         action="store_true",
         help="continue the run logged at --log from its last saved state (in LOG.states/)",
     )
+
+
+def _sized(name: str, part: str, **given: int | None) -> dict:
+    """Preset ``name``'s sizes of ``part``, with the flags a user gave instead."""
+    from gats_mm.presets import preset
+
+    return preset(name, part) | {k: v for k, v in given.items() if v is not None}
 
 
 def _caption_arguments(parser: argparse.ArgumentParser) -> None:
@@ -244,7 +252,8 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "lm":
         from gats_mm.train.lm import train_lm
 
-        return train_lm(args.out, args.steps, args.seed, args.texts, log=args.log, resume=args.resume)[1]
+        sizes = _sized(args.preset, "lm")
+        return train_lm(args.out, args.steps, args.seed, args.texts, log=args.log, resume=args.resume, **sizes)[1]
     elif args.command == "train" and args.action == "vit":
         from gats_mm.train.vit import train_vit
 
@@ -259,8 +268,8 @@ def _run(args: argparse.Namespace) -> dict | None:
             args.batch_size,
             args.lr,
             caption_drop=args.caption_drop,
-            vision={"width": args.width, "depth": args.depth},
-            gats={"width": args.gats_width, "depth": args.gats_depth},
+            vision=_sized(args.preset, "vision", width=args.width, depth=args.depth),
+            gats=_sized(args.preset, "vit_gats", width=args.gats_width, depth=args.gats_depth),
             log=args.log,
             resume=args.resume,
         )
@@ -362,7 +371,9 @@ def _run(args: argparse.Namespace) -> dict | None:
             caption_drop=args.caption_drop,
             maskgit_weight=args.maskgit_weight,
             caption_weight=args.caption_weight,
-            gats={"width": args.gats_width, "depth": args.gats_depth, "heads": args.gats_heads},
+            gats=_sized(
+                args.preset, "bimodal_gats", width=args.gats_width, depth=args.gats_depth, heads=args.gats_heads
+            ),
             log=args.log,
             resume=args.resume,
         )

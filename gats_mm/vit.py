@@ -36,10 +36,14 @@ TEXT, IMAGE = "text", "image"
 SHIPPED_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 
 
-def vision_model(width: int = 128, depth: int = 4, heads: int = 4, grid: int = 16) -> Transformer:
+def vision_model(
+    width: int = 128, depth: int = 4, heads: int = 4, grid: int = 16, mlp_width: int | None = None
+) -> Transformer:
     """A vision transformer over VQ codes plus ``[MASK]`` (vocabulary 513), trained from scratch,
     with fixed 2-D positions of a frame's ``grid`` x ``grid`` codes (a ViT's patch positions)."""
-    return Transformer(vocab_size=CODEBOOK + 1, width=width, depth=depth, heads=heads, patch_grid=grid)
+    return Transformer(
+        vocab_size=CODEBOOK + 1, width=width, depth=depth, heads=heads, mlp_width=mlp_width, patch_grid=grid
+    )
 
 
 def vit_gats(
@@ -51,6 +55,7 @@ def vit_gats(
     text_context: int = 64,
     image_tokens: int = 256,
     steer_text: bool = False,
+    mlp_width: int | None = None,
 ) -> GATS:
     """A GATS over (text, image). Every image query gathers the whole image and the last
     ``text_context`` caption tokens; the image is steered, the text only when ``steer_text``."""
@@ -62,6 +67,7 @@ def vit_gats(
         depth=depth,
         width=width,
         heads=heads,
+        mlp_width=mlp_width,
     )
 
 

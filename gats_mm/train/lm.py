@@ -49,6 +49,7 @@ def train_lm(
     width: int = 128,
     depth: int = 4,
     heads: int = 4,
+    mlp_width: int | None = None,
     held_out: int = 2000,
     log_every: int = 100,
     save_every: int = 250,
@@ -64,7 +65,8 @@ def train_lm(
     rng = np.random.default_rng(seed)
     ids, mask = tokenize(corpus(texts, seed))
     val, test = (tokenize(corpus(held_out, seed, split=split)) for split in ("val", "test"))
-    model = Transformer(vocab_size=load_tokenizer().get_vocab_size(), width=width, depth=depth, heads=heads)
+    vocab = load_tokenizer().get_vocab_size()
+    model = Transformer(vocab_size=vocab, width=width, depth=depth, heads=heads, mlp_width=mlp_width)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = warmup_cosine(optimizer, 100, steps)
     save = functools.partial(model.save_pretrained, out)
