@@ -107,7 +107,8 @@ def test_a_few_bimodal_steps_lower_both_losses(tmp_path):
         log=tmp_path / "log.jsonl",
         progress=False,
     )
-    first, last = (json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines())
+    lines = (json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines())
+    first, last = (r for r in lines if "val_loss" in r)
     assert last["val_loss"] < first["val_loss"] and last["val_caption_loss"] < first["val_caption_loss"]
     assert {"maskgit_loss", "caption_loss", "val_loss_unconditional"} <= set(last)
     loaded = load_model(tmp_path / "bimodal")

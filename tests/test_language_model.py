@@ -42,5 +42,6 @@ def test_a_few_lm_steps_beat_the_uniform_model(tmp_path):
     )
     vocabulary = model.tokens.num_embeddings
     assert results["val_perplexity"] < vocabulary / 2 and results["test_perplexity"] < vocabulary / 2
-    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == 2
+    lines = (tmp_path / "log.jsonl").read_text().splitlines()
+    assert len(lines) == 40 and sum("val_perplexity" in line for line in lines) == 2
     assert (tmp_path / "lm" / "model.safetensors").is_file()

@@ -133,4 +133,4 @@ def test_an_interrupted_bimodal_run_resumes_to_the_same_weights(tmp_path, monkey
     whole, resumed = (load_file(tmp_path / name / "model.safetensors") for name in ("whole", "stopped"))
     assert all(torch.equal(whole[k], resumed[k]) for k in whole)
     logs = [[json.loads(line)["loss"] for line in (tmp_path / f"{n}.jsonl").open()] for n in ("whole", "stopped")]
-    assert len(logs[0]) == 4 and logs[0] == logs[1]
+    assert len(logs[0]) == 8 and logs[0] == logs[1]

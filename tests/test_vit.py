@@ -142,7 +142,10 @@ def test_a_few_vit_steps_lower_the_maskgit_loss(tmp_path):
         log=tmp_path / "log.jsonl",
         progress=False,
     )
-    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    logged = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in logged] == list(range(1, 31))
+    assert all(r["grad_norm"] > 0 and r["lr"] >= 0 and r["items_per_s"] > 0 for r in logged)
+    records = [r for r in logged if "val_loss" in r]
     assert [r["step"] for r in records] == [10, 20, 30]
     assert records[-1]["val_loss"] < np.log(CODEBOOK) - 0.5  # the uniform model's loss is ln 512
     assert records[-1]["val_loss"] < records[0]["val_loss"]

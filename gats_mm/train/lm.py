@@ -4,14 +4,14 @@ The paper's language models are pretrained on text and then frozen (sections 3.2
 a causal :class:`Transformer` trained with next-token loss on the grammar's corpus (captions and
 instructions of training-split scenes, never an image). Held-out perplexity is measured on texts
 of the ``val`` split (other scenes and wordings) and of the ``test`` split (which also names the
-held-out colour x shape combinations). One JSON line per ``log_every`` steps goes to ``log``.
+held-out colour x shape combinations). One JSON line per step goes to ``log`` (the validation
+perplexity every ``log_every`` steps).
 """
 
 from __future__ import annotations
 
 import functools
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -71,25 +71,14 @@ def train_lm(
     schedule = warmup_cosine(optimizer, 100, steps)
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
-    start, window = time.perf_counter(), run.extra.get("window", 0.0)
     for step in run:
         batch = torch.from_numpy(rng.integers(len(ids), size=batch_size))
         x, m = ids[batch], mask[batch]
         loss = next_token_loss(tied_logits(model, model(x, mask=m)), x, m)
-        optimizer_step(loss, optimizer, schedule, step)
-        window += loss.item()
-        if step % log_every == 0 or step == steps:
-            run.record(
-                {
-                    "step": step,
-                    "loss": window / (log_every if step % log_every == 0 else step % log_every),
-                    "val_perplexity": perplexity(model, *val),
-                    "lr": schedule.get_last_lr()[0],
-                    "seconds": time.perf_counter() - start,
-                }
-            )
-            window = 0.0
-        run.end_of(step, {"window": window})
+        norm = optimizer_step(loss, optimizer, schedule, step)
+        validation = {"val_perplexity": perplexity(model, *val)} if step % log_every == 0 or step == steps else None
+        run.record(step, {"loss": loss.item()}, norm, batch_size, validation)
+        run.end_of(step)
     model.eval()
     results = {"val_perplexity": perplexity(model, *val), "test_perplexity": perplexity(model, *test)}
     results |= {"steps": steps, "seed": seed, "texts": texts, "held_out_texts": held_out}

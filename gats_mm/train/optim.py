@@ -17,12 +17,18 @@ def warmup_cosine(optimizer: torch.optim.Optimizer, warmup: int, steps: int) -> 
 
 def optimizer_step(
     loss: Tensor, optimizer: torch.optim.Optimizer, schedule: torch.optim.lr_scheduler.LRScheduler, at: int
-) -> None:
-    """Backpropagate ``loss`` and take one optimiser and schedule step; a non-finite loss stops
-    the run before it touches the weights (the last checkpoint stays as it was)."""
+) -> float:
+    """Backpropagate ``loss`` and take one optimiser and schedule step; returns the gradient's
+    norm over every optimised parameter. A non-finite loss or gradient stops the run before it
+    touches the weights (the last checkpoint stays as it was)."""
     if not torch.isfinite(loss):
         raise FloatingPointError(f"loss is {loss.item()} at step {at}; the weights were not updated")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+    norm = float(torch.nn.utils.get_total_norm(grads)) if grads else 0.0
+    if not math.isfinite(norm):
+        raise FloatingPointError(f"gradient norm is {norm} at step {at}; the weights were not updated")
     optimizer.step()
     schedule.step()
+    return norm

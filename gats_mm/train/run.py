@@ -1,5 +1,9 @@
 """The bookkeeping every recipe's loop shares: exact resume, the JSON-lines log, periodic saves
-and the progress bar (issue 8).
+and the progress bar with its ETA (issue 8).
+
+The log has one JSON line per optimiser step: the step, its losses, the gradient norm, the
+learning rate and the throughput (items per second of that step), and on validation steps the
+validation figures too (:meth:`Run.record`).
 
 A recipe builds its model, optimiser, schedule and batch generator from the seed as if starting
 afresh, then hands them to :class:`Run`. With ``resume`` the newest intact state
@@ -13,6 +17,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -81,18 +86,26 @@ class Run:
         """The steps still to run, 1-based, with a progress bar; the log closes at the end."""
         steps = range(self.done + 1, self.steps + 1)
         try:
-            yield from tqdm(steps, initial=self.done, total=self.steps, unit="step") if self.progress else steps
+            for step in tqdm(steps, initial=self.done, total=self.steps, unit="step") if self.progress else steps:
+                self._started = time.perf_counter()
+                yield step
         finally:
             self._file.close()
 
-    def record(self, record: dict) -> None:
-        """Append one JSON line to the log."""
-        self._file.write(json.dumps(record) + "\n")
+    def record(
+        self, step: int, losses: dict[str, float], grad_norm: float, items: int, validation: dict | None = None
+    ) -> None:
+        """Log step ``step``: its ``losses``, gradient norm, learning rate, ``items`` (images,
+        texts) per second over the step, and ``validation`` figures when given."""
+        seconds = time.perf_counter() - self._started
+        record = {"step": step, **losses, "grad_norm": grad_norm, "lr": self.schedule.get_last_lr()[0]}
+        record["items_per_s"] = items / seconds if seconds > 0 else None
+        self._file.write(json.dumps(record | (validation or {})) + "\n")
         self._file.flush()
 
     def end_of(self, step: int, extra: dict | None = None) -> None:
         """Call after each optimiser step: saves on schedule. ``extra`` (JSON) is what the recipe
-        needs back on resume (e.g. a log window's running sums)."""
+        needs back on resume (e.g. running counters)."""
         if step % self.save_every == 0 or step == self.steps:
             self.save()
             save_state(self.states, step, self.model, self.optimizer, self.schedule, self.rng, extra, self.keep)

@@ -6,7 +6,8 @@ it was rendered from (template and synonyms vary), a MaskGIT masking at a cosine
 and a caption-drop flag. The validation set is fixed: the first ``val_images`` images of a
 ``val``-split dataset, one caption and one masking each, drawn from the seed, so the ViT run and
 the bimodal run are scored on exactly the same masked images (the swap comparison, Figure 9).
-The loop logs one JSON line per ``log_every`` steps and saves atomically every ``save_every``.
+The loop logs one JSON line per step (validation every ``log_every``) and saves the model and
+the run's state atomically every ``save_every`` (:class:`gats_mm.train.run.Run`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
@@ -163,8 +163,8 @@ def fit(
     resume: bool = False,
 ) -> ViT:
     """Adam on ``model``'s trainable parameters, warm-up and cosine decay, minimising
-    ``losses(batch)["loss"]``; every ``log_every`` steps one JSON line with the window's mean of
-    each loss, ``validate()``'s figures, the learning rate and throughput. Saves ``model`` to
+    ``losses(batch)["loss"]``; one JSON line per step with each loss, the gradient norm, the
+    learning rate and throughput, and every ``log_every`` steps ``validate()``'s figures. Saves ``model`` to
     ``out`` (and the run's state, :class:`Run`) every ``save_every`` steps and at the end;
     ``resume`` continues from the last saved state."""
     if steps < 1 or batch_size < 1:
@@ -177,22 +177,10 @@ def fit(
     tokenizer = load_tokenizer()
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
-    start, window = time.perf_counter(), run.extra.get("window", {})
     for step in run:
         parts = losses(sample(*data, rng, batch_size, tokenizer, caption_drop))
-        optimizer_step(parts["loss"], optimizer, schedule, step)
-        for name, value in parts.items():
-            window[name] = window.get(name, 0.0) + value.item()
-        if step % log_every == 0 or step == steps:
-            n = log_every if step % log_every == 0 else step % log_every
-            elapsed = time.perf_counter() - start
-            record = {"step": step, **{k: v / n for k, v in window.items()}, **validate()}
-            record |= {
-                "lr": schedule.get_last_lr()[0],
-                "seconds": elapsed,
-                "images_per_s": (step - run.first + 1) * batch_size / elapsed,
-            }
-            run.record(record)
-            window = {}
-        run.end_of(step, {"window": window})
+        norm = optimizer_step(parts["loss"], optimizer, schedule, step)
+        validation = validate() if step % log_every == 0 or step == steps else None
+        run.record(step, {name: value.item() for name, value in parts.items()}, norm, batch_size, validation)
+        run.end_of(step)
     return model.eval()

@@ -1,17 +1,16 @@
 """Recipe: train the VQ image tokenizer on a rendered dataset (``gats-mm train vq``).
 
 Adam with a linear warm-up and cosine decay; loss = block-weighted reconstruction MSE +
-commitment. Every ``log_every`` steps one JSON line (step, losses, PSNR, codebook use over the
-last ``log_every`` batches, learning rate, images/s) goes to ``log`` (outside the checkpoint
-folder, which holds only config.json and model.safetensors); the checkpoint is written
-atomically every ``save_every`` steps and at the end, so an interrupted run keeps its last
-checkpoint intact.
+commitment. One JSON line per step (losses, PSNR, gradient norm, learning rate, images/s; every
+``log_every`` steps also the codebook use over the last ``log_every`` batches) goes to ``log``
+(outside the checkpoint folder, which holds only config.json and model.safetensors); the
+checkpoint and the run's state are written atomically every ``save_every`` steps and at the end
+(:class:`gats_mm.train.run.Run`), so an interrupted run resumes exactly.
 """
 
 from __future__ import annotations
 
 import functools
-import time
 from pathlib import Path
 
 import numpy as np
@@ -56,28 +55,22 @@ def train_vq(
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
     used = torch.tensor(run.extra.get("used", [False] * config.codebook_size))
-    window = run.extra.get("window", {"loss": 0.0, "commit": 0.0, "psnr": 0.0})
-    start = time.perf_counter()
     for step in run:
         batch = torch.from_numpy(images[rng.integers(len(images), size=batch_size)])
         target = VQTokenizer.to_float(batch)
         reconstruction, codes, commit = model(batch)
         loss = reconstruction_loss(reconstruction, target) + commit
-        optimizer_step(loss, optimizer, schedule, step)
+        norm = optimizer_step(loss, optimizer, schedule, step)
         used[codes.flatten()] = True
-        window["loss"] += loss.item()
-        window["commit"] += commit.item()
-        window["psnr"] += psnr(reconstruction.detach(), target).mean().item()
+        parts = {
+            "loss": loss.item(),
+            "commit": commit.item(),
+            "psnr": psnr(reconstruction.detach(), target).mean().item(),
+        }
+        usage = None
         if step % log_every == 0 or step == steps:
-            n = log_every if step % log_every == 0 else step % log_every
-            record = {k: v / n for k, v in window.items()} | {
-                "step": step,
-                "codebook_usage": used.float().mean().item(),
-                "lr": schedule.get_last_lr()[0],
-                "images_per_s": (step - run.first + 1) * batch_size / (time.perf_counter() - start),
-            }
-            run.record(record)
+            usage = {"codebook_usage": used.float().mean().item()}
             used.zero_()
-            window = dict.fromkeys(window, 0.0)
-        run.end_of(step, {"used": used.tolist(), "window": window})
+        run.record(step, parts, norm, batch_size, usage)
+        run.end_of(step, {"used": used.tolist()})
     return model.eval()
