@@ -2,12 +2,15 @@
 local port and driven through gradio_client, and the page rendered in headless Chromium."""
 
 import importlib.util
+import os
 import shutil
 import socket
 import subprocess
 import sys
 import time
 import urllib.request
+
+os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")  # as app/demo.py: the tests never call out
 
 import gradio as gr
 import numpy as np
