@@ -134,3 +134,13 @@ def test_an_interrupted_bimodal_run_resumes_to_the_same_weights(tmp_path, monkey
     assert all(torch.equal(whole[k], resumed[k]) for k in whole)
     logs = [[json.loads(line)["loss"] for line in (tmp_path / f"{n}.jsonl").open()] for n in ("whole", "stopped")]
     assert len(logs[0]) == 8 and logs[0] == logs[1]
+
+
+def test_a_fresh_run_never_resumes_an_earlier_runs_states(tmp_path):
+    from gats_mm.train.run import Run
+
+    run = tiny_run()
+    save_state(tmp_path / "log.jsonl.states", 99, *run)
+    Run(10, *run, log=tmp_path / "log.jsonl", save=lambda: None, progress=False)
+    assert not any((tmp_path / "log.jsonl.states").iterdir())
+    assert Run(10, *tiny_run(), log=tmp_path / "log.jsonl", save=lambda: None, resume=True).done == 0

@@ -71,12 +71,16 @@ def train_lm(
     schedule = warmup_cosine(optimizer, 100, steps)
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
+
+    def validate() -> dict[str, float]:
+        return {"val_perplexity": perplexity(model, *val)}
+
     for step in run:
         batch = torch.from_numpy(rng.integers(len(ids), size=batch_size))
         x, m = ids[batch], mask[batch]
         loss = next_token_loss(tied_logits(model, model(x, mask=m)), x, m)
         norm = optimizer_step(loss, optimizer, schedule, step)
-        validation = {"val_perplexity": perplexity(model, *val)} if step % log_every == 0 or step == steps else None
+        validation = validate if step % log_every == 0 or step == steps else None
         run.record(step, {"loss": loss.item()}, norm, batch_size, validation)
         run.end_of(step)
     model.eval()

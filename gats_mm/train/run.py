@@ -26,7 +26,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from gats_mm.train.state import load_latest, save_state
+from gats_mm.train.state import clear_states, load_latest, save_state
 
 
 class Run:
@@ -63,24 +63,20 @@ class Run:
         self.log = Path(log)
         self.states = self.log.with_name(self.log.name + ".states")
         self.done, self.extra = 0, {}  # steps already run (restored), the recipe's saved counters
-        if resume:
-            restored = load_latest(self.states, model, optimizer, schedule, rng)
-            if restored is None:
+        restored = load_latest(self.states, model, optimizer, schedule, rng) if resume else None
+        if restored is not None:
+            self.done, self.extra = restored
+            if self.done >= steps:
+                raise ValueError(f"{self.states}: the run already reached step {self.done} of {steps}")
+        else:
+            if resume:
                 print(f"resume: no saved state in {self.states}; starting from step 0", file=sys.stderr)
-            else:
-                self.done, self.extra = restored
-                if self.done >= steps:
-                    raise ValueError(f"{self.states}: the run already reached step {self.done} of {steps}")
+            clear_states(self.states)  # a fresh run: an earlier run's states must never be resumed
         self.log.parent.mkdir(parents=True, exist_ok=True)
         kept = [line for line in self._logged() if json.loads(line)["step"] <= self.done] if self.done else []
         self._file = open(self.log, "w")  # noqa: SIM115 (closed when the loop ends)
         self._file.writelines(kept)
         self._file.flush()
-
-    @property
-    def first(self) -> int:
-        """The first step this process runs."""
-        return self.done + 1
 
     def __iter__(self) -> Iterator[int]:
         """The steps still to run, 1-based, with a progress bar; the log closes at the end."""
@@ -93,14 +89,20 @@ class Run:
             self._file.close()
 
     def record(
-        self, step: int, losses: dict[str, float], grad_norm: float, items: int, validation: dict | None = None
+        self,
+        step: int,
+        losses: dict[str, float],
+        grad_norm: float,
+        items: int,
+        validate: Callable[[], dict] | None = None,
     ) -> None:
         """Log step ``step``: its ``losses``, gradient norm, learning rate, ``items`` (images,
-        texts) per second over the step, and ``validation`` figures when given."""
+        texts) per second over the step, and, when ``validate`` is given, its figures (it runs
+        after the step is timed)."""
         seconds = time.perf_counter() - self._started
         record = {"step": step, **losses, "grad_norm": grad_norm, "lr": self.schedule.get_last_lr()[0]}
         record["items_per_s"] = items / seconds if seconds > 0 else None
-        self._file.write(json.dumps(record | (validation or {})) + "\n")
+        self._file.write(json.dumps(record | (validate() if validate else {})) + "\n")
         self._file.flush()
 
     def end_of(self, step: int, extra: dict | None = None) -> None:

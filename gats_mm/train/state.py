@@ -113,6 +113,12 @@ def load_latest(
     return None
 
 
+def clear_states(directory: str | Path) -> None:
+    """Remove every state folder in ``directory`` (a fresh run starts over)."""
+    for folder in _folders(Path(directory)):
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def _folders(directory: Path) -> list[Path]:
     """State folders, oldest first."""
     if not directory.is_dir():

@@ -180,7 +180,7 @@ def fit(
     for step in run:
         parts = losses(sample(*data, rng, batch_size, tokenizer, caption_drop))
         norm = optimizer_step(parts["loss"], optimizer, schedule, step)
-        validation = validate() if step % log_every == 0 or step == steps else None
+        validation = validate if step % log_every == 0 or step == steps else None
         run.record(step, {name: value.item() for name, value in parts.items()}, norm, batch_size, validation)
         run.end_of(step)
     return model.eval()

@@ -67,10 +67,9 @@ def train_vq(
             "commit": commit.item(),
             "psnr": psnr(reconstruction.detach(), target).mean().item(),
         }
-        usage = None
         if step % log_every == 0 or step == steps:
-            usage = {"codebook_usage": used.float().mean().item()}
+            parts["codebook_usage"] = used.float().mean().item()
             used.zero_()
-        run.record(step, parts, norm, batch_size, usage)
+        run.record(step, parts, norm, batch_size)
         run.end_of(step, {"used": used.tolist()})
     return model.eval()

@@ -1,0 +1,114 @@
+"""Training throughput per stage: achieved FLOP/s of one optimiser step over this machine's
+matmul FLOP/s, both measured in the same run (issue 8).
+
+Each stage takes the shipped (tiny) sizes and the batch its recipe uses, on random inputs of the
+recipe's shapes: ``lm`` (64 texts of 48 tokens), ``vq`` (32 images), ``vit`` (32 captions of 40
+tokens and 256 masked codes; the LM frozen), ``bimodal`` (the same batch through both passes).
+FLOPs of a step (forward, backward, Adam) are counted by ``torch.utils.flop_counter`` (matmuls
+and attention); the machine's peak is the best of a few float32 matmuls of the largest square
+size that fits the stage's widths (default 1024). Median of ``--repeats`` timed steps after a
+warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from timing import time_ms
+from torch.utils.flop_counter import FlopCounterMode
+
+from gats_mm.bimodal import swap
+from gats_mm.language_model import next_token_loss, tied_logits
+from gats_mm.maskgit import mask_tokens, maskgit_loss
+from gats_mm.presets import preset
+from gats_mm.transformer import Transformer
+from gats_mm.vit import CODEBOOK, MASK_CODE, ViT, vision_model, vit_gats
+from gats_mm.vq import GRIDS, VQTokenizer, reconstruction_loss
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def stages(device: str) -> dict[str, tuple[torch.nn.Module, Callable[[], torch.Tensor]]]:
+    """name -> (model, a function computing one batch's loss)."""
+    g = torch.Generator().manual_seed(0)
+    lm = Transformer(vocab_size=256, **preset("tiny", "lm")).to(device)
+    ids = torch.randint(3, 256, (64, 48), generator=g).to(device)
+    vq = VQTokenizer(GRIDS[16]).to(device)
+    images = torch.randint(0, 256, (32, 64, 64, 3), dtype=torch.uint8, generator=g).to(device)
+
+    def vq_loss() -> torch.Tensor:
+        reconstruction, _, commit = vq(images)
+        return reconstruction_loss(reconstruction, VQTokenizer.to_float(images)) + commit
+
+    frozen = Transformer(vocab_size=256, **preset("tiny", "lm")).to(device)
+    vision = vision_model(**preset("tiny", "vision"))
+    vit = ViT(frozen, vision, vit_gats(frozen.width, vision.width, **preset("tiny", "vit_gats"))).to(device)
+    bimodal = swap(ViT(frozen, vision_model(**preset("tiny", "vision")), vit.gats), **preset("tiny", "bimodal_gats"))
+    bimodal = bimodal.to(device)
+    text = torch.randint(3, 256, (32, 40), generator=g).to(device)
+    text_mask = torch.ones_like(text, dtype=torch.bool)
+    codes = torch.randint(0, CODEBOOK, (32, 256), generator=g).to(device)
+    inputs, masked = mask_tokens(codes, MASK_CODE, torch.Generator(device=device).manual_seed(0))
+    keep = torch.zeros(32, dtype=torch.bool, device=device)
+
+    def bimodal_loss() -> torch.Tensor:
+        image = maskgit_loss(bimodal(text, text_mask, inputs, keep), codes, masked)
+        return image + next_token_loss(bimodal.caption_logits(codes, text, text_mask), text, text_mask)
+
+    return {
+        "lm": (lm, lambda: next_token_loss(tied_logits(lm, lm(ids)), ids, torch.ones_like(ids, dtype=torch.bool))),
+        "vq": (vq, vq_loss),
+        "vit": (vit, lambda: maskgit_loss(vit(text, text_mask, inputs, keep), codes, masked)),
+        "bimodal": (bimodal, bimodal_loss),
+    }
+
+
+def step_fn(model: torch.nn.Module, loss: Callable[[], torch.Tensor]) -> Callable[[], None]:
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+
+    def step() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        loss().backward()
+        optimizer.step()
+
+    return step
+
+
+def matmul_flops(device: str, n: int, repeats: int) -> float:
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    a @ b
+    return max(2 * n**3 / (time_ms(lambda: a @ b, device) / 1000) for _ in range(repeats))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--matmul", type=int, default=1024, help="side of the peak-measuring matmul")
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    peak = matmul_flops(args.device, args.matmul, args.repeats)
+    rows = []
+    for name, (model, loss) in stages(args.device).items():
+        step = step_fn(model, loss)
+        step()  # warm-up (Adam's state, allocator)
+        with FlopCounterMode(display=False) as counter:
+            step()
+        flops = counter.get_total_flops()
+        ms = statistics.median(time_ms(step, args.device) for _ in range(args.repeats))
+        rows.append((name, flops, ms, flops / (ms / 1000)))
+    print(f"Training throughput, device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(f"peak: float32 matmul {args.matmul}^3, best of {args.repeats}: {peak / 1e9:.1f} GFLOP/s")
+    print()
+    print("| stage | GFLOP a step | ms a step | achieved GFLOP/s | of the matmul peak |")
+    print("|---|---:|---:|---:|---:|")
+    for name, flops, ms, rate in rows:
+        print(f"| {name} | {flops / 1e9:.2f} | {ms:.0f} | {rate / 1e9:.1f} | {rate / peak:.0%} |")
+
+
+if __name__ == "__main__":
+    main()
