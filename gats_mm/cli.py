@@ -62,11 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     lm.add_argument("--texts", type=int, default=50_000, help="training texts (default 50000)")
     lm.add_argument("--log", type=Path, default=Path("runs/lm/log.jsonl"), help="JSON-lines log (default %(default)s)")
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
-    lm.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the run logged at --log from its last saved state (in LOG.states/)",
-    )
+    _run_arguments(lm)
     vq = train.add_parser("vq", help="the VQ image tokenizer")
     vq.add_argument("--data", type=Path, required=True, help="a dataset folder from `gats-mm data build`")
     vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
@@ -77,11 +73,7 @@ def _parser() -> argparse.ArgumentParser:
     vq.add_argument(
         "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
     )
-    vq.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the run logged at --log from its last saved state (in LOG.states/)",
-    )
+    _run_arguments(vq, sizes=False)
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
     _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1600)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
@@ -168,17 +160,21 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     parser.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
     parser.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
-    parser.add_argument(
-        "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
-    )
     parser.add_argument("--gats-width", type=int, default=None, help="GATS width (default: the preset's)")
     parser.add_argument("--gats-depth", type=int, default=None, help="GATS layers (default: the preset's)")
     log = Path("runs") / stage / "log.jsonl"
     parser.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
+    _run_arguments(parser)
+
+
+def _run_arguments(parser: argparse.ArgumentParser, sizes: bool = True) -> None:
+    """``--resume`` (every stage) and ``--preset`` (stages whose sizes have presets)."""
+    if sizes:
+        parser.add_argument(
+            "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
+        )
     parser.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the run logged at --log from its last saved state (in LOG.states/)",
+        "--resume", action="store_true", help="continue the run logged at --log from its last saved state (LOG.states/)"
     )
 
 

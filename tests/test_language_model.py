@@ -45,3 +45,14 @@ def test_a_few_lm_steps_beat_the_uniform_model(tmp_path):
     lines = (tmp_path / "log.jsonl").read_text().splitlines()
     assert len(lines) == 40 and sum("val_perplexity" in line for line in lines) == 2
     assert (tmp_path / "lm" / "model.safetensors").is_file()
+
+
+def test_cli_trains_the_lm_with_a_preset_and_resumes(tmp_path, capsys):
+    from gats_mm.cli import main
+
+    args = ["train", "lm", "--out", str(tmp_path / "lm"), "--steps", "3", "--texts", "50"]
+    args += ["--log", str(tmp_path / "log.jsonl"), "--preset", "tiny"]
+    assert main(args) == 0
+    assert Transformer.from_pretrained(tmp_path / "lm").width == 128
+    assert main([*args, "--resume"]) == 2  # the run already reached its last step
+    assert "already reached step 3 of 3" in capsys.readouterr().err
