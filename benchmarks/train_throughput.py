@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import statistics
 from collections.abc import Callable
-from pathlib import Path
 
 import torch
 from timing import time_ms
@@ -28,8 +27,6 @@ from gats_mm.presets import preset
 from gats_mm.transformer import Transformer
 from gats_mm.vit import CODEBOOK, MASK_CODE, ViT, vision_model, vit_gats
 from gats_mm.vq import GRIDS, VQTokenizer, reconstruction_loss
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def stages(device: str) -> dict[str, tuple[torch.nn.Module, Callable[[], torch.Tensor]]]:
@@ -44,11 +41,11 @@ def stages(device: str) -> dict[str, tuple[torch.nn.Module, Callable[[], torch.T
         reconstruction, _, commit = vq(images)
         return reconstruction_loss(reconstruction, VQTokenizer.to_float(images)) + commit
 
-    frozen = Transformer(vocab_size=256, **preset("tiny", "lm")).to(device)
-    vision = vision_model(**preset("tiny", "vision"))
-    vit = ViT(frozen, vision, vit_gats(frozen.width, vision.width, **preset("tiny", "vit_gats"))).to(device)
-    bimodal = swap(ViT(frozen, vision_model(**preset("tiny", "vision")), vit.gats), **preset("tiny", "bimodal_gats"))
-    bimodal = bimodal.to(device)
+    def tiny_vit() -> ViT:  # its own vision model each: the swap freezes the one it is given
+        frozen, vision = Transformer(vocab_size=256, **preset("tiny", "lm")), vision_model(**preset("tiny", "vision"))
+        return ViT(frozen, vision, vit_gats(frozen.width, vision.width, **preset("tiny", "vit_gats"))).to(device)
+
+    vit, bimodal = tiny_vit(), swap(tiny_vit(), **preset("tiny", "bimodal_gats")).to(device)
     text = torch.randint(3, 256, (32, 40), generator=g).to(device)
     text_mask = torch.ones_like(text, dtype=torch.bool)
     codes = torch.randint(0, CODEBOOK, (32, 256), generator=g).to(device)

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from gats_mm.bimodal import Bimodal, load_model
 from gats_mm.captioning import CaptionResult, caption_images
@@ -127,8 +126,7 @@ class Loop:
 
     def caption(self, images: np.ndarray, max_tokens: int = 64) -> list[CaptionResult]:
         """Greedy captions of uint8 images [B, H, W, 3] at the tokenizer's size."""
-        with torch.inference_mode():
-            return caption_images(self.model, self.vq, images, max_tokens=max_tokens)
+        return caption_images(self.model, self.vq, images, max_tokens=max_tokens)
 
     def read_image(self, path: str | Path) -> np.ndarray:
         """A user's image file as the model's input uint8 [H, W, 3]; ``images.ImageError``

@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -139,10 +138,6 @@ def _verified(folder: Path) -> dict:
                 raise CheckpointError(f"{folder / name}: corrupted (its SHA-256 does not match {STATE})")
         except OSError:
             raise CheckpointError(f"{folder / name}: missing") from None
-    try:
-        load_file(folder / "model.safetensors")
-    except (SafetensorError, OSError) as error:
-        raise CheckpointError(f"{folder / 'model.safetensors'}: unreadable ({error})") from None
     return record
 
 
