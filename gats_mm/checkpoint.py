@@ -8,6 +8,7 @@ the file or tensor, never a partial load. No pickle is ever read.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -95,3 +96,34 @@ def load_weights(model: nn.Module, directory: str | Path) -> nn.Module:
     with torch.no_grad():
         model.load_state_dict(tensors, strict=True)
     return model
+
+
+def weights_sha256(directory: str | Path) -> str:
+    """SHA-256 of a checkpoint folder's ``model.safetensors``."""
+    path = Path(directory) / WEIGHTS
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing")
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def reference(target: str | Path, directory: str | Path) -> dict:
+    """How a checkpoint in ``directory`` names a frozen model it was trained with, the folder
+    ``target``: its path relative to ``directory`` and the SHA-256 of its weights."""
+    return {
+        "path": os.path.relpath(Path(target).resolve(), Path(directory).resolve()),
+        "sha256": weights_sha256(target),
+    }
+
+
+def find_referenced(directory: str | Path, ref: dict, fallback: str | Path, what: str) -> Path:
+    """The folder a :func:`reference` names: at its recorded relative path, else ``fallback``
+    (the shipped model), whichever holds the recorded weights, so that a checkpoint copied
+    elsewhere still finds the shipped model."""
+    candidates = [(Path(directory) / ref["path"]).resolve(), Path(fallback)]
+    for candidate in candidates:
+        if (candidate / WEIGHTS).is_file() and weights_sha256(candidate) == ref["sha256"]:
+            return candidate
+    raise CheckpointError(
+        f"{directory}: its {what} (sha256 {ref['sha256'][:12]}...) is not at "
+        f"{' or '.join(map(str, candidates))}; pass its folder explicitly"
+    )

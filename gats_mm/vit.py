@@ -15,8 +15,6 @@ re-evaluates the uncommitted image step once per MaskGIT iteration.
 
 from __future__ import annotations
 
-import hashlib
-import os
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -24,7 +22,15 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from gats_mm.checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
+from gats_mm.checkpoint import (
+    CheckpointError,
+    find_referenced,
+    load_weights,
+    read_config,
+    reference,
+    save_checkpoint,
+    weights_sha256,
+)
 from gats_mm.compose import Composite
 from gats_mm.gats import GATS, Modality
 from gats_mm.maskgit import decode, guided_logits
@@ -191,7 +197,7 @@ class ViT(nn.Module):
             "kind": self.kind,
             "vision": self.vision.config,
             "gats": {**self.gats.config, "modalities": [asdict(m) for m in self.gats.modalities.values()]},
-            "lm": {"path": _relative(self.lm_path, directory), "sha256": weights_sha256(self.lm_path)},
+            "lm": reference(self.lm_path, directory),
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -208,7 +214,7 @@ class ViT(nn.Module):
             if weights_sha256(lm_path) != config["lm"]["sha256"]:
                 raise CheckpointError(f"{lm_path}: not the language model {directory} was trained with (hash differs)")
         else:
-            lm_path = _find_lm(directory, config["lm"])
+            lm_path = find_referenced(directory, config["lm"], SHIPPED_LM, "language model")
         gats_config = dict(config["gats"])
         modalities = [Modality(**m) for m in gats_config.pop("modalities")]
         vit = cls(
@@ -227,28 +233,3 @@ class _Trained(nn.Module):
     def __init__(self, vit: ViT):
         super().__init__()
         self.vision, self.gats = vit.vision, vit.gats
-
-
-def weights_sha256(directory: str | Path) -> str:
-    """SHA-256 of a checkpoint folder's ``model.safetensors``."""
-    path = Path(directory) / "model.safetensors"
-    if not path.is_file():
-        raise CheckpointError(f"{path}: missing")
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _find_lm(directory: Path, reference: dict) -> Path:
-    """The LM a checkpoint names: at its recorded relative path, else the shipped LM, whichever
-    holds the recorded weights (a checkpoint copied elsewhere still finds the shipped LM)."""
-    candidates = [(directory / reference["path"]).resolve(), SHIPPED_LM]
-    for candidate in candidates:
-        if (candidate / "model.safetensors").is_file() and weights_sha256(candidate) == reference["sha256"]:
-            return candidate
-    raise CheckpointError(
-        f"{directory}: its language model (sha256 {reference['sha256'][:12]}...) is not at "
-        f"{' or '.join(map(str, candidates))}; pass its folder explicitly"
-    )
-
-
-def _relative(target: Path, directory: Path) -> str:
-    return os.path.relpath(target.resolve(), directory.resolve())
