@@ -1,0 +1,284 @@
+"""The GATS agent of section 4.2: a frozen language model, a frozen vision model and an action
+model trained from scratch, joined by a GATS that steers vision and action (Figure 5).
+
+Streams and steps. The instruction is the ``text`` stream, one step per token (the LM is causal;
+it runs once per episode and is cached in a rollout). Environment step t puts each camera's
+frame (its 256 VQ codes) and ``tokens_per_step`` learned action-input tokens at step L + t, L
+being the instruction's padded length: a frame's codes see each other, the action tokens of step
+t see frames up to t. Each camera is its own GATS modality, all run by the one vision model (the
+paper's YCB adaptation, section 4.2); the vision model and the action model see their last
+``context`` environment steps (the paper's 4 frames). The action model gets no past actions.
+
+The action head is an MLP on the mean of a step's final action hidden states, giving logits for
+each axis of the discretised 2-D delta (:mod:`gats_mm.agent.actions`), trained with
+cross-entropy. Classifier-free guidance (section 3.1): the instruction is dropped from GATS with
+a small probability in training; a rollout acts on softmax(l_c + λ (l_c - l_u)) per axis.
+
+A checkpoint holds the action model, its input tokens, the head and the GATS; the vision model
+(and through it the LM) is referenced by its ViT checkpoint's path and SHA-256.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gats_mm.agent.actions import BINS
+from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
+from gats_mm.compose import Composite
+from gats_mm.gats import GATS, Modality
+from gats_mm.maskgit import guided_logits
+from gats_mm.transformer import Transformer
+from gats_mm.vit import ViT
+
+TEXT, ACTION = "text", "action"
+CAMERAS = ("top",)  # the top-down camera; a second camera (the paper's YCB case) is another name
+SHIPPED_VIT = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny" / "vit"
+
+
+def agent_gats(
+    text_width: int,
+    vision_width: int,
+    action_width: int,
+    cameras: Sequence[str] = CAMERAS,
+    frame_tokens: int = 256,
+    tokens_per_step: int = 8,
+    text_context: int = 32,
+    steer_vision: bool = True,
+    depth: int = 2,
+    width: int = 64,
+    heads: int = 4,
+    mlp_width: int | None = None,
+) -> GATS:
+    """A GATS over the instruction, each camera and the action tokens. Every query gathers the
+    instruction (its last ``text_context`` tokens), each camera's latest frame and the latest
+    step's action tokens. The text is never steered; the cameras only when ``steer_vision``
+    (the paper's Table 1 ablation turns it off)."""
+    return GATS(
+        [
+            Modality(TEXT, width=text_width, context=text_context, steered=False),
+            *(Modality(c, width=vision_width, context=frame_tokens, steered=steer_vision) for c in cameras),
+            Modality(ACTION, width=action_width, context=tokens_per_step, steered=True),
+        ],
+        depth=depth,
+        width=width,
+        heads=heads,
+        mlp_width=mlp_width,
+    )
+
+
+def action_model(width: int = 64, depth: int = 4, heads: int = 4, context: int = 4) -> Transformer:
+    """The action transformer, trained from scratch: embeddings in, last ``context`` steps seen."""
+    return Transformer(vocab_size=None, width=width, depth=depth, heads=heads, context=context)
+
+
+def with_context(vision: Transformer, context: int) -> Transformer:
+    """A copy of a pretrained vision model that attends over its last ``context`` frames."""
+    copy = Transformer(**{**vision.config, "context": context})
+    copy.load_state_dict(vision.state_dict())
+    return copy
+
+
+class Agent(nn.Module):
+    """Language + vision (+ more cameras) + action, joined by GATS (section 4.2).
+
+    Args:
+        lm: the pretrained language model (frozen). vision: the pretrained vision model with
+            its frame context (frozen; shared by every camera).
+        actor: the action :class:`Transformer` (embeddings in). gats: see :func:`agent_gats`.
+        tokens_per_step: learned action-input tokens fed at every step. bins: bins per axis.
+        vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
+    """
+
+    kind = "agent"
+
+    def __init__(
+        self,
+        lm: Transformer,
+        vision: Transformer,
+        actor: Transformer,
+        gats: GATS,
+        tokens_per_step: int = 8,
+        bins: int = BINS,
+        head_width: int = 256,
+        vit_path: str | Path | None = None,
+    ):
+        super().__init__()
+        self.cameras = tuple(m for m in gats.modalities if m not in (TEXT, ACTION))
+        if not self.cameras:
+            raise ValueError("the agent's GATS needs at least one camera modality besides text and action")
+        self.frame_tokens = gats.modalities[self.cameras[0]].context
+        components = {TEXT: lm, ACTION: actor} | dict.fromkeys(self.cameras, vision)
+        self.model = Composite(components, gats, placement="paper", frozen=(TEXT, *self.cameras))
+        self.tokens_per_step, self.bins, self.head_width = tokens_per_step, bins, head_width
+        self.inputs = nn.Parameter(torch.randn(tokens_per_step, actor.width) * 0.02)
+        self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
+        self.vit_path = Path(vit_path) if vit_path is not None else None
+
+    @property
+    def lm(self) -> Transformer:
+        return self.model.components[TEXT]
+
+    @property
+    def vision(self) -> Transformer:
+        return self.model.components[self.cameras[0]]
+
+    @property
+    def actor(self) -> Transformer:
+        return self.model.components[ACTION]
+
+    @property
+    def gats(self) -> GATS:
+        return self.model.gats
+
+    def action_logits(self, hidden: Tensor) -> Tensor:
+        """Final action hidden states [B, W * tokens_per_step, D] -> logits [B, W, 2, bins]."""
+        steps = hidden.unflatten(1, (-1, self.tokens_per_step)).mean(dim=2)
+        return self.head(steps).unflatten(-1, (2, self.bins))
+
+    def forward(
+        self,
+        text: Tensor,
+        text_mask: Tensor,
+        frames: Mapping[str, Tensor],
+        valid: Tensor,
+        drop: Tensor | None = None,
+    ) -> Tensor:
+        """Parallel pass over windows of W environment steps (training).
+
+        text, text_mask: [B, L] instruction ids and bool; frames: {camera: [B, W, frame_tokens]}
+        VQ codes; valid: [B, W] bool, False for padded steps; drop: [B] bool, instruction
+        removed from GATS. Returns action logits [B, W, 2, bins] (garbage at padded steps).
+        """
+        b, length = text.shape
+        w = valid.shape[1]
+        device = text.device
+        env_steps = length + torch.arange(w, device=device)
+        inputs: dict[str, Tensor] = {TEXT: text, ACTION: self.inputs.expand(b, w, -1, -1).flatten(1, 2)}
+        steps = {TEXT: torch.arange(length, device=device), ACTION: env_steps.repeat_interleave(self.tokens_per_step)}
+        mask = {TEXT: text_mask, ACTION: valid.repeat_interleave(self.tokens_per_step, dim=1)}
+        for camera in self.cameras:
+            codes = frames[camera]
+            if codes.shape[1:] != (w, self.frame_tokens):
+                raise ValueError(f"{camera}: frames must be [B, {w}, {self.frame_tokens}], got {tuple(codes.shape)}")
+            inputs[camera] = codes.flatten(1, 2)
+            steps[camera] = env_steps.repeat_interleave(self.frame_tokens)
+            mask[camera] = valid.repeat_interleave(self.frame_tokens, dim=1)
+        hidden = self.model(inputs, steps=steps, mask=mask, drop={TEXT: drop} if drop is not None else None)
+        return self.action_logits(hidden[ACTION])
+
+    def loss(self, logits: Tensor, actions: Tensor, valid: Tensor) -> Tensor:
+        """Cross-entropy of both axes' bins, mean over valid steps: logits [B, W, 2, bins],
+        actions [B, W, 2] bins, valid [B, W]."""
+        return F.cross_entropy(logits[valid].flatten(0, 1), actions[valid].flatten())
+
+    def rollout(self, text: Tensor, text_mask: Tensor, guidance: float = 0.5) -> Rollout:
+        """A streaming policy for a batch of episodes (see :class:`Rollout`)."""
+        return Rollout(self, text, text_mask, guidance)
+
+    # -- checkpoints ------------------------------------------------------------------------------
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """The trained parts (action model, inputs, head, GATS); the vision model by reference."""
+        if self.vit_path is None:
+            raise ValueError("save_pretrained needs the ViT's folder (pass vit_path when building the agent)")
+        directory = Path(directory)
+        config = {
+            "kind": self.kind,
+            "actor": self.actor.config,
+            "gats": {**self.gats.config, "modalities": [asdict(m) for m in self.gats.modalities.values()]},
+            "tokens_per_step": self.tokens_per_step,
+            "bins": self.bins,
+            "head_width": self.head_width,
+            "vision_context": self.vision.context,
+            "vit": reference(self.vit_path, directory),
+        }
+        return save_checkpoint(_Trained(self), config, directory)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> Agent:
+        """Load an agent checkpoint with the ViT (and LM) it was trained with, checked by hash."""
+        directory = Path(directory)
+        config = read_config(directory)
+        if config.get("kind") != cls.kind:
+            raise CheckpointError(f"{directory}: not an {cls.kind} checkpoint (kind {config.get('kind')!r})")
+        vit_path = find_referenced(directory, config["vit"], SHIPPED_VIT, "vision model")
+        vit = ViT.from_pretrained(vit_path)
+        gats_config = dict(config["gats"])
+        modalities = [Modality(**m) for m in gats_config.pop("modalities")]
+        agent = cls(
+            vit.lm,
+            with_context(vit.vision, config["vision_context"]),
+            Transformer(**config["actor"]),
+            GATS(modalities, **gats_config),
+            config["tokens_per_step"],
+            config["bins"],
+            config["head_width"],
+            vit_path,
+        )
+        load_weights(_Trained(agent), directory)
+        return agent.eval()
+
+
+class Rollout:
+    """The agent acting step by step through a :class:`gats_mm.compose.Session` (section 4.2):
+    the instruction runs through the LM once, then each :meth:`act` feeds one frame per camera
+    and the action tokens at the next step. Caches stay bounded (the vision and action models'
+    contexts, GATS windows), so a step costs the same at step 5 as at step 200.
+
+    With ``guidance`` λ != 0 the batch is doubled, the second half with the instruction dropped,
+    and the policy is softmax(l_c + λ (l_c - l_u)); λ = 0 is the conditional policy alone.
+    """
+
+    def __init__(self, agent: Agent, text: Tensor, text_mask: Tensor, guidance: float = 0.5):
+        self.agent, self.guidance = agent, guidance
+        self.batch, length = text.shape
+        self.repeat = 2 if guidance != 0 else 1
+        drop = torch.zeros(self.repeat * self.batch, dtype=torch.bool, device=text.device)
+        drop[self.batch :] = True
+        self.session = agent.model.session(self.repeat * self.batch, drop={TEXT: drop})
+        with torch.inference_mode():
+            self.session.step(
+                {TEXT: text.repeat(self.repeat, 1)},
+                steps={TEXT: torch.arange(length, device=text.device)},
+                mask={TEXT: text_mask.repeat(self.repeat, 1)},
+            )
+        self.next_step = length
+
+    @torch.inference_mode()
+    def logits(self, frames: Mapping[str, Tensor]) -> Tensor:
+        """Feed one environment step: frames {camera: [B, frame_tokens] codes} -> the (guided)
+        action logits [B, 2, bins]."""
+        agent = self.agent
+        inputs = {c: frames[c].repeat(self.repeat, 1) for c in agent.cameras}
+        inputs[ACTION] = agent.inputs.expand(self.repeat * self.batch, -1, -1)
+        hidden = self.session.step(inputs, step=self.next_step)[ACTION]
+        self.next_step += 1
+        logits = agent.action_logits(hidden)[:, 0]
+        if self.repeat == 1:
+            return logits
+        conditional, unconditional = logits.chunk(2)
+        return guided_logits(conditional, unconditional, self.guidance)
+
+    def act(self, frames: Mapping[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+        """The next action's bins [B, 2]: the most likely bin per axis, or sampled from the
+        policy when a ``generator`` is given."""
+        logits = self.logits(frames)
+        if generator is None:
+            return logits.argmax(dim=-1)
+        probs = logits.softmax(dim=-1).flatten(0, 1)
+        return torch.multinomial(probs, 1, generator=generator).view(self.batch, 2)
+
+
+class _Trained(nn.Module):
+    """The trained parts of an agent, as its checkpoint stores them."""
+
+    def __init__(self, agent: Agent):
+        super().__init__()
+        self.actor, self.gats, self.head = agent.actor, agent.gats, agent.head
+        self.inputs = agent.inputs
