@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from gats_mm.agent import commands as agent_commands
+
 # gats_mm.vq.DEFAULT_PATH, named here so that `--help` does not import torch.
 DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
 DEFAULT_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
@@ -88,6 +90,7 @@ def _parser() -> argparse.ArgumentParser:
     bimodal.add_argument("--maskgit-weight", type=float, default=1.0, help="weight of the text->image loss (default 1)")
     bimodal.add_argument("--caption-weight", type=float, default=1.0, help="weight of the image->text loss (default 1)")
     bimodal.add_argument("--gats-heads", type=int, default=None, help="GATS attention heads (default: the preset's)")
+    agent_commands.add_train_parser(train)
 
     generate = commands.add_parser("generate", help="text to image: MaskGIT decoding through GATS, saved as a PNG")
     generate.add_argument("prompt", help='e.g. "An image of a red star in the top left corner."')
@@ -127,6 +130,8 @@ def _parser() -> argparse.ArgumentParser:
     swap.add_argument("--bimodal-log", type=Path, required=True, help="the bimodal run's log (JSON lines)")
     swap.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
     swap.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+
+    agent_commands.add_agent_parser(commands)
 
     evaluate = commands.add_parser("eval", help="evaluate on held-out data")
     evaluate = evaluate.add_subparsers(dest="action", metavar="WHAT", required=True)
@@ -218,6 +223,8 @@ def _load(args: argparse.Namespace, captions: bool = False):
 
 
 def _run(args: argparse.Namespace) -> dict | None:
+    if args.command == "agent" or (args.command == "train" and args.action == "agent"):
+        return agent_commands.run(args)
     if args.command == "example":
         from gats_mm.example import run
 

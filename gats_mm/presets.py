@@ -5,11 +5,13 @@ and ``paper``, the paper's Supplementary tables ("ViT vision module", "ViT GATS 
 Each preset gives keyword arguments: ``lm`` for the language model :class:`Transformer`,
 ``vision`` for :func:`gats_mm.vit.vision_model`, ``vit_gats`` for the ViT pretraining GATS
 (:func:`gats_mm.vit.vit_gats`), ``bimodal_gats`` for the GATS the swap trains
-(:func:`gats_mm.bimodal.bimodal_gats`), ``agent_gats`` for the image agent's.
+(:func:`gats_mm.bimodal.bimodal_gats`), ``agent_gats`` for the image agent's and ``actor`` for
+its action model (:func:`gats_mm.agent.policy.action_model`).
 
 What the paper does not give is assumed, and named here: its 1.3B language model's shape
 (GPT-3 XL's: 24 blocks, width 2048, 16 heads, MLP 8192), the image as 16 x 16 = 256 VQ codes
-(ours) and the GATS text window of 64 tokens (ours). ``ViT-8.5B`` is the vision model of the
+(ours), the GATS text window of 64 tokens (ours) and the action model's shape (12 blocks of the
+agent GATS's width; the paper gives none). ``ViT-8.5B`` is the vision model of the
 bimodal model; ``vision_2_7b`` is the smaller ``ViT-2.7B``.
 """
 
@@ -21,6 +23,8 @@ PRESETS: dict[str, dict[str, dict]] = {
         "vision": {"width": 128, "depth": 4, "heads": 4},
         "vit_gats": {"depth": 2, "width": 64, "heads": 4},
         "bimodal_gats": {"depth": 2, "width": 128, "heads": 8},
+        "agent_gats": {"depth": 2, "width": 64, "heads": 4},
+        "actor": {"width": 64, "depth": 4, "heads": 4},
     },
     "paper": {
         "lm": {"width": 2048, "depth": 24, "heads": 16, "mlp_width": 8192},  # assumed (see above)
@@ -29,6 +33,7 @@ PRESETS: dict[str, dict[str, dict]] = {
         "vit_gats": {"depth": 12, "width": 512, "heads": 8, "mlp_width": 3072},
         "bimodal_gats": {"depth": 12, "width": 2048, "heads": 16, "mlp_width": 12288},
         "agent_gats": {"depth": 18, "width": 512, "heads": 8, "mlp_width": 3072},
+        "actor": {"width": 512, "depth": 12, "heads": 8},  # assumed (see above)
     },
 }
 

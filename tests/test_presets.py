@@ -47,4 +47,4 @@ def test_unknown_presets_are_refused():
     with pytest.raises(ValueError, match="unknown preset"):
         preset("huge", "lm")
     with pytest.raises(ValueError, match="has no"):
-        preset("tiny", "agent_gats")
+        preset("tiny", "vision_2_7b")

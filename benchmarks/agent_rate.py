@@ -1,0 +1,63 @@
+"""The agent in real time (paper section 4.2): control steps per second through a session, and
+latency early vs late in an episode.
+
+The agent is the shipped one's shape (``gats_mm.train.agent.build_agent`` on the shipped ViT:
+the tiny LM and vision model, an action model of width 64 and depth 4, a 2-layer GATS of width
+64), freshly initialised: cost does not depend on the trained weights. Per control step a
+rollout feeds one frame (256 VQ codes) per camera and 8 action tokens, with the instruction
+cached; classifier-free guidance (λ = 0.5) doubles the batch. Rendering is excluded; the VQ
+encoding of the frame is timed separately (a camera frame must be encoded every step).
+
+Columns: steps/s (the inverse of the median step latency over all ``--steps``), the median
+latency of steps 1-10 ("step 5") and of steps 191-210 ("step 200"), their ratio, and the cache
+sizes at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import statistics
+
+import torch
+from timing import time_ms
+
+from gats_mm.text import tokenize
+from gats_mm.train.agent import build_agent
+from gats_mm.vq import VQTokenizer
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=220)
+    parser.add_argument("--batch", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--guidance", type=float, nargs="+", default=[0.5, 0.0])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = parser.parse_args()
+    if args.steps < 210:
+        parser.error("--steps must be >= 210 (the step-200 window)")
+    torch.manual_seed(0)
+    agent = build_agent().to(args.device).eval()
+    vq = VQTokenizer.from_pretrained().to(args.device)
+    print(f"device {args.device}, torch threads {torch.get_num_threads()}")
+    print("| batch | λ | steps/s | ms @ step 5 | ms @ step 200 | ratio | VQ encode ms | cache (keys) |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    for batch in args.batch:
+        text, mask = tokenize(["push the red moon to the top left corner"] * batch)
+        frame = torch.randint(0, 512, (batch, 256), device=args.device)
+        image = torch.randint(0, 256, (batch, 64, 64, 3), dtype=torch.uint8, device=args.device)
+        encode = statistics.median(time_ms(functools.partial(vq.encode, image), args.device) for _ in range(10))
+        for guidance in args.guidance:
+            rollout = agent.rollout(text.to(args.device), mask.to(args.device), guidance)
+            act = functools.partial(rollout.act, {"top": frame})
+            times = [time_ms(act, args.device) for _ in range(args.steps)]
+            early, late = statistics.median(times[:10]), statistics.median(times[190:210])
+            rate = 1000 / statistics.median(times)
+            print(
+                f"| {batch} | {guidance} | {rate:.1f} | {early:.1f} | {late:.1f} | {late / early:.2f} "
+                f"| {encode:.1f} | {rollout.session.cache_size()} |"
+            )
+
+
+if __name__ == "__main__":
+    main()

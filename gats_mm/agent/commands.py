@@ -1,0 +1,129 @@
+"""The agent's commands: ``gats-mm train agent`` and ``gats-mm agent demos|eval|rollout``.
+
+Parsers only import argparse here (``--help`` stays fast); each command imports what it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_AGENT = ROOT / "checkpoints" / "tiny" / "agent"
+DEFAULT_VIT = ROOT / "checkpoints" / "tiny" / "vit"
+DEFAULT_VQ = ROOT / "tokenizers" / "vq"
+DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4.3)
+CAMERA_CHOICES = ("top", "side")  # gats_mm.world.scene.CAMERAS
+
+
+def add_train_parser(train) -> None:
+    """``gats-mm train agent``."""
+    stage = train.add_parser(
+        "agent", help="the agent: action model and GATS from scratch, LM and vision model frozen (behaviour cloning)"
+    )
+    stage.add_argument("--demos", type=Path, required=True, help="demonstrations folder (`gats-mm agent demos`)")
+    stage.add_argument("--out", type=Path, default=DEFAULT_AGENT, help=f"checkpoint folder (default {DEFAULT_AGENT})")
+    stage.add_argument("--vit", type=Path, default=DEFAULT_VIT, help=f"the pretrained ViT (default {DEFAULT_VIT})")
+    stage.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
+    stage.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    stage.add_argument("--batch-size", type=int, default=16, help="windows per step (default 16)")
+    stage.add_argument("--window", type=int, default=4, help="environment steps per training window (default 4)")
+    stage.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    stage.add_argument(
+        "--instruction-drop", type=float, default=0.02, help="instruction drop probability (default 0.02)"
+    )
+    stage.add_argument(
+        "--no-vision-steering", action="store_true", help="GATS steers the action model only (Table 1's ablation)"
+    )
+    stage.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=None, help="default: all recorded")
+    stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
+    log = Path("runs/agent/log.jsonl")
+    stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
+    stage.add_argument(
+        "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
+    )
+    stage.add_argument(
+        "--resume", action="store_true", help="continue the run logged at --log from its last saved state (LOG.states/)"
+    )
+
+
+def add_agent_parser(commands) -> None:
+    """``gats-mm agent demos|eval|rollout``."""
+    agent = commands.add_parser("agent", help="the MuJoCo agent: demonstrations, evaluation, rollouts")
+    actions = agent.add_subparsers(dest="action", metavar="ACTION", required=True)
+    demos = actions.add_parser("demos", help="record scripted-expert demonstrations (parallel, resumable)")
+    demos.add_argument("--episodes", type=int, required=True, help="episodes to record")
+    demos.add_argument("--out", type=Path, required=True, help="demonstrations folder")
+    demos.add_argument("--seed", type=int, default=0, help="seed of the episode stream (default 0)")
+    demos.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
+    demos.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=["top"], help="default: top")
+    demos.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    demos.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+
+    evaluate = actions.add_parser("eval", help="success per task family on held-out episodes, with the expert's")
+    evaluate.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
+    evaluate.add_argument("--episodes-per-family", type=int, default=100, help="episodes per family (default 100)")
+    evaluate.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5; 0: none)")
+    evaluate.add_argument("--seed", type=int, default=0, help="seed of the held-out episodes (default 0)")
+    evaluate.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
+    evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
+    evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    evaluate.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
+
+    rollout = actions.add_parser("rollout", help="run the agent on one instruction and save an animated GIF")
+    rollout.add_argument("--instruction", required=True, help='e.g. "push the red moon to the top left corner"')
+    rollout.add_argument("-o", "--out", type=Path, required=True, help="output GIF")
+    rollout.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
+    rollout.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5)")
+    rollout.add_argument("--seed", type=int, default=0, help="seed of the scene around the named blocks (default 0)")
+    rollout.add_argument("--scale", type=int, default=4, help="upscale each 64 px frame (default 4)")
+    rollout.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+
+
+def run(args: argparse.Namespace) -> dict | None:
+    """Run a parsed agent command; returns what the CLI prints as JSON (eval), else None."""
+    if args.command == "train":
+        from gats_mm.presets import preset
+        from gats_mm.train.agent import train_agent
+
+        train_agent(
+            args.demos,
+            args.out,
+            args.vit,
+            args.steps,
+            args.seed,
+            args.batch_size,
+            args.window,
+            lr=args.lr,
+            instruction_drop=args.instruction_drop,
+            steer_vision=not args.no_vision_steering,
+            cameras=tuple(args.cameras) if args.cameras else None,
+            actor=preset(args.preset, "actor"),
+            gats=preset(args.preset, "agent_gats"),
+            val_episodes=args.val_episodes,
+            log=args.log,
+            resume=args.resume,
+        )
+        print(f"agent saved in {args.out}; log in {args.log}")
+        return None
+    if args.action == "demos":
+        from gats_mm.agent.demos import record
+
+        record(args.out, args.episodes, args.seed, args.blocks, tuple(args.cameras), args.workers, vq=args.vq)
+        print(f"{args.episodes} demonstrations in {args.out}")
+        return None
+    from gats_mm.agent.policy import Agent
+    from gats_mm.vq import VQTokenizer
+
+    agent, vq = Agent.from_pretrained(args.checkpoint), VQTokenizer.from_pretrained(args.vq)
+    if args.action == "eval":
+        from gats_mm.agent.evaluate import evaluate_agent
+
+        return evaluate_agent(
+            agent, vq, args.episodes_per_family, args.guidance, args.seed, args.batch_size, expert=not args.no_expert
+        )
+    from gats_mm.agent.rollout import save_rollout
+
+    result = save_rollout(agent, vq, args.instruction, args.out, args.guidance, args.seed, args.scale)
+    print(f"{'success' if result['success'] else 'no success'} after {result['steps']} steps; saved to {args.out}")
+    return None

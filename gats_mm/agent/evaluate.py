@@ -1,0 +1,129 @@
+"""Evaluation in simulation (paper section 4.1: success over 100 episodes per task family).
+
+Episodes are held out: split ``val`` (seeds no demonstration used; the training colour x shape
+combinations). Episode i of every family starts from environment seed ``1_000_000 * seed + i``,
+so each family is scored on the same scenes, and the scripted expert on the same episodes is the
+baseline. The agent acts through :meth:`gats_mm.agent.policy.Agent.rollout` (a session: language
+cached, one frame and the action tokens per step) on a batch of environments stepped in lockstep;
+a finished episode leaves the batch's actions unused.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from gats_mm.agent import expert as scripted
+from gats_mm.agent.env import TableEnv
+from gats_mm.agent.policy import Agent
+from gats_mm.text import tokenize
+from gats_mm.vq import VQTokenizer
+
+EVAL_SPLIT = "val"
+
+
+def episode_seed(seed: int, index: int) -> int:
+    return 1_000_000 * seed + index
+
+
+def frame_codes(vq: VQTokenizer, frames: Sequence[np.ndarray], device: torch.device | str = "cpu") -> torch.Tensor:
+    """uint8 frames [H, W, 3] each -> VQ codes [B, h * w]."""
+    images = torch.from_numpy(np.stack(frames)).to(device)
+    return vq.encode(images).flatten(1)
+
+
+def run_agent(
+    agent: Agent, vq: VQTokenizer, envs: Sequence[TableEnv], seeds: Sequence[int], family: str, guidance: float
+) -> list[dict]:
+    """One batch of episodes, env i from seed ``seeds[i]``: [{success, steps, seed}] per episode."""
+    device = next(agent.parameters()).device
+    starts = [env.reset(seed=s, options={"family": family}) for env, s in zip(envs, seeds, strict=False)]
+    observations = [obs for obs, _ in starts]
+    text, mask = tokenize([info["instruction"] for _, info in starts])
+    rollout = agent.rollout(text.to(device), mask.to(device), guidance)
+    done = [None] * len(observations)
+    while not all(done):
+        frames = {c: frame_codes(vq, [o[c] for o in observations], device) for c in agent.cameras}
+        bins = rollout.act(frames).cpu().numpy()
+        for i, env in enumerate(envs[: len(observations)]):
+            if done[i] is None:
+                observations[i], _, terminated, truncated, info = env.step_bins(bins[i])
+                if terminated or truncated:
+                    done[i] = {"success": bool(info["success"]), "steps": info["step"], "seed": info["seed"]}
+    return done
+
+
+def run_expert(envs: Sequence[TableEnv], seeds: Sequence[int], family: str) -> list[dict]:
+    """The scripted expert on the same episodes."""
+    results = []
+    for env, s in zip(envs, seeds, strict=False):
+        _, info = env.reset(seed=s, options={"family": family})
+        while True:
+            bins = scripted.act(info["goal"], info["start_scene"], info["scene"], info["effector"])
+            _, _, terminated, truncated, info = env.step_bins(bins)
+            if terminated or truncated:
+                results.append({"success": bool(info["success"]), "steps": info["step"], "seed": s})
+                break
+    return results
+
+
+def evaluate_agent(
+    agent: Agent,
+    vq: VQTokenizer,
+    episodes_per_family: int = 100,
+    guidance: float = 0.5,
+    seed: int = 0,
+    batch_size: int = 25,
+    expert: bool = True,
+    families: Sequence[str] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Success per family and its mean for ``agent`` (and the expert on the same episodes).
+
+    Returns the issue's keys: ``mean_success``, ``per_family``, ``episodes``,
+    ``expert_mean_success`` (None without ``expert``), with ``guidance``, ``seed``, ``split``,
+    ``mean_steps`` and ``expert_per_family``.
+    """
+    if episodes_per_family < 1 or batch_size < 1:
+        raise ValueError("--episodes-per-family and --batch-size must be >= 1")
+    agent.eval()
+    envs = [TableEnv(cameras=agent.cameras, split=EVAL_SPLIT) for _ in range(min(batch_size, episodes_per_family))]
+    families = tuple(families or envs[0].families)
+    per_family, expert_per_family, steps = {}, {}, []
+    bar = tqdm(total=len(families) * episodes_per_family, unit="episode", disable=not progress)
+    try:
+        for family in families:
+            outcomes, baseline = [], []
+            for first in range(0, episodes_per_family, len(envs)):
+                seeds = [episode_seed(seed, i) for i in range(first, min(first + len(envs), episodes_per_family))]
+                batch = run_agent(agent, vq, envs[: len(seeds)], seeds, family, guidance)
+                outcomes += batch
+                if expert:
+                    baseline += run_expert(envs[: len(seeds)], seeds, family)
+                bar.update(len(seeds))
+            per_family[family] = _rate(outcomes)
+            steps += [o["steps"] for o in outcomes]
+            if expert:
+                expert_per_family[family] = _rate(baseline)
+    finally:
+        bar.close()
+        for env in envs:
+            env.close()
+    return {
+        "mean_success": float(np.mean(list(per_family.values()))),
+        "per_family": per_family,
+        "episodes": len(families) * episodes_per_family,
+        "expert_mean_success": float(np.mean(list(expert_per_family.values()))) if expert else None,
+        "expert_per_family": expert_per_family if expert else None,
+        "guidance": guidance,
+        "seed": seed,
+        "split": EVAL_SPLIT,
+        "mean_steps": float(np.mean(steps)),
+    }
+
+
+def _rate(outcomes: list[dict]) -> float:
+    return sum(o["success"] for o in outcomes) / len(outcomes)

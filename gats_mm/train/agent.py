@@ -1,0 +1,203 @@
+"""Recipe: train the GATS agent by behaviour cloning on expert demonstrations (``gats-mm train
+agent``, section 4.2).
+
+The language and vision models are frozen (the shipped LM and the pretrained ViT's vision model);
+the action model, its input tokens, the action head and the GATS are trained from scratch with
+cross-entropy on the expert's discretised actions. A sample is a window of up to ``window``
+consecutive environment steps of one successful demonstration, ending at a uniformly drawn step
+(so early steps, which have less history, are trained as often as any); shorter windows are
+padded. The instruction is dropped from GATS with probability ``instruction_drop`` (the paper's
+p = 0.02) to train the unconditional policy of classifier-free guidance.
+
+Validation: the last ``val_episodes`` successful demonstrations are held out (never trained on);
+every ``log_every`` steps their loss and the fraction of steps whose two action bins are both
+predicted exactly are logged. Every random draw comes from one seeded numpy generator, so a run
+resumes exactly (:class:`gats_mm.train.run.Run`).
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from gats_mm.agent.demos import Demos
+from gats_mm.agent.policy import SHIPPED_VIT, Agent, action_model, agent_gats, with_context
+from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.train.optim import optimizer_step, warmup_cosine
+from gats_mm.train.run import Run
+from gats_mm.vit import ViT
+
+
+class Windows(NamedTuple):
+    """A batch of windows: text, text_mask [B, L]; frames {camera: [B, W, 256]}; actions
+    [B, W, 2]; valid [B, W]; drop [B]."""
+
+    text: torch.Tensor
+    text_mask: torch.Tensor
+    frames: dict[str, torch.Tensor]
+    actions: torch.Tensor
+    valid: torch.Tensor
+    drop: torch.Tensor
+
+
+class Episodes:
+    """Successful demonstrations of a :class:`Demos` folder, cut into training windows."""
+
+    def __init__(self, demos: Demos, episodes: list[dict], cameras: tuple[str, ...], window: int):
+        if not episodes:
+            raise ValueError("no successful demonstrations to train on")
+        self.demos, self.episodes, self.window = demos, episodes, window
+        self.camera_index = [demos.cameras.index(c) for c in cameras]
+        self.cameras = cameras
+        self.tokenizer = load_tokenizer()
+
+    def batch(self, picks: list[tuple[int, int]], drop: np.ndarray) -> Windows:
+        """Windows of ``window`` steps: (episode, first step) per sample; ``drop`` [B] bool."""
+        b, w = len(picks), self.window
+        codes = np.zeros((b, w, len(self.cameras), self.demos.codes.shape[-1]), dtype=np.int64)
+        actions = np.zeros((b, w, 2), dtype=np.int64)
+        valid = np.zeros((b, w), dtype=bool)
+        for i, (e, first) in enumerate(picks):
+            episode = self.episodes[e]
+            n = min(w, episode["length"] - first)
+            rows = slice(episode["start"] + first, episode["start"] + first + n)
+            codes[i, :n] = self.demos.codes[rows][:, self.camera_index]
+            actions[i, :n] = self.demos.actions[rows]
+            valid[i, :n] = True
+        text, text_mask = tokenize([self.episodes[e]["instruction"] for e, _ in picks], self.tokenizer)
+        frames = {c: torch.from_numpy(codes[:, :, k]) for k, c in enumerate(self.cameras)}
+        return Windows(
+            text, text_mask, frames, torch.from_numpy(actions), torch.from_numpy(valid), torch.from_numpy(drop)
+        )
+
+    def sample(self, rng: np.random.Generator, batch_size: int, drop: float) -> Windows:
+        """``batch_size`` windows, each ending at a uniformly drawn step of a uniformly drawn episode."""
+        picks = []
+        for e in rng.integers(len(self.episodes), size=batch_size):
+            last = int(rng.integers(self.episodes[e]["length"]))
+            picks.append((int(e), max(0, last - self.window + 1)))
+        return self.batch(picks, rng.random(batch_size) < drop)
+
+    def chunks(self, batch_size: int) -> list[Windows]:
+        """Every step of every episode once, in consecutive windows (validation)."""
+        picks = [(e, first) for e, ep in enumerate(self.episodes) for first in range(0, ep["length"], self.window)]
+        no_drop = np.zeros(batch_size, dtype=bool)
+        return [
+            self.batch(picks[i : i + batch_size], no_drop[: len(picks[i : i + batch_size])])
+            for i in range(0, len(picks), batch_size)
+        ]
+
+
+@torch.no_grad()
+def validation(agent: Agent, batches: list[Windows]) -> dict[str, float]:
+    """Mean loss per step and exact-action accuracy (both bins right) over held-out windows."""
+    agent.eval()
+    loss, right, count = 0.0, 0, 0
+    for b in batches:
+        logits = agent(b.text, b.text_mask, b.frames, b.valid)
+        steps = int(b.valid.sum())
+        loss += agent.loss(logits, b.actions, b.valid).item() * steps
+        right += int((logits.argmax(-1) == b.actions).all(-1)[b.valid].sum())
+        count += steps
+    agent.train()
+    return {"val_loss": loss / count, "val_action_accuracy": right / count}
+
+
+def build_agent(
+    vit: str | Path = SHIPPED_VIT,
+    cameras: tuple[str, ...] = ("top",),
+    steer_vision: bool = True,
+    context: int = 4,
+    tokens_per_step: int = 8,
+    actor: dict | None = None,
+    gats: dict | None = None,
+) -> Agent:
+    """A fresh agent on the pretrained ViT at ``vit``: its LM and vision model (with a frame
+    ``context``) frozen, an action model (:func:`action_model` arguments ``actor``) and a GATS
+    (:func:`agent_gats` arguments ``gats``) from scratch."""
+    pretrained = ViT.from_pretrained(vit)
+    actor_model = action_model(**({"context": context} | (actor or {})))
+    return Agent(
+        pretrained.lm,
+        with_context(pretrained.vision, context),
+        actor_model,
+        agent_gats(
+            pretrained.lm.width,
+            pretrained.vision.width,
+            actor_model.width,
+            cameras=cameras,
+            frame_tokens=pretrained.image_tokens,
+            tokens_per_step=tokens_per_step,
+            steer_vision=steer_vision,
+            **(gats or {}),
+        ),
+        tokens_per_step=tokens_per_step,
+        vit_path=vit,
+    )
+
+
+def train_agent(
+    demos: str | Path,
+    out: str | Path,
+    vit: str | Path = SHIPPED_VIT,
+    steps: int = 1500,
+    seed: int = 0,
+    batch_size: int = 16,
+    window: int = 4,
+    context: int = 4,
+    lr: float = 1e-3,
+    warmup: int = 100,
+    instruction_drop: float = 0.02,
+    steer_vision: bool = True,
+    cameras: tuple[str, ...] | None = None,
+    actor: dict | None = None,
+    gats: dict | None = None,
+    val_episodes: int = 64,
+    log_every: int = 100,
+    save_every: int = 250,
+    log: str | Path = "runs/agent/log.jsonl",
+    resume: bool = False,
+    progress: bool = True,
+) -> Agent:
+    """Train an agent on the demonstrations in ``demos`` and save it in ``out``. ``cameras``
+    defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
+    action models see (the paper's 4)."""
+    if steps < 1 or batch_size < 1 or window < 1:
+        raise ValueError("--steps, --batch-size and --window must be >= 1")
+    if not 0 <= instruction_drop <= 1:
+        raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
+    recorded = Demos(demos)
+    cameras = tuple(cameras or recorded.cameras)
+    unknown = set(cameras) - set(recorded.cameras)
+    if unknown:
+        raise ValueError(f"{demos} holds no frames of cameras {sorted(unknown)}; it has {list(recorded.cameras)}")
+    good = [e for e in recorded.episodes if e["success"]]
+    if len(good) <= val_episodes:
+        raise ValueError(f"{demos}: {len(good)} successful episodes, need more than --val-episodes {val_episodes}")
+    train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window)
+    held_out = Episodes(recorded, good[len(good) - val_episodes :], cameras, window).chunks(64) if val_episodes else []
+
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats)
+    trained = [p for p in agent.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(trained, lr=lr)
+    schedule = warmup_cosine(optimizer, warmup, steps)
+    save = functools.partial(agent.save_pretrained, out)
+    run = Run(steps, agent, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
+    for step in run:
+        b = train.sample(rng, batch_size, instruction_drop)
+        loss = agent.loss(agent(b.text, b.text_mask, b.frames, b.valid, b.drop), b.actions, b.valid)
+        norm = optimizer_step(loss, optimizer, schedule, step)
+        validate = (
+            functools.partial(validation, agent, held_out)
+            if held_out and (step % log_every == 0 or step == steps)
+            else None
+        )
+        run.record(step, {"loss": loss.item()}, norm, batch_size, validate)
+        run.end_of(step)
+    return agent.eval()
