@@ -9,7 +9,7 @@ one) and, per GATS layer and modality, the last N_m gatherable activations.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -82,23 +82,28 @@ class Composite(nn.Module):
         steps: Mapping[str, Tensor] | None = None,
         mask: Mapping[str, Tensor] | None = None,
         drop: Mapping[str, Tensor] | None = None,
+        outputs: Collection[str] | None = None,
     ) -> dict[str, Tensor]:
         """Parallel forward (training).
 
         inputs: {name: ids [B, T_m] or embeddings [B, T_m, D_m]} for any subset of the streams;
         steps: {name: [T_m] or [B, T_m]} (default one step per token); mask: {name: [B, T_m]},
-        True for real tokens; drop: {name: [B] bool}, remove the modality from a sample's gathers.
-        Returns {name: final hidden states [B, T_m, D_m]}, zero at padding.
+        True for real tokens; drop: {name: [B] bool}, remove the modality from a sample's gathers;
+        outputs: the streams whose final hidden states are wanted (default all; see
+        :meth:`interleave`). Returns {name: final hidden states [B, T_m, D_m]}, zero at padding.
         """
         _batch_size(inputs, self.components)  # one batch size, known streams
         layouts = layouts_for(inputs, steps, mask)
         contexts = {m: self.components[m].attention_context(lay, lay) for m, lay in layouts.items()}
-        return self.interleave(inputs, layouts, contexts, drop)[0]
+        return self.interleave(inputs, layouts, contexts, drop, outputs=outputs)[0]
 
-    def session(self, batch_size: int, drop: Mapping[str, Tensor] | None = None) -> Session:
-        """A streaming session for ``batch_size`` samples; ``drop`` ({name: [B] bool}) holds for
-        the whole session (e.g. the unconditional half of a classifier-free-guidance batch)."""
-        return Session(self, batch_size, drop)
+    def session(
+        self, batch_size: int, drop: Mapping[str, Tensor] | None = None, outputs: Collection[str] | None = None
+    ) -> Session:
+        """A streaming session for ``batch_size`` samples; ``drop`` ({name: [B] bool}) and
+        ``outputs`` (the streams whose final hidden states are wanted) hold for the whole session
+        (e.g. the unconditional half of a classifier-free-guidance batch)."""
+        return Session(self, batch_size, drop, outputs)
 
     def interleave(
         self,
@@ -108,13 +113,16 @@ class Composite(nn.Module):
         drop: Mapping[str, Tensor] | None = None,
         past: Mapping[str, list[KV]] | None = None,
         memory: Sequence[Mapping[str, Memory]] | None = None,
+        outputs: Collection[str] | None = None,
     ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory] | None]]:
         """Run new tokens of the given streams through components and GATS, block by block.
 
         ``past`` holds each component's cached keys and values per block, ``memory`` each GATS
-        layer's gatherable tokens; both None for a parallel forward. Returns the final hidden
-        states, the keys and values to cache, and the GATS memory to keep (None per layer for a
-        parallel forward).
+        layer's gatherable tokens; both None for a parallel forward. A stream left out of
+        ``outputs`` (default: every stream is in) stops after the block its last GATS layer
+        reads: the blocks above would feed nothing (an agent's vision model only informs GATS).
+        Returns the final hidden states of the ``outputs`` streams, the keys and values to cache,
+        and the GATS memory to keep (None per layer for a parallel forward).
         """
         xs = {m: self.components[m].embed(x, layouts[m]) for m, x in inputs.items()}
         done = dict.fromkeys(xs, 0)
@@ -131,12 +139,16 @@ class Composite(nn.Module):
         for k, layer in enumerate(self.gats.layers):
             for m in xs:
                 advance(m, self.positions[m][k])
-            xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory is not None else None)
+            last = k == len(self.gats.layers) - 1
+            unused = () if outputs is None or not last else set(xs) - set(outputs)  # nothing reads them
+            xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory is not None else None, unused)
             next_memory.append(layer_memory)
+        final = {}
         for m in xs:
-            advance(m, self.components[m].depth)
-            xs[m] = self.components[m].norm(xs[m]).masked_fill(~layouts[m].valid[..., None], 0.0)
-        return xs, kv, next_memory
+            if outputs is None or m in outputs:
+                advance(m, self.components[m].depth)
+                final[m] = self.components[m].norm(xs[m]).masked_fill(~layouts[m].valid[..., None], 0.0)
+        return final, kv, next_memory
 
 
 class Session:
@@ -152,8 +164,15 @@ class Session:
     Run it under ``torch.inference_mode()`` unless you need gradients.
     """
 
-    def __init__(self, model: Composite, batch_size: int, drop: Mapping[str, Tensor] | None = None):
+    def __init__(
+        self,
+        model: Composite,
+        batch_size: int,
+        drop: Mapping[str, Tensor] | None = None,
+        outputs: Collection[str] | None = None,
+    ):
         self.model = model
+        self.outputs = outputs
         self.batch_size = batch_size
         self.device = next(model.parameters()).device
         self.drop = {m: torch.as_tensor(d, device=self.device).bool() for m, d in (drop or {}).items()}
@@ -176,7 +195,7 @@ class Session:
     ) -> dict[str, Tensor]:
         """Feed new tokens: inputs {name: ids [B, n_m] or embeddings [B, n_m, D_m]}, all at
         ``step``, or at ``steps`` ({name: [n_m] or [B, n_m]}) for a chunk of several steps.
-        Returns {name: final hidden states [B, n_m, D_m]}."""
+        Returns {name: final hidden states [B, n_m, D_m]} of the session's ``outputs`` streams."""
         if (step is None) == (steps is None):
             raise ValueError("give exactly one of step= (all tokens at one step) or steps= (per stream)")
         if not inputs:
@@ -199,7 +218,9 @@ class Session:
             layouts[m] = lay
             keys[m] = self.keys[m].cat(lay) if m in self.keys else lay
             contexts[m] = self.model.components[m].attention_context(lay, keys[m])
-        out, kv, memory = self.model.interleave(inputs, layouts, contexts, self.drop, self.kv, self.memory)
+        out, kv, memory = self.model.interleave(
+            inputs, layouts, contexts, self.drop, self.kv, self.memory, self.outputs
+        )
         if commit:
             for m, lay in layouts.items():
                 self.tails[m] = lay.tail(self.tails[m])

@@ -32,7 +32,7 @@ direct, quadratic way.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -225,8 +225,13 @@ class GATSLayer(nn.Module):
         layouts: Mapping[str, StreamLayout],
         drop: Mapping[str, Tensor] | None = None,
         memory: Mapping[str, Memory] | None = None,
+        unused: Collection[str] = (),
     ) -> tuple[dict[str, Tensor], dict[str, Memory] | None]:
         """Apply the layer to new tokens ``xs`` laid out by ``layouts``.
+
+        Streams named in ``unused`` still supply keys and values but are not steered: their
+        updated activations would feed nothing (the caller knows; the result is then theirs
+        unaltered).
 
         For streaming, ``memory`` holds the still-gatherable tokens of earlier calls (``{}`` on
         the first call); the layer then also returns the memory for the next call, each stream's
@@ -253,7 +258,7 @@ class GATSLayer(nn.Module):
                 sources[name] = parts[0].cat(parts[1]) if len(parts) == 2 else parts[0]
         out = dict(xs)
         for name, x in xs.items():
-            if self.modalities[name].steered and x.shape[1] > 0:
+            if self.modalities[name].steered and x.shape[1] > 0 and name not in unused:
                 out[name] = self._steer(name, x, u[name], new[name], sources)
         if memory is None:
             return out, None

@@ -158,6 +158,22 @@ def test_streaming_equals_parallel(seed):
         assert (streamed - parallel[n]).abs().max() <= 1e-5, n
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_outputs_skip_what_feeds_nothing_and_change_nothing_else(seed):
+    model, inputs, steps = _random_episode(seed)
+    full = model(inputs, steps)
+    only = model(inputs, steps, outputs=("action",))
+    assert set(only) == {"action"} and torch.equal(only["action"], full["action"])
+    session = model.session(batch_size=2, outputs=("action",))
+    assert session.step({"text": inputs["text"]}, steps={"text": steps["text"]}) == {}
+    pieces = []
+    for t in sorted(set(torch.cat([steps["image"], steps["action"]]).tolist())):
+        fed = {n: inputs[n][:, steps[n] == t] for n in ("image", "action") if (steps[n] == t).any()}
+        pieces += [o for n, o in session.step(fed, step=t).items() if n == "action"]
+    assert (torch.cat(pieces, dim=1) - full["action"]).abs().max() <= 1e-5
+    assert len(session.kv["image"]) == model.positions["image"][-1]  # the blocks above were never run
+
+
 def test_streaming_with_padding_equals_parallel():
     model, _ = three_streams(contexts=(None, 2, 2))
     inputs, steps = agent_episode(batch=2, env_steps=4, text_len=4)

@@ -169,7 +169,8 @@ class Agent(nn.Module):
             inputs[camera] = codes.flatten(1, 2)
             steps[camera] = env_steps.repeat_interleave(self.frame_tokens)
             mask[camera] = valid.repeat_interleave(self.frame_tokens, dim=1)
-        hidden = self.model(inputs, steps=steps, mask=mask, drop={TEXT: drop} if drop is not None else None)
+        drop = {TEXT: drop} if drop is not None else None
+        hidden = self.model(inputs, steps=steps, mask=mask, drop=drop, outputs=(ACTION,))
         return self.action_logits(hidden[ACTION])
 
     def loss(self, logits: Tensor, actions: Tensor, valid: Tensor) -> Tensor:
@@ -241,7 +242,7 @@ class Rollout:
         self.repeat = 2 if guidance != 0 else 1
         drop = torch.zeros(self.repeat * self.batch, dtype=torch.bool, device=text.device)
         drop[self.batch :] = True
-        self.session = agent.model.session(self.repeat * self.batch, drop={TEXT: drop})
+        self.session = agent.model.session(self.repeat * self.batch, drop={TEXT: drop}, outputs=(ACTION,))
         with torch.inference_mode():
             self.session.step(
                 {TEXT: text.repeat(self.repeat, 1)},
