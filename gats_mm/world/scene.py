@@ -16,6 +16,13 @@ scene change costs no recompilation. Unused bodies float (gravity compensated) o
 
 Lighting is ambient only: every surface shows its colour exactly (COLORS, TABLE_RGB) with no
 shading or shadows, so a block's colour class reads reliably from its pixels.
+
+The end effector (the agent's pusher, paper section 4.1): a white cylinder of ``EFFECTOR_RADIUS``
+hovering just above the table on two slide joints (x, y), each driven by a position actuator, so
+it pushes blocks through contacts and never touches the table. ``set_scene`` parks it off camera
+(renders of a scene are what they were before the effector existed); ``place_effector`` puts it
+on the table and ``move_effector`` sets the actuators' target. A second fixed camera, "side",
+looks at the table obliquely in perspective, from in front of its bottom edge.
 """
 
 from __future__ import annotations
@@ -43,6 +50,17 @@ MAX_SIZE = 256  # largest image side the offscreen buffer is built for
 MIN_SIZE = 16
 STAR_INNER = 0.5  # star valley radius / tip radius: fat points survive 64 x 64 and blur
 MOON_INNER = (0.8, 0.55)  # crescent bite: radius and centre offset, relative to the outer disc
+EFFECTOR_RADIUS = 0.08  # table units: a disc 5 px across at 64 x 64
+EFFECTOR_RGB = (1.0, 1.0, 1.0)  # white: far from the grey table and from every block colour
+EFFECTOR_HEIGHT = 0.06  # m, its bottom EFFECTOR_LIFT above the table: it touches blocks only
+EFFECTOR_LIFT = 0.002  # m
+EFFECTOR_MASS = 1.0  # kg
+EFFECTOR_KP = 2000.0  # N/m: with EFFECTOR_KV critically damped at 45 rad/s, it settles in ~0.1 s
+EFFECTOR_KV = 90.0  # N s/m
+EFFECTOR_FORCE = 10.0  # N, the actuators' limit: ~5x what pushing two blocks takes
+EFFECTOR_PARKED = (-2.0, 0.0)  # m, off every camera's view
+CAMERAS = ("top", "side")
+SIDE_CAMERA = ((0.0, -0.6, 0.62), (0.0, -0.04, 0.0), 52)  # position (m), point looked at (m), fovy (degrees)
 _VISIBLE, _HIDDEN = 0, 5  # geom groups: mujoco.Renderer draws groups 0-2 only by default
 _CIRCLE_SIDES = 48
 
@@ -169,6 +187,14 @@ def _model_xml(max_blocks: int) -> str:
             f'<inertial pos="0 0 0" mass="{BLOCK_MASS}" diaginertia="{ixx} {ixx} {izz}"/>{geoms}</body>'
         )
     table_rgba = " ".join(map(str, (*TABLE_RGB, 1)))
+    effector_rgba = " ".join(map(str, (*EFFECTOR_RGB, 1)))
+    effector_half = EFFECTOR_HEIGHT / 2
+    gains = f'kp="{EFFECTOR_KP}" kv="{EFFECTOR_KV}" forcelimited="true" forcerange="-{EFFECTOR_FORCE} {EFFECTOR_FORCE}"'
+    # The side camera: in front of the table's bottom edge (-y) and above it, looking at a point
+    # just below the table's centre; xyaxes: image x is the world's +x, image y is up in the view.
+    side_pos, side_target = np.array(SIDE_CAMERA[0]), np.array(SIDE_CAMERA[1])
+    back = (side_pos - side_target) / np.linalg.norm(side_pos - side_target)
+    side_y = " ".join(f"{v:.6f}" for v in np.cross(back, (1.0, 0.0, 0.0)))
     return f"""<mujoco model="gats-mm tabletop">
   <option timestep="0.002" integrator="implicitfast"/>
   <visual>
@@ -180,8 +206,19 @@ def _model_xml(max_blocks: int) -> str:
     <geom name="table" type="plane" size="{half_table} {half_table} 0.01" rgba="{table_rgba}"
           friction="{friction}"/>
     <camera name="top" pos="0 0 1" projection="orthographic" fovy="{2 * half_table}"/>
+    <camera name="side" pos="{" ".join(map(str, SIDE_CAMERA[0]))}" xyaxes="1 0 0 {side_y}" fovy="{SIDE_CAMERA[2]}"/>
     {"".join(bodies)}
+    <body name="effector" pos="0 0 {EFFECTOR_LIFT + effector_half}">
+      <joint name="effector_x" type="slide" axis="1 0 0"/>
+      <joint name="effector_y" type="slide" axis="0 1 0"/>
+      <geom name="effector" type="cylinder" size="{EFFECTOR_RADIUS * METRES_PER_UNIT} {effector_half}"
+            mass="{EFFECTOR_MASS}" rgba="{effector_rgba}" friction="{friction}"/>
+    </body>
   </worldbody>
+  <actuator>
+    <position name="effector_x" joint="effector_x" {gains}/>
+    <position name="effector_y" joint="effector_y" {gains}/>
+  </actuator>
 </mujoco>"""
 
 
@@ -195,7 +232,8 @@ class World:
 
     ``World(size=64, max_blocks=8)``: images are ``size`` x ``size`` (16..256). ``model`` and
     ``data`` are the ``mujoco.MjModel`` / ``mujoco.MjData`` for physics users: body ``block{i}``
-    holds ``scene().blocks[i]``. Import this module before ``mujoco`` (or set ``MUJOCO_GL``) so
+    holds ``scene().blocks[i]``; body "effector" is the pusher, its joints' qpos its (x, y) in
+    metres. Import this module before ``mujoco`` (or set ``MUJOCO_GL``) so
     that mujoco loads EGL. Once a process has rendered, workers it forks hang on EGL: start
     rendering workers with the "spawn" or "forkserver" multiprocessing method.
     """
@@ -208,16 +246,18 @@ class World:
         self.model = mujoco.MjModel.from_xml_string(_model_xml(max_blocks))
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, height=self.size, width=self.size)
-        self._camera = self.model.camera("top").id
+        self._cameras = {name: self.model.camera(name).id for name in CAMERAS}
         self._geoms = [[self.model.geom(f"block{b}_{s}").id for s in SHAPES] for b in range(max_blocks)]
         self._bodies = [self.model.body(f"block{b}").id for b in range(max_blocks)]
         self._qpos = [self.model.jnt_qposadr[self.model.body_jntadr[body]] for body in self._bodies]
+        self._effector_qpos = [self.model.jnt_qposadr[self.model.joint(f"effector_{a}").id] for a in "xy"]
+        self._effector_qvel = [self.model.jnt_dofadr[self.model.joint(f"effector_{a}").id] for a in "xy"]
         self._blocks: tuple[Block, ...] = ()
         self.set_scene(Scene())
 
     def set_scene(self, scene: Scene) -> None:
-        """Show ``scene``: block i on body i at rest on the table at its (x, y, yaw); the
-        simulator restarts from rest (time 0, zero velocities)."""
+        """Show ``scene``: block i on body i at rest on the table at its (x, y, yaw), the effector
+        parked off camera; the simulator restarts from rest (time 0, zero velocities)."""
         if len(scene.blocks) > self.max_blocks:
             raise ValueError(f"this World holds at most {self.max_blocks} blocks, the scene has {len(scene.blocks)}")
         model, data = self.model, self.data
@@ -238,12 +278,31 @@ class World:
             else:
                 xyz = (block.x * METRES_PER_UNIT, block.y * METRES_PER_UNIT, BLOCK_HEIGHT / 2)
                 data.qpos[qpos : qpos + 7] = (*xyz, math.cos(block.yaw / 2), 0, 0, math.sin(block.yaw / 2))
+        data.qpos[self._effector_qpos] = data.ctrl[:] = EFFECTOR_PARKED
         self._blocks = tuple(scene.blocks)
         mujoco.mj_forward(model, data)
 
-    def render(self) -> np.ndarray:
-        """The camera's view of the current state: uint8 [size, size, 3], row 0 at y = +1."""
-        self.renderer.update_scene(self.data, camera=self._camera)
+    def place_effector(self, x: float, y: float) -> None:
+        """Put the effector at rest at table point (x, y), its target there too."""
+        self.data.qpos[self._effector_qpos] = self.data.ctrl[:] = (x * METRES_PER_UNIT, y * METRES_PER_UNIT)
+        self.data.qvel[self._effector_qvel] = 0
+        mujoco.mj_forward(self.model, self.data)
+
+    def move_effector(self, x: float, y: float) -> None:
+        """Set the effector's target to table point (x, y); ``step`` moves it there."""
+        self.data.ctrl[:] = (x * METRES_PER_UNIT, y * METRES_PER_UNIT)
+
+    def effector(self) -> tuple[float, float]:
+        """Where the effector's centre is now, in table units."""
+        x, y = self.data.qpos[self._effector_qpos] / METRES_PER_UNIT
+        return float(x), float(y)
+
+    def render(self, camera: str = "top") -> np.ndarray:
+        """A camera's view of the current state: uint8 [size, size, 3]. "top" (the default) is
+        the orthographic top-down view, row 0 at y = +1; "side" the oblique perspective one."""
+        if camera not in self._cameras:
+            raise ValueError(f"unknown camera {camera!r}; known: {', '.join(CAMERAS)}")
+        self.renderer.update_scene(self.data, camera=self._cameras[camera])
         return self.renderer.render()
 
     def step(self, n: int = 1) -> None:

@@ -1,0 +1,185 @@
+"""Expert demonstrations for behaviour cloning (paper section 4.2: the agent is trained on
+demonstrations): the scripted expert's episodes, frames stored as VQ codes.
+
+A demonstrations folder holds ``demos.json`` (the request: episodes, seed, blocks, cameras,
+shard size, step limit, the action space and the VQ tokenizer's SHA-256) and, per shard k of
+``shard_size`` episodes:
+
+- ``codes-k.npy``: uint16 [F, C, 256], the VQ codes (16 x 16, row-major) of each camera's frame,
+  C cameras in the request's order; frame t of an episode is the observation before action t.
+- ``actions-k.npy``: int64 [F, 2], the expert's action bins (``gats_mm.agent.actions``).
+- ``episodes-k.json``: one {"seed", "family", "instruction", "start", "length", "success"} per
+  episode; its frames are rows start .. start + length - 1 of the shard's arrays. An episode
+  ends on success or at the step limit; failures are kept as they happened, flagged
+  ``"success": false``, for training to skip.
+
+Episode i is ``TableEnv(split="train").reset(seed=episode_seed(seed, i), options={"family":
+families[i % 5]})``: the families take turns, and the recording does not depend on the shard
+size or the number of workers. Shards are written atomically (temporary name, fsync, rename;
+codes last, which marks a shard done), so the same command after an interruption records only
+the missing shards; a different request in the same folder is refused. Workers are spawned
+processes (EGL does not survive a fork), one per core by default, each with one torch thread.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import multiprocessing
+import os
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from gats_mm.agent.actions import BINS, MAX_DELTA
+from gats_mm.agent.env import MAX_STEPS, TableEnv
+from gats_mm.checkpoint import weights_sha256
+from gats_mm.vq import DEFAULT_PATH
+from gats_mm.world.dataset import _write_atomic
+
+MANIFEST = "demos.json"
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The environment seed of episode ``index`` of a recording made with ``seed``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def record(
+    out: str | Path,
+    episodes: int,
+    seed: int = 0,
+    blocks: int = 4,
+    workers: int | None = None,
+    shard_size: int = 50,
+    progress: bool = True,
+    vq: str | Path = DEFAULT_PATH,
+    cameras: tuple[str, ...] = ("top",),
+    max_steps: int = MAX_STEPS,
+) -> Path:
+    """Record ``episodes`` expert episodes into ``out`` with ``workers`` processes (default:
+    one per core; 1 records in this process), resuming a recording of the same request."""
+    if episodes < 1 or shard_size < 1 or seed < 0:
+        raise ValueError("episodes and the shard size must be >= 1, the seed >= 0")
+    TableEnv(blocks=blocks, max_steps=max_steps, cameras=cameras).close()  # validates them
+    out = Path(out)
+    request = {
+        "episodes": episodes,
+        "seed": seed,
+        "blocks": blocks,
+        "cameras": list(cameras),
+        "shard_size": shard_size,
+        "max_steps": max_steps,
+        "split": "train",
+        "bins": BINS,
+        "max_delta": MAX_DELTA,
+        "vq_sha256": weights_sha256(vq),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = out / MANIFEST
+    if manifest.exists():
+        existing = json.loads(manifest.read_text())
+        if existing != request:
+            raise ValueError(f"{out} holds other demonstrations ({existing}); choose another folder")
+    else:
+        _write_atomic(manifest, json.dumps(request, indent=2).encode())
+    shards = [(k, k * shard_size, min(episodes, (k + 1) * shard_size)) for k in range(-(-episodes // shard_size))]
+    jobs = [(out, k, start, stop, request, str(vq)) for k, start, stop in shards if not _shard_done(out, k)]
+    done = episodes - sum(stop - start for _, _, start, stop, _, _ in jobs)
+    with tqdm(total=episodes, initial=done, unit="episode", disable=not progress) as bar:
+        if workers == 1 or len(jobs) <= 1:
+            for job in jobs:
+                bar.update(_record_shard(job))
+        else:
+            context = multiprocessing.get_context("spawn")  # EGL contexts do not survive fork
+            with context.Pool(min(workers or os.cpu_count(), len(jobs)), initializer=_one_thread) as pool:
+                for count in pool.imap_unordered(_record_shard, jobs):
+                    bar.update(count)
+    return out
+
+
+class Demos:
+    """A complete demonstrations folder: ``episodes`` (dicts as in ``episodes-k.json``, with
+    "start" indexing the arrays below), ``codes`` (uint16 [F, C, 256], all shards),
+    ``actions`` (int64 [F, 2]), ``cameras`` and ``request`` (the manifest)."""
+
+    def __init__(self, directory: str | Path):
+        directory = Path(directory)
+        if not (directory / MANIFEST).is_file():
+            raise FileNotFoundError(f"{directory}: not a demonstrations folder (no {MANIFEST})")
+        self.request = json.loads((directory / MANIFEST).read_text())
+        n_shards = -(-self.request["episodes"] // self.request["shard_size"])
+        missing = [k for k in range(n_shards) if not _shard_done(directory, k)]
+        if missing:
+            raise ValueError(f"{directory}: {len(missing)} of {n_shards} shards missing; rerun its recording")
+        self.cameras = tuple(self.request["cameras"])
+        codes = [np.load(directory / f"codes-{k:05d}.npy", mmap_mode="r") for k in range(n_shards)]
+        self.codes = codes[0] if n_shards == 1 else np.concatenate(codes)
+        self.actions = np.concatenate([np.load(directory / f"actions-{k:05d}.npy") for k in range(n_shards)])
+        self.episodes, offset = [], 0
+        for k, shard in enumerate(codes):
+            for episode in json.loads((directory / f"episodes-{k:05d}.json").read_text()):
+                self.episodes.append(episode | {"start": offset + episode["start"]})
+            offset += len(shard)
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one worker per core
+
+
+def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
+    import torch
+
+    from gats_mm.agent.expert import act
+    from gats_mm.vq import VQTokenizer
+
+    out, k, start, stop, request, vq_path = job
+    tokenizer = VQTokenizer.from_pretrained(vq_path)
+    env = TableEnv(blocks=request["blocks"], size=tokenizer.config.image_size, max_steps=request["max_steps"],
+                   cameras=tuple(request["cameras"]), split=request["split"])  # fmt: skip
+    codes, actions, episodes = [], [], []
+    for i in range(start, stop):
+        family = env.families[i % len(env.families)]
+        obs, info = env.reset(seed=episode_seed(request["seed"], i), options={"family": family})
+        frames = []
+        while True:
+            bins = act(info["goal"], info["start_scene"], info["scene"], info["effector"])
+            frames.append(np.stack([obs[c] for c in env.cameras]))
+            actions.append(bins)
+            obs, _, terminated, truncated, info = env.step_bins(bins)
+            if terminated or truncated:
+                break
+        images = torch.from_numpy(np.stack(frames)).flatten(0, 1)  # [length * C, H, W, 3]
+        codes.append(tokenizer.encode(images).reshape(len(frames), len(env.cameras), -1).numpy().astype(np.uint16))
+        episodes.append(
+            {
+                "seed": info["seed"],
+                "family": info["family"],
+                "instruction": info["instruction"],
+                "start": sum(len(c) for c in codes[:-1]),
+                "length": len(frames),
+                "success": bool(info["success"]),
+            }
+        )
+    env.close()
+    _write_atomic(out / f"episodes-{k:05d}.json", json.dumps(episodes).encode())
+    _write_atomic(out / f"actions-{k:05d}.npy", _npy(np.stack(actions).astype(np.int64)))
+    _write_atomic(out / f"codes-{k:05d}.npy", _npy(np.concatenate(codes)))  # last: marks the shard done
+    return stop - start
+
+
+def _npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
+
+
+def _shard_done(directory: Path, k: int) -> bool:
+    return all((directory / f"{name}-{k:05d}.{ext}").is_file() for name, ext in (("episodes", "json"),
+               ("actions", "npy"), ("codes", "npy")))  # fmt: skip

@@ -1,0 +1,220 @@
+"""The scripted expert that demonstrates the agent's tasks (paper section 4.1: Language-Table's
+demonstrations; ours are scripted, from simulator state).
+
+Closed loop: every control step ``act`` looks at the current blocks and effector and plans
+afresh, in three moves.
+
+1. **Where the block goes.** The goal gives the block to push and its target point: the target
+   cell's centre, one cell on in the named direction, the point on the named side of the
+   reference block, touching the reference block, or (separating) a point farther from the
+   other block than the threshold asks, straight away from it or turned by the least angle
+   that stays on the table.
+2. **The block's path.** The shortest path of the block's centre to its target that keeps
+   ``BLOCK_CLEARANCE`` from every other block (a visibility graph over polygons round them,
+   ``shortest_path``); the push direction u points at its first corner.
+3. **The effector.** Pushing needs the effector behind the block, at the pre-push point
+   P - ``STANDOFF`` u. When it is about there (within ``ALIGNED`` of straight behind the block's
+   centre), it pushes along u,
+   steering back onto the line through the block's centre; otherwise it goes to the pre-push
+   point along the shortest path that keeps ``CLEARANCE`` from every block, the pushed one
+   included (round the block when it is on the wrong side). A pre-push point the effector cannot
+   reach (off its range at the table's edge, or inside another block) turns u by the least angle
+   that makes it reachable: a block at the edge is first pushed along it and inwards.
+
+The delta is then discretised (``actions.to_bins``): the expert acts in bins only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gats_mm.agent.actions import MAX_DELTA, to_bins
+from gats_mm.agent.env import EFFECTOR_REACH
+from gats_mm.agent.tasks import REACH, SEPARATION, TOUCH, cell_centre, position, relative_target, side_point
+from gats_mm.world.description import BLOCK_RADIUS, Scene
+from gats_mm.world.language import Goal
+from gats_mm.world.scene import EFFECTOR_RADIUS
+
+CONTACT = BLOCK_RADIUS + EFFECTOR_RADIUS  # effector centre to block centre: never closer
+CLEARANCE = CONTACT + 0.03  # how far the effector keeps from block centres when moving round
+STANDOFF = CONTACT + 0.06  # pre-push point, behind the block
+ALIGNED = math.radians(25)  # the effector pushes when this close (in angle) to straight behind
+BLOCK_CLEARANCE = 2 * BLOCK_RADIUS + 0.03  # pushed block's centre to other blocks' centres
+TURN_COST = 1.0  # table units of effector travel worth one radian less turn of the push
+TIGHT = 0.05  # where no path keeps the clearances, one that passes this much closer is tried
+LOOKAHEAD = 0.15  # the push heads for the point this far along the block's path
+SEPARATE_MARGIN = 0.15  # separate_blocks aims this much beyond its threshold
+_CORNERS = 16  # corners of the polygon round each obstacle
+_SLACK = 0.01  # how much closer than it is a start inside an obstacle's disc may pass it
+_SEPARATE_TURNS = np.radians([0, *(sign * t for t in range(10, 100, 10) for sign in (1, -1))])
+_TURNS = np.radians([0, *(sign * t for t in range(15, 95, 15) for sign in (1, -1))])  # turns of u tried
+
+
+def shortest_path(
+    start: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, radius: float, reach: float
+) -> list[np.ndarray] | None:
+    """The shortest path [points, the goal last] from ``start`` to ``goal`` (float [2] each)
+    that keeps ``radius`` from every obstacle centre (float [n, 2]), through corners inside
+    [-reach, reach]^2 of polygons round the obstacles. A start (goal) closer than ``radius`` to
+    an obstacle may leave (reach) it along segments that come no closer to it than the start
+    (goal) is, less ``_SLACK``. None when there is no such path."""
+    full = np.full(len(obstacles), radius)
+    near_start = np.minimum(full, np.linalg.norm(obstacles - start, axis=1) - _SLACK)
+    near_goal = np.minimum(full, np.linalg.norm(obstacles - goal, axis=1) - _SLACK)
+    if _segments_free(start[None], goal[None], obstacles, np.minimum(near_start, near_goal))[0, 0]:
+        return [goal]
+    ring = radius / math.cos(math.pi / _CORNERS) + 1e-3
+    angles = 2 * math.pi * np.arange(_CORNERS) / _CORNERS
+    corners = (obstacles[:, None] + ring * np.stack([np.cos(angles), np.sin(angles)], 1)).reshape(-1, 2)
+    keep = (np.abs(corners) <= reach).all(1)
+    keep &= (np.linalg.norm(corners[:, None] - obstacles[None], axis=-1) >= radius).all(1)
+    nodes = np.concatenate([start[None], goal[None], corners[keep]])
+    free = _segments_free(nodes, nodes, obstacles, full)
+    free[0] = _segments_free(nodes[:1], nodes, obstacles, near_start)[0]
+    free[:, 1] = free[1] = _segments_free(nodes[1:2], nodes, obstacles, near_goal)[0]
+    free[0, 1] = free[1, 0] = False  # checked above
+    weights = np.where(free, np.linalg.norm(nodes[:, None] - nodes[None], axis=-1), np.inf)
+    # Dijkstra on the dense graph (tens of nodes).
+    dist, previous, done = np.full(len(nodes), np.inf), np.full(len(nodes), -1), np.zeros(len(nodes), dtype=bool)
+    dist[0] = 0.0
+    while True:
+        i = int(np.argmin(np.where(done, np.inf, dist)))
+        if i == 1 or done[i] or not np.isfinite(dist[i]):
+            break
+        done[i] = True
+        better = dist[i] + weights[i] < dist
+        dist[better], previous[better] = dist[i] + weights[i][better], i
+    if previous[1] < 0:
+        return None
+    path, i = [], 1
+    while i != 0:
+        path.append(nodes[i])
+        i = previous[i]
+    return path[::-1]
+
+
+def _segments_free(a: np.ndarray, b: np.ndarray, obstacles: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """bool [m, n]: whether the segment from a[i] to b[j] (float [m, 2], [n, 2]) keeps
+    radii[k] from every obstacle centre k (float [k, 2])."""
+    a, ab = a[:, None], b[None] - a[:, None]  # [m, 1, 2], [m, n, 2]
+    ac = obstacles[:, None, None] - a[None]  # [k, m, 1, 2]
+    t = np.clip((ac * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)  # [k, m, n]
+    gap = np.linalg.norm(ac - t[..., None] * ab, axis=-1)
+    return (gap >= radii[:, None, None] - 1e-9).all(0)
+
+
+def _route(start: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, radii: tuple[float, ...], reach: float):
+    """The shortest path for the first of ``radii`` that has one; the straight line (pushing
+    through) when none has."""
+    for radius in radii:
+        path = shortest_path(start, goal, obstacles, radius, reach)
+        if path is not None:
+            return path
+    return [goal]
+
+
+def along_path(start: np.ndarray, path: list[np.ndarray], distance: float) -> np.ndarray:
+    """The point ``distance`` along the polyline from ``start`` through ``path`` (its end if
+    the polyline is shorter)."""
+    here = start
+    for point in path:
+        length = np.linalg.norm(point - here)
+        if length >= distance:
+            return here + (point - here) * (distance / length)
+        distance -= length
+        here = point
+    return here
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-9 else np.array([1.0, 0.0])
+
+
+def _plan(goal: Goal, start_scene: Scene, scene: Scene) -> tuple[int, np.ndarray, set[int]]:
+    """Which block to push (index into scene.blocks), its target point, and the blocks its path
+    may touch (indices): step 1 of the module docstring."""
+    names = [(b.color, b.shape) for b in scene.blocks]
+    a = names.index(goal.blocks[0])
+    pa = position(scene, goal.blocks[0])
+    if goal.family == "block2absolutelocation":
+        return a, cell_centre(goal.target), set()
+    if goal.family == "block2relativelocation":
+        return a, relative_target(goal.target, position(start_scene, goal.blocks[0])), set()
+    b = names.index(goal.blocks[1])
+    pb = position(scene, goal.blocks[1])
+    if goal.family == "block2block":
+        return a, pb + _unit(pa - pb) * (TOUCH - 0.1), {b}
+    if goal.family == "block2block_relative_location":
+        return a, side_point(goal.target, pb), set()
+    # separate_blocks: push the first-named block (the one the instruction moves) straight away
+    # from the other, or turned by the least angle that keeps its target on the table; the
+    # other block only when the first has no way out. Geometry alone decides (no effector), so
+    # the choice holds from step to step.
+    start = np.linalg.norm(position(start_scene, goal.blocks[0]) - position(start_scene, goal.blocks[1]))
+    wanted = start + SEPARATION + SEPARATE_MARGIN
+    for pushed, p, q in ((a, pa, pb), (b, pb, pa)):
+        away = math.atan2(*(p - q)[::-1])
+        for turn in _SEPARATE_TURNS:
+            v = np.array([math.cos(away + turn), math.sin(away + turn)])
+            w = p - q  # solve |w + L v| = wanted for L >= 0
+            length = -(w @ v) + math.sqrt(max((w @ v) ** 2 - (w @ w - wanted**2), 0.0))
+            target = p + length * v
+            if (np.abs(target) <= REACH - 0.05).all():
+                return pushed, target, set()
+    return a, pa + (pa - pb), set()
+
+
+def act(goal: Goal, start_scene: Scene, scene: Scene, effector: tuple[float, float]) -> np.ndarray:
+    """The expert's action for this state: bins int64 [2] (``actions.from_bins`` gives the delta)."""
+    e = np.asarray(effector, dtype=np.float64)
+    pushed, target, touchable = _plan(goal, start_scene, scene)
+    centres = np.array([(b.x, b.y) for b in scene.blocks])
+    p = centres[pushed]
+    others = np.delete(centres, pushed, axis=0)
+    avoid = np.delete(centres, [pushed, *touchable], axis=0)
+    route = _route(p, target, avoid, (BLOCK_CLEARANCE, 2 * BLOCK_RADIUS - TIGHT), REACH)
+    u = _unit(along_path(p, route, LOOKAHEAD) - p)
+    # The pre-push point with the shortest way there (plus TURN_COST per radian turned): a
+    # minimum over goals, so following it step after step does not flip between them.
+    candidates = _pre_pushes(u, p, others) or [(u, np.clip(p - STANDOFF * u, -EFFECTOR_REACH, EFFECTOR_REACH), 0.0)]
+    for clearance in (CLEARANCE, CONTACT):
+        best = (math.inf, None)
+        # Cheapest-looking first (straight-line distance + turn); stop once that bound is worse.
+        for v, behind, turn in sorted(candidates, key=lambda c: np.linalg.norm(c[1] - e) + TURN_COST * c[2]):
+            if np.linalg.norm(behind - e) + TURN_COST * turn >= best[0]:
+                break
+            if (p - e) @ v > math.cos(ALIGNED) * np.linalg.norm(e - p) and np.linalg.norm(e - p) < STANDOFF + 0.08:
+                side = np.array([-v[1], v[0]])
+                push = v * min(MAX_DELTA, np.linalg.norm(target - p) + 0.02) - side * ((e - p) @ side)
+                best = min(best, (TURN_COST * turn, push), key=lambda c: c[0])
+                continue
+            path = shortest_path(e, behind, centres, clearance, EFFECTOR_REACH)
+            if path is not None:
+                length = sum(np.linalg.norm(b - a) for a, b in zip([e, *path[:-1]], path, strict=True))
+                best = min(best, (length + TURN_COST * turn, along_path(e, path, MAX_DELTA) - e), key=lambda c: c[0])
+        if best[1] is not None:
+            delta = best[1]
+            break
+    else:  # no way keeps the clearances: the least turned pre-push point, passing closer
+        delta = along_path(e, _route(e, candidates[0][1], centres, (CONTACT - TIGHT,), EFFECTOR_REACH), MAX_DELTA) - e
+    delta = delta * min(1.0, MAX_DELTA / max(np.abs(delta).max(), 1e-9))  # keep its direction
+    return to_bins(delta)
+
+
+def _pre_pushes(u: np.ndarray, p: np.ndarray, others: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """(direction v, pre-push point, |turn|) for pushing a block at ``p`` along ``u`` turned by
+    each of ``_TURNS``: v and P - STANDOFF v brought into the effector's range, left out where
+    that point is no longer behind the block (within ALIGNED / 2) or lies in another block, or
+    where v would push the block off the table ([-REACH, REACH]^2, or farther out than it is)."""
+    c, s = np.cos(_TURNS), np.sin(_TURNS)
+    v = np.stack([c * u[0] - s * u[1], s * u[0] + c * u[1]], 1)  # [n, 2]
+    behind = np.clip(p - STANDOFF * v, -EFFECTOR_REACH, EFFECTOR_REACH)
+    gap = np.linalg.norm(p - behind, axis=1)
+    ok = (gap >= CONTACT - 0.02) & (((p - behind) * v).sum(1) >= gap * math.cos(ALIGNED / 2))
+    ok &= ~(np.abs(p + LOOKAHEAD * v) > np.maximum(np.abs(p), REACH)).any(1)
+    if len(others):
+        ok &= (np.linalg.norm(behind[:, None] - others[None], axis=-1) >= CONTACT).all(1)
+    return [(v[i], behind[i], abs(float(_TURNS[i]))) for i in np.flatnonzero(ok)]
