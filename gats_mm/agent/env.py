@@ -31,18 +31,32 @@ the instruction (``language.instruction``); the effector's start, a point of the
 every block. The same seed gives the same frames, instruction and, for the same actions, the
 same physics. ``reset()`` without a seed takes the next seed from the stream of the
 environment's own ``seed``.
+
+A user's instruction: ``options={"instruction": text}`` parses it (``language.parse_instruction``,
+``ParseError`` if the grammar cannot read it) and draws, from the same stream, a scene holding
+the blocks it names (whatever the split: "red star" is a held-out combination) and others of the
+split's combinations, redrawn until the task is neither done already nor impossible, as
+``language.instruction`` ensures for its own instructions.
 """
 
 from __future__ import annotations
-
-from dataclasses import replace
 
 import numpy as np
 
 from gats_mm.agent.actions import MAX_DELTA, from_bins
 from gats_mm.agent.tasks import success
-from gats_mm.world.description import BLOCK_RADIUS, MAX_BLOCKS, Scene, sample_scene
-from gats_mm.world.language import _PAIR_FAMILIES, FAMILIES, Instruction, instruction, parse_instruction
+from gats_mm.world.description import BLOCK_RADIUS, MAX_BLOCKS, Block, Scene, sample_scene
+from gats_mm.world.language import (
+    _PAIR_FAMILIES,
+    _SIDE_STEPS,
+    DIRECTION_STEPS,
+    FAMILIES,
+    Goal,
+    Instruction,
+    _in_grid,
+    instruction,
+    parse_instruction,
+)
 from gats_mm.world.scene import CAMERAS, EFFECTOR_RADIUS, World
 from gats_mm.world.splits import ALL_COMBOS, SPLIT_IDS, TRAIN_COMBOS
 
@@ -89,29 +103,21 @@ class TableEnv:
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """Start episode ``seed`` (drawn when None); ``options={"family": f}`` fixes its family.
-        ``options={"instruction": text}`` gives the episode a user's instruction instead: the
-        blocks it names (any colour x shape combination) take the places of the scene's first
-        blocks, and its family is the one the grammar reads."""
+        ``options={"instruction": text}`` gives the episode a user's instruction instead (see the
+        module docstring); its family is the one the grammar reads."""
         seed = int(self._seeds.integers(2**31)) if seed is None else int(seed)
         options = options or {}
         rng = episode_rng(self.split, seed)
-        named = parse_instruction(options["instruction"]) if "instruction" in options else None
-        combos = ALL_COMBOS if self.split == "test" else TRAIN_COMBOS
-        if named is not None:
-            if len(named.blocks) > self.blocks:
-                raise ValueError(f"the instruction names {len(named.blocks)} blocks; this table holds {self.blocks}")
-            combos = [c for c in combos if c not in named.blocks]
-        scene = sample_scene(rng, self.blocks, combos)
-        family = self.families[int(rng.integers(len(self.families)))]
-        if named is not None:
-            blocks = [replace(b, color=c, shape=s) for b, (c, s) in zip(scene.blocks, named.blocks, strict=False)]
-            scene = Scene((*blocks, *scene.blocks[len(blocks) :]))
-            family, instr = named.family, Instruction(options["instruction"], named)
+        if "instruction" in options:
+            instr = Instruction(options["instruction"], parse_instruction(options["instruction"]))
+            scene, family = self._scene_for(instr.goal, rng), instr.goal.family
         else:
+            scene = sample_scene(rng, self.blocks, self._combos)
+            family = self.families[int(rng.integers(len(self.families)))]
             family = options.get("family", family)
         if family not in self.families:
             raise ValueError(f"family {family!r} is not one of {', '.join(self.families)} ({self.blocks} blocks)")
-        if named is None:
+        if "instruction" not in options:
             instr = instruction(family, scene, rng)
         centres = np.array([(b.x, b.y) for b in scene.blocks])
         while True:
@@ -133,6 +139,31 @@ class TableEnv:
             "step": 0,
         }
         return self._observe(), dict(self._info)
+
+    @property
+    def _combos(self) -> list[tuple[str, str]]:
+        return ALL_COMBOS if self.split == "test" else TRAIN_COMBOS
+
+    def _scene_for(self, goal: Goal, rng: np.random.Generator, tries: int = 1000) -> Scene:
+        """A scene of ``self.blocks`` blocks, the goal's among them, where the goal is to do."""
+        if len(goal.blocks) > self.blocks:
+            raise ValueError(f"the instruction names {len(goal.blocks)} blocks, the scene has {self.blocks}")
+        others = [c for c in self._combos if c not in goal.blocks]
+        for _ in range(tries):
+            drawn = sample_scene(rng, self.blocks, others).blocks
+            named = tuple(Block(c, s, b.x, b.y, b.yaw) for (c, s), b in zip(goal.blocks, drawn, strict=False))
+            scene = Scene(named + drawn[len(named) :])
+            if goal.family == "block2absolutelocation":
+                possible = named[0].cell != goal.target
+            elif goal.family == "block2relativelocation":
+                possible = _in_grid(named[0].cell, DIRECTION_STEPS[goal.target])
+            elif goal.family == "block2block_relative_location":
+                possible = _in_grid(named[1].cell, _SIDE_STEPS[goal.target])
+            else:
+                possible = True
+            if possible and not success(goal, scene, scene):
+                return scene
+        raise RuntimeError(f"no scene in {tries} draws suits {goal}")
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         """Move the effector's target by ``action`` (float [2], table units, clipped to
