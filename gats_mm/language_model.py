@@ -15,8 +15,16 @@ def tied_logits(model: Transformer, hidden: Tensor) -> Tensor:
     return hidden @ model.tokens.weight.T
 
 
-def next_token_loss(logits: Tensor, ids: Tensor, mask: Tensor) -> Tensor:
+def token_pairs(mask: Tensor) -> Tensor:
+    """[B, T - 1] bool: True where position t and t + 1 are both real tokens (the pairs the
+    next-token loss counts), from the padding mask [B, T]."""
+    return mask[:, 1:] & mask[:, :-1]
+
+
+def next_token_loss(logits: Tensor, ids: Tensor, mask: Tensor, reduction: str = "mean") -> Tensor:
     """Mean cross-entropy of predicting token t + 1 from position t, over pairs of real tokens.
-    logits [B, T, V] (from ``tied_logits``), ids and mask [B, T]."""
-    pairs = mask[:, 1:] & mask[:, :-1]
-    return F.cross_entropy(logits[:, :-1][pairs], ids[:, 1:][pairs])
+    logits [B, T, V] (from ``tied_logits``), ids and mask [B, T]. ``reduction="sum"`` gives the sum
+    over the pairs (data-parallel training divides it by the global count of
+    :func:`token_pairs`, :func:`gats_mm.train.distributed.share`)."""
+    pairs = token_pairs(mask)
+    return F.cross_entropy(logits[:, :-1][pairs], ids[:, 1:][pairs], reduction=reduction)

@@ -37,11 +37,13 @@ def mask_tokens(codes: Tensor, mask_id: int, generator: torch.Generator | None =
     return codes.masked_fill(mask, mask_id), mask
 
 
-def maskgit_loss(logits: Tensor, targets: Tensor, mask: Tensor) -> Tensor:
-    """Cross-entropy over masked positions only: logits [B, N, V], targets and mask [B, N]."""
+def maskgit_loss(logits: Tensor, targets: Tensor, mask: Tensor, reduction: str = "mean") -> Tensor:
+    """Cross-entropy over masked positions only: logits [B, N, V], targets and mask [B, N].
+    ``reduction="sum"`` gives the sum over them (data-parallel training divides it by the global
+    count, :func:`gats_mm.train.distributed.share`)."""
     if not mask.any():
         raise ValueError("maskgit_loss needs at least one masked position")
-    return F.cross_entropy(logits[mask], targets[mask])
+    return F.cross_entropy(logits[mask], targets[mask], reduction=reduction)
 
 
 def guided_logits(conditional: Tensor, unconditional: Tensor, guidance: float) -> Tensor:

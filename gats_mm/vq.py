@@ -12,6 +12,7 @@ codes are long [B, h, w] with h = H / 2**downsample.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -180,15 +181,24 @@ class VQTokenizer(nn.Module):
         return load_weights(cls(VQConfig(**config)), directory).eval()
 
 
-def reconstruction_loss(reconstruction: Tensor, target: Tensor, block_weight: float = 10.0) -> Tensor:
+def reconstruction_loss(
+    reconstruction: Tensor,
+    target: Tensor,
+    block_weight: float = 10.0,
+    across: Callable[[Tensor], Tensor] | None = None,
+) -> Tensor:
     """Mean squared error with saturated (block) pixels weighted ``block_weight`` times.
 
     Blocks cover a few percent of a render; unweighted, the autoencoder learns the grey table
     and washes colours out (DESIGN.md section 6). target: float [B, 3, H, W] in [0, 1].
+    ``across``, in data-parallel training, averages the mean pixel weight over the ranks' equal
+    shards (:func:`gats_mm.train.distributed.mean`), so that the ranks' mean loss is the global
+    batch's and DDP's average of their gradients its gradient.
     """
     saturation = target.amax(1, keepdim=True) - target.amin(1, keepdim=True)
     weight = 1 + (block_weight - 1) * (saturation > 0.2).float()
-    return (weight * (reconstruction - target) ** 2).mean() / weight.mean()
+    normaliser = weight.mean()
+    return (weight * (reconstruction - target) ** 2).mean() / (across(normaliser) if across else normaliser)
 
 
 def psnr(reconstruction: Tensor, target: Tensor) -> Tensor:
