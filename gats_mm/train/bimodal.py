@@ -18,8 +18,9 @@ from pathlib import Path
 import torch
 
 from gats_mm.bimodal import Bimodal, swap
-from gats_mm.language_model import next_token_loss
+from gats_mm.language_model import next_token_loss, token_pairs
 from gats_mm.maskgit import maskgit_loss
+from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.vit import ViT
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
@@ -31,7 +32,7 @@ def caption_validation_loss(model: Bimodal, batches: list[Batch]) -> float:
     model.eval()
     total = count = 0.0
     for b in batches:
-        pairs = int((b.text_mask[:, 1:] & b.text_mask[:, :-1]).sum())
+        pairs = int(token_pairs(b.text_mask).sum())
         total += (
             next_token_loss(model.caption_logits(b.targets, b.text, b.text_mask), b.text, b.text_mask).item() * pairs
         )
@@ -72,8 +73,11 @@ def train_bimodal(
     model = swap(ViT.from_pretrained(vision, lm=lm), **(gats or {}))
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
-        image = maskgit_loss(model(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked)
-        text = next_token_loss(model.caption_logits(b.targets, b.text, b.text_mask), b.text, b.text_mask)
+        image = maskgit_loss(model(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked, reduction="sum")
+        text = next_token_loss(
+            model.caption_logits(b.targets, b.text, b.text_mask), b.text, b.text_mask, reduction="sum"
+        )
+        image, text = distributed.share(image, b.masked.sum()), distributed.share(text, token_pairs(b.text_mask).sum())
         return {"loss": maskgit_weight * image + caption_weight * text, "maskgit_loss": image, "caption_loss": text}
 
     def validate() -> dict[str, float]:

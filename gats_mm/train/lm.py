@@ -5,7 +5,8 @@ a causal :class:`Transformer` trained with next-token loss on the grammar's corp
 instructions of training-split scenes, never an image). Held-out perplexity is measured on texts
 of the ``val`` split (other scenes and wordings) and of the ``test`` split (which also names the
 held-out colour x shape combinations). One JSON line per step goes to ``log`` (the validation
-perplexity every ``log_every`` steps).
+perplexity every ``log_every`` steps). Under torchrun each rank trains on its rows of the global
+batch (:mod:`gats_mm.train.distributed`).
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gats_mm.language_model import next_token_loss, tied_logits
+from gats_mm.language_model import next_token_loss, tied_logits, token_pairs
 from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_cosine
 from gats_mm.train.run import Run
 from gats_mm.transformer import Transformer
@@ -32,7 +34,7 @@ def perplexity(model: Transformer, ids: torch.Tensor, mask: torch.Tensor, batch_
     total, count = 0.0, 0
     for start in range(0, len(ids), batch_size):
         x, m = ids[start : start + batch_size], mask[start : start + batch_size]
-        pairs = int((m[:, 1:] & m[:, :-1]).sum())
+        pairs = int(token_pairs(m).sum())
         total += next_token_loss(tied_logits(model, model(x, mask=m)), x, m).item() * pairs
         count += pairs
     model.train()
@@ -61,12 +63,16 @@ def train_lm(
     continues the run logged at ``log`` from its last saved state (:class:`Run`)."""
     if steps < 1 or batch_size < 1 or texts < 1:
         raise ValueError("--steps, --batch-size and --texts must be >= 1")
+    device = distributed.init()
+    rows = distributed.rows(batch_size)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     ids, mask = tokenize(corpus(texts, seed))
-    val, test = (tokenize(corpus(held_out, seed, split=split)) for split in ("val", "test"))
+    val, test = (
+        tuple(t.to(device) for t in tokenize(corpus(held_out, seed, split=split))) for split in ("val", "test")
+    )
     vocab = load_tokenizer().get_vocab_size()
-    model = Transformer(vocab_size=vocab, width=width, depth=depth, heads=heads, mlp_width=mlp_width)
+    model = Transformer(vocab_size=vocab, width=width, depth=depth, heads=heads, mlp_width=mlp_width).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = warmup_cosine(optimizer, 100, steps)
     save = functools.partial(model.save_pretrained, out)
@@ -75,10 +81,14 @@ def train_lm(
     def validate() -> dict[str, float]:
         return {"val_perplexity": perplexity(model, *val)}
 
+    def losses(x: torch.Tensor, m: torch.Tensor) -> dict[str, torch.Tensor]:
+        total = next_token_loss(tied_logits(model, model(x, mask=m)), x, m, reduction="sum")
+        return {"loss": distributed.share(total, token_pairs(m).sum())}
+
+    objective = distributed.wrap(model, losses)
     for step in run:
-        batch = torch.from_numpy(rng.integers(len(ids), size=batch_size))
-        x, m = ids[batch], mask[batch]
-        loss = next_token_loss(tied_logits(model, model(x, mask=m)), x, m)
+        batch = torch.from_numpy(rng.integers(len(ids), size=batch_size)[rows])
+        loss = objective(ids[batch].to(device), mask[batch].to(device))["loss"]
         norm = optimizer_step(loss, optimizer, schedule, step)
         validation = validate if step % log_every == 0 or step == steps else None
         run.record(step, {"loss": loss.item()}, norm, batch_size, validation)

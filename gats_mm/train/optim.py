@@ -7,6 +7,8 @@ import math
 import torch
 from torch import Tensor
 
+from gats_mm.train import distributed
+
 
 def warmup_cosine(optimizer: torch.optim.Optimizer, warmup: int, steps: int) -> torch.optim.lr_scheduler.LambdaLR:
     """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``steps``."""
@@ -20,9 +22,12 @@ def optimizer_step(
 ) -> float:
     """Backpropagate ``loss`` and take one optimiser and schedule step; returns the gradient's
     norm over every optimised parameter. A non-finite loss or gradient stops the run before it
-    touches the weights (the last checkpoint stays as it was)."""
-    if not torch.isfinite(loss):
-        raise FloatingPointError(f"loss is {loss.item()} at step {at}; the weights were not updated")
+    touches the weights (the last checkpoint stays as it was). Under torchrun ``loss`` is this
+    rank's part (:mod:`gats_mm.train.distributed`): the loss is checked averaged over the ranks,
+    and the gradient after DDP has averaged it, so every rank stops at the same step."""
+    value = distributed.mean(loss.detach())
+    if not torch.isfinite(value):
+        raise FloatingPointError(f"loss is {value.item()} at step {at}; the weights were not updated")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]

@@ -11,6 +11,11 @@ afresh, then hands them to :class:`Run`. With ``resume`` the newest intact state
 loop continues from the next step: the run ends with exactly the weights an uninterrupted run of
 the same seed reaches. States live in ``<log>.states/`` (``runs/vit/log.states/`` by default),
 never in the checkpoint folder, which holds only ``config.json`` and ``model.safetensors``.
+
+Under torchrun (:mod:`gats_mm.train.distributed`) every rank runs the same loop: each restores
+the same state, the logged figures are averaged over the ranks, and only rank 0 writes (the log,
+the checkpoint, the states, the progress bar); the ranks wait for each other after restoring and
+at the end, so no rank reads what rank 0 is still writing.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from gats_mm.train import distributed
 from gats_mm.train.state import clear_states, load_latest, save_state
 
 
@@ -68,25 +74,36 @@ class Run:
             self.done, self.extra = restored
             if self.done >= steps:
                 raise ValueError(f"{self.states}: the run already reached step {self.done} of {steps}")
-        else:
+        elif distributed.is_main():
             if resume:
                 print(f"resume: no saved state in {self.states}; starting from step 0", file=sys.stderr)
             clear_states(self.states)  # a fresh run: an earlier run's states must never be resumed
-        self.log.parent.mkdir(parents=True, exist_ok=True)
-        kept = [line for line in self._logged() if json.loads(line)["step"] <= self.done] if self.done else []
-        self._file = open(self.log, "w")  # noqa: SIM115 (closed when the loop ends)
-        self._file.writelines(kept)
-        self._file.flush()
+        self._file = None  # the log, open on rank 0 only
+        if distributed.is_main():
+            self.log.parent.mkdir(parents=True, exist_ok=True)
+            kept = [line for line in self._logged() if json.loads(line)["step"] <= self.done] if self.done else []
+            self._file = open(self.log, "w")  # noqa: SIM115 (closed when the loop ends)
+            self._file.writelines(kept)
+            self._file.flush()
+        # Every rank has read its state before rank 0 writes the next one, and they agree on it.
+        reached = distributed.gather(torch.tensor([self.done], device=distributed.device())).tolist()
+        if len(set(reached)) > 1:
+            raise RuntimeError(f"{self.states}: the ranks restored steps {reached}; every rank must see these states")
 
     def __iter__(self) -> Iterator[int]:
-        """The steps still to run, 1-based, with a progress bar; the log closes at the end."""
+        """The steps still to run, 1-based, with a progress bar; the log closes at the end, and
+        every rank waits there until rank 0 has written the last checkpoint."""
         steps = range(self.done + 1, self.steps + 1)
+        bar = self.progress and distributed.is_main()
         try:
-            for step in tqdm(steps, initial=self.done, total=self.steps, unit="step") if self.progress else steps:
+            for step in tqdm(steps, initial=self.done, total=self.steps, unit="step") if bar else steps:
+                distributed.same_random_state()
                 self._started = time.perf_counter()
                 yield step
+            distributed.barrier()
         finally:
-            self._file.close()
+            if self._file is not None:
+                self._file.close()
 
     def record(
         self,
@@ -96,9 +113,16 @@ class Run:
         items: int,
         validate: Callable[[], dict] | None = None,
     ) -> None:
-        """Log step ``step``: its ``losses``, gradient norm, learning rate, ``items`` (images,
-        texts) per second over the step, and, when ``validate`` is given, its figures (it runs
-        after the step is timed)."""
+        """Log step ``step``: its ``losses`` (averaged over the ranks), gradient norm, learning
+        rate, ``items`` (images, texts, of the global batch) per second over the step, and, when
+        ``validate`` is given, its figures (it runs after the step is timed, on rank 0 only)."""
+        if distributed.is_distributed():
+            values = distributed.mean(
+                torch.tensor(list(losses.values()), dtype=torch.float64, device=distributed.device())
+            )
+            losses = dict(zip(losses, values.tolist(), strict=True))
+        if not distributed.is_main():
+            return
         seconds = time.perf_counter() - self._started
         record = {"step": step, **losses, "grad_norm": grad_norm, "lr": self.schedule.get_last_lr()[0]}
         record["items_per_s"] = items / seconds if seconds > 0 else None
@@ -106,9 +130,9 @@ class Run:
         self._file.flush()
 
     def end_of(self, step: int, extra: dict | None = None) -> None:
-        """Call after each optimiser step: saves on schedule. ``extra`` (JSON) is what the recipe
-        needs back on resume (e.g. running counters)."""
-        if step % self.save_every == 0 or step == self.steps:
+        """Call after each optimiser step: saves on schedule (rank 0). ``extra`` (JSON) is what the
+        recipe needs back on resume (e.g. running counters)."""
+        if distributed.is_main() and (step % self.save_every == 0 or step == self.steps):
             self.save()
             save_state(self.states, step, self.model, self.optimizer, self.schedule, self.rng, extra, self.keep)
 

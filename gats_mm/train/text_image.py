@@ -8,6 +8,10 @@ and a caption-drop flag. The validation set is fixed: the first ``val_images`` i
 the bimodal run are scored on exactly the same masked images (the swap comparison, Figure 9).
 The loop logs one JSON line per step (validation every ``log_every``) and saves the model and
 the run's state atomically every ``save_every`` (:class:`gats_mm.train.run.Run`).
+
+Under torchrun every rank draws the whole global batch (the same images, captions, maskings and
+drop flags, from the same generators) and trains on its rows of it; the image codes are cached
+by rank 0 first (:mod:`gats_mm.train.distributed`).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from tqdm import tqdm
 
 from gats_mm.maskgit import mask_tokens, maskgit_loss
 from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_cosine
 from gats_mm.train.run import Run
 from gats_mm.vit import MASK_CODE, ViT
@@ -86,7 +91,7 @@ def validation_loss(vit: ViT, batches: list[Batch], drop: bool) -> float:
     vit.eval()
     total = count = 0.0
     for b in batches:
-        drops = torch.full((len(b.text),), drop)
+        drops = torch.full((len(b.text),), drop, device=b.text.device)
         total += maskgit_loss(vit(b.text, b.text_mask, b.inputs, drops), b.targets, b.masked).item() * int(
             b.masked.sum()
         )
@@ -118,11 +123,15 @@ def validation_batches(
 def prepare(
     data: str | Path, val_data: str | Path, vq: str | Path, val_images: int, seed: int, progress: bool
 ) -> tuple[tuple[np.ndarray, list], list[Batch], np.random.Generator]:
-    """What a recipe needs before it builds its model: the training codes and scenes, the fixed
-    validation batches, and its random streams seeded (torch's global one, and the returned
-    numpy generator that draws the batches)."""
-    codes, scenes = image_codes(data, vq, progress=progress)
-    val = validation_batches(val_data, vq, val_images, seed, progress=progress)
+    """What a recipe needs before it builds its model: the process group under torchrun, the
+    training codes and scenes, the fixed validation batches (on the rank's device), and its random
+    streams seeded (torch's global one, and the returned numpy generator that draws the
+    batches)."""
+    device = distributed.init()
+    with distributed.main_first():  # rank 0 writes the codes' caches, the others read them
+        codes, scenes = image_codes(data, vq, progress=progress)
+        val = validation_batches(val_data, vq, val_images, seed, progress=progress)
+    val = [Batch(*(t.to(device) for t in b)) for b in val]
     torch.manual_seed(seed)
     return (codes, scenes), val, np.random.default_rng(seed)
 
@@ -166,19 +175,24 @@ def fit(
     ``losses(batch)["loss"]``; one JSON line per step with each loss, the gradient norm, the
     learning rate and throughput, and every ``log_every`` steps ``validate()``'s figures. Saves ``model`` to
     ``out`` (and the run's state, :class:`Run`) every ``save_every`` steps and at the end;
-    ``resume`` continues from the last saved state."""
+    ``resume`` continues from the last saved state. Under torchrun each rank takes its rows of
+    every batch, and ``losses`` runs as one DDP forward (:func:`distributed.wrap`)."""
     if steps < 1 or batch_size < 1:
         raise ValueError("--steps and --batch-size must be >= 1")
     if not 0 <= caption_drop <= 1:
         raise ValueError(f"the caption drop probability must lie in [0, 1], got {caption_drop}")
+    device, rows = distributed.device(), distributed.rows(batch_size)
+    model.to(device)
     trained = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trained, lr=lr)
     schedule = warmup_cosine(optimizer, warmup, steps)
     tokenizer = load_tokenizer()
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
+    objective = distributed.wrap(model, losses)
     for step in run:
-        parts = losses(sample(*data, rng, batch_size, tokenizer, caption_drop))
+        batch = sample(*data, rng, batch_size, tokenizer, caption_drop)
+        parts = objective(Batch(*(t[rows].to(device) for t in batch)))
         norm = optimizer_step(parts["loss"], optimizer, schedule, step)
         validation = validate if step % log_every == 0 or step == steps else None
         run.record(step, {name: value.item() for name, value in parts.items()}, norm, batch_size, validation)

@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 
 from gats_mm.maskgit import maskgit_loss
+from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.transformer import Transformer
 from gats_mm.vit import ViT, vision_model, vit_gats
@@ -57,7 +58,8 @@ def train_vit(
     )
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
-        return {"loss": maskgit_loss(vit(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked)}
+        total = maskgit_loss(vit(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked, reduction="sum")
+        return {"loss": distributed.share(total, b.masked.sum())}
 
     def validate() -> dict[str, float]:
         return {

@@ -6,6 +6,12 @@ commitment. One JSON line per step (losses, PSNR, gradient norm, learning rate, 
 (outside the checkpoint folder, which holds only config.json and model.safetensors); the
 checkpoint and the run's state are written atomically every ``save_every`` steps and at the end
 (:class:`gats_mm.train.run.Run`), so an interrupted run resumes exactly.
+
+Under torchrun each rank encodes its rows of the global batch (:mod:`gats_mm.train.distributed`).
+The codebook's EMA statistics and k-means sums are summed over the ranks
+(``vector_quantize_pytorch``'s ``sync_codebook``, on when the process group exists as the model
+is built); the vectors its k-means initialisation and dead-code restarts sample are drawn, on
+every rank alike, from the global batch's (:func:`sample_global`), as one process draws them.
 """
 
 from __future__ import annotations
@@ -15,11 +21,22 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor
+from vector_quantize_pytorch.vector_quantize_pytorch import batched_sample_vectors
 
+from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_cosine
 from gats_mm.train.run import Run
 from gats_mm.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
 from gats_mm.world.dataset import load
+
+
+def sample_global(samples: Tensor, num: int) -> Tensor:
+    """The codebook's vector sampling (``batched_sample_vectors``: ``num`` of ``samples``
+    [1, n, d]) over every rank's vectors, so that each rank draws what one process would draw
+    from the global batch (the library's own distributed sampling splits the draw by rank). The
+    library's one special case, more dead codes than vectors in a batch, is then not taken."""
+    return batched_sample_vectors(distributed.gather(samples, dim=1), num)
 
 
 def train_vq(
@@ -47,26 +64,36 @@ def train_vq(
         raise ValueError(
             f"{data} holds {images.shape[1]}px images, the tokenizer is configured for {config.image_size}px"
         )
+    device = distributed.init()
+    rows = distributed.rows(batch_size)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = VQTokenizer(config)
+    model = VQTokenizer(config).to(device)
+    if distributed.is_distributed():
+        codebook = model.quantizer._codebook
+        codebook.sample_fn = codebook.replace_sample_fn = sample_global
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = warmup_cosine(optimizer, warmup, steps)
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
-    used = torch.tensor(run.extra.get("used", [False] * config.codebook_size))
-    for step in run:
-        batch = torch.from_numpy(images[rng.integers(len(images), size=batch_size)])
+    used = torch.tensor(run.extra.get("used", [False] * config.codebook_size), device=device)
+
+    def losses(batch: torch.Tensor) -> dict[str, torch.Tensor]:
         target = VQTokenizer.to_float(batch)
         reconstruction, codes, commit = model(batch)
-        loss = reconstruction_loss(reconstruction, target) + commit
-        norm = optimizer_step(loss, optimizer, schedule, step)
         used[codes.flatten()] = True
-        parts = {
-            "loss": loss.item(),
-            "commit": commit.item(),
-            "psnr": psnr(reconstruction.detach(), target).mean().item(),
+        return {
+            "loss": reconstruction_loss(reconstruction, target, across=distributed.mean) + commit,
+            "commit": commit,
+            "psnr": psnr(reconstruction.detach(), target).mean(),
         }
+
+    objective = distributed.wrap(model, losses)
+    for step in run:
+        parts = objective(torch.from_numpy(images[rng.integers(len(images), size=batch_size)[rows]]).to(device))
+        norm = optimizer_step(parts["loss"], optimizer, schedule, step)
+        used.copy_(distributed.total(used.int()) > 0)  # the codes any rank used
+        parts = {name: value.item() for name, value in parts.items()}
         if step % log_every == 0 or step == steps:
             parts["codebook_usage"] = used.float().mean().item()
             used.zero_()
