@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -407,8 +410,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        result = _run(args)
-        if result is not None:
+        quiet = os.environ.get("RANK", "0") != "0"  # under torchrun only rank 0 prints and writes the result
+        with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
+            result = _run(args)
+        if result is not None and not quiet:
             text = json.dumps(result, indent=2)
             print(text)
             if args.json is not None:
