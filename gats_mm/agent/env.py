@@ -11,8 +11,9 @@ episode, success judged from simulator state.
 
 - **Action**: the change of the effector's target position, float [2] in table units, clipped
   to +-``MAX_DELTA`` per axis (``gats_mm.agent.actions``); ``step_bins`` takes int bins [2]
-  instead. The target stays where the whole effector is on the table ([-0.92, 0.92]^2) and the
-  effector's position actuators follow it, pushing blocks through contacts.
+  instead. The target stays on the table ([-1, 1]^2: at the edge half the effector is in view,
+  which lets it get behind a block in a corner) and the effector's position actuators follow
+  it, pushing blocks through contacts.
 - **Control**: 5 Hz; each step runs ``SUBSTEPS`` = 100 physics steps of 2 ms (the World's
   timestep, which keeps the block contacts of ``gats_mm.world.scene`` as they were tested).
 - **Observation**: ``{camera: uint8 [size, size, 3]}`` for each of ``cameras`` ("top", the
@@ -63,7 +64,7 @@ from gats_mm.world.splits import ALL_COMBOS, SPLIT_IDS, TRAIN_COMBOS
 CONTROL_HZ = 5
 SUBSTEPS = 100  # physics steps of 2 ms per control step
 MAX_STEPS = 50
-EFFECTOR_REACH = 1 - EFFECTOR_RADIUS  # the effector's centre stays in [-REACH, REACH]^2
+EFFECTOR_REACH = 1.0  # the effector's centre stays on the table, [-1, 1]^2
 START_CLEARANCE = BLOCK_RADIUS + EFFECTOR_RADIUS + 0.05  # effector start to any block centre
 
 
@@ -121,7 +122,7 @@ class TableEnv:
             instr = instruction(family, scene, rng)
         centres = np.array([(b.x, b.y) for b in scene.blocks])
         while True:
-            start = rng.uniform(-EFFECTOR_REACH, EFFECTOR_REACH, size=2)
+            start = rng.uniform(EFFECTOR_RADIUS - 1, 1 - EFFECTOR_RADIUS, size=2)  # wholly in view
             if np.linalg.norm(centres - start, axis=1).min() >= START_CLEARANCE:
                 break
         self.world.set_scene(scene)

@@ -41,11 +41,22 @@ CONTACT = BLOCK_RADIUS + EFFECTOR_RADIUS  # effector centre to block centre: nev
 CLEARANCE = CONTACT + 0.03  # how far the effector keeps from block centres when moving round
 STANDOFF = CONTACT + 0.06  # pre-push point, behind the block
 ALIGNED = math.radians(25)  # the effector pushes when this close (in angle) to straight behind
-BLOCK_CLEARANCE = 2 * BLOCK_RADIUS + 0.03  # pushed block's centre to other blocks' centres
-TURN_COST = 1.0  # table units of effector travel worth one radian less turn of the push
+BLOCK_CLEARANCE = 2 * BLOCK_RADIUS + 0.07  # pushed block's centre to other blocks' centres
+NUDGE = 2 * BLOCK_RADIUS - 0.15  # ... where nothing else gets it there: corners may brush
+TURN_COST = 2.5  # table units of effector travel worth one radian less turn of the push
+TIGHT_COST = 0.5  # table units of travel worth keeping CLEARANCE rather than CONTACT
 TIGHT = 0.05  # where no path keeps the clearances, one that passes this much closer is tried
 LOOKAHEAD = 0.15  # the push heads for the point this far along the block's path
 SEPARATE_MARGIN = 0.15  # separate_blocks aims this much beyond its threshold
+_ROOM = 0.12  # how far a target point may move to get out of other blocks' way
+_ROOM_OFFSETS = np.concatenate(
+    [np.zeros((1, 2))]
+    + [
+        r * np.stack([np.cos(a), np.sin(a)], 1)
+        for r in (_ROOM / 2, _ROOM)
+        for a in [np.linspace(0, 2 * np.pi, 12, endpoint=False)]
+    ]
+)
 _CORNERS = 16  # corners of the polygon round each obstacle
 _SLACK = 0.01  # how much closer than it is a start inside an obstacle's disc may pass it
 _SEPARATE_TURNS = np.radians([0, *(sign * t for t in range(10, 100, 10) for sign in (1, -1))])
@@ -53,23 +64,24 @@ _TURNS = np.radians([0, *(sign * t for t in range(15, 95, 15) for sign in (1, -1
 
 
 def shortest_path(
-    start: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, radius: float, reach: float
+    start: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, radius: float | np.ndarray, reach: float
 ) -> list[np.ndarray] | None:
     """The shortest path [points, the goal last] from ``start`` to ``goal`` (float [2] each)
-    that keeps ``radius`` from every obstacle centre (float [n, 2]), through corners inside
-    [-reach, reach]^2 of polygons round the obstacles. A start (goal) closer than ``radius`` to
-    an obstacle may leave (reach) it along segments that come no closer to it than the start
-    (goal) is, less ``_SLACK``. None when there is no such path."""
-    full = np.full(len(obstacles), radius)
+    that keeps ``radius`` (float, or float [n]: one per obstacle) from every obstacle centre
+    (float [n, 2]), through corners inside [-reach, reach]^2 of polygons round the obstacles.
+    A start (goal) closer than its radius to an obstacle may leave (reach) it along segments
+    that come no closer to it than the start (goal) is, less ``_SLACK``. None when there is no
+    such path."""
+    full = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(obstacles),))
     near_start = np.minimum(full, np.linalg.norm(obstacles - start, axis=1) - _SLACK)
     near_goal = np.minimum(full, np.linalg.norm(obstacles - goal, axis=1) - _SLACK)
     if _segments_free(start[None], goal[None], obstacles, np.minimum(near_start, near_goal))[0, 0]:
         return [goal]
-    ring = radius / math.cos(math.pi / _CORNERS) + 1e-3
+    ring = full[:, None, None] / math.cos(math.pi / _CORNERS) + 1e-3
     angles = 2 * math.pi * np.arange(_CORNERS) / _CORNERS
     corners = (obstacles[:, None] + ring * np.stack([np.cos(angles), np.sin(angles)], 1)).reshape(-1, 2)
     keep = (np.abs(corners) <= reach).all(1)
-    keep &= (np.linalg.norm(corners[:, None] - obstacles[None], axis=-1) >= radius).all(1)
+    keep &= (np.linalg.norm(corners[:, None] - obstacles[None], axis=-1) >= full).all(1)
     nodes = np.concatenate([start[None], goal[None], corners[keep]])
     free = _segments_free(nodes, nodes, obstacles, full)
     free[0] = _segments_free(nodes[:1], nodes, obstacles, near_start)[0]
@@ -105,11 +117,11 @@ def _segments_free(a: np.ndarray, b: np.ndarray, obstacles: np.ndarray, radii: n
     return (gap >= radii[:, None, None] - 1e-9).all(0)
 
 
-def _route(start: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, radii: tuple[float, ...], reach: float):
-    """The shortest path for the first of ``radii`` that has one; the straight line (pushing
-    through) when none has."""
-    for radius in radii:
-        path = shortest_path(start, goal, obstacles, radius, reach)
+def _route(start: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, tiers: list[np.ndarray], reach: float):
+    """The shortest path for the first of ``tiers`` (radii float [n], one per obstacle) that has
+    one; the straight line (pushing through) when none has."""
+    for radii in tiers:
+        path = shortest_path(start, goal, obstacles, radii, reach)
         if path is not None:
             return path
     return [goal]
@@ -133,22 +145,30 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / n if n > 1e-9 else np.array([1.0, 0.0])
 
 
-def _plan(goal: Goal, start_scene: Scene, scene: Scene) -> tuple[int, np.ndarray, set[int]]:
-    """Which block to push (index into scene.blocks), its target point, and the blocks its path
-    may touch (indices): step 1 of the module docstring."""
+def _plan(goal: Goal, start_scene: Scene, scene: Scene) -> tuple[int, np.ndarray, np.ndarray]:
+    """Which block to push (index into scene.blocks), its target point, and float [n] the least
+    distance its centre's path may come to each block's (0: none kept, for the block itself and
+    the block it is to touch; 2 * BLOCK_RADIUS + 0.02 for a reference block it must not drag):
+    step 1 of the module docstring."""
     names = [(b.color, b.shape) for b in scene.blocks]
     a = names.index(goal.blocks[0])
     pa = position(scene, goal.blocks[0])
+    centres = np.array([(b.x, b.y) for b in scene.blocks])
+    spacing = np.full(len(centres), NUDGE)
+    spacing[a] = 0.0
     if goal.family == "block2absolutelocation":
-        return a, cell_centre(goal.target), set()
+        return a, _roomy(cell_centre(goal.target), np.delete(centres, a, axis=0)), spacing
     if goal.family == "block2relativelocation":
-        return a, relative_target(goal.target, position(start_scene, goal.blocks[0])), set()
+        target = relative_target(goal.target, position(start_scene, goal.blocks[0]))
+        return a, _roomy(target, np.delete(centres, a, axis=0)), spacing
     b = names.index(goal.blocks[1])
     pb = position(scene, goal.blocks[1])
     if goal.family == "block2block":
-        return a, pb + _unit(pa - pb) * (TOUCH - 0.1), {b}
+        spacing[b] = 0.0
+        return a, pb + _unit(pa - pb) * (TOUCH - 0.1), spacing
     if goal.family == "block2block_relative_location":
-        return a, side_point(goal.target, pb), set()
+        spacing[b] = 2 * BLOCK_RADIUS + 0.02
+        return a, _roomy(side_point(goal.target, pb), np.delete(centres, a, axis=0)), spacing
     # separate_blocks: push the first-named block (the one the instruction moves) straight away
     # from the other, or turned by the least angle that keeps its target on the table; the
     # other block only when the first has no way out. Geometry alone decides (no effector), so
@@ -163,43 +183,59 @@ def _plan(goal: Goal, start_scene: Scene, scene: Scene) -> tuple[int, np.ndarray
             length = -(w @ v) + math.sqrt(max((w @ v) ** 2 - (w @ w - wanted**2), 0.0))
             target = p + length * v
             if (np.abs(target) <= REACH - 0.05).all():
-                return pushed, target, set()
-    return a, pa + (pa - pb), set()
+                spacing = np.full(len(centres), NUDGE)
+                spacing[pushed] = 0.0
+                return pushed, target, spacing
+    return a, pa + (pa - pb), spacing
+
+
+def _roomy(target: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """The point within ``_ROOM`` of ``target`` (inside the tolerance of every target family)
+    with the most room round it, up to BLOCK_CLEARANCE from the other blocks' centres, less
+    half its distance from the target: the target itself when nothing is in its way."""
+    if not len(others):
+        return target
+    points = np.clip(target + _ROOM_OFFSETS, -REACH, REACH)
+    room = np.minimum(np.linalg.norm(points[:, None] - others[None], axis=-1).min(1), BLOCK_CLEARANCE)
+    return points[int(np.argmax(room - 0.5 * np.linalg.norm(points - target, axis=1)))]
 
 
 def act(goal: Goal, start_scene: Scene, scene: Scene, effector: tuple[float, float]) -> np.ndarray:
     """The expert's action for this state: bins int64 [2] (``actions.from_bins`` gives the delta)."""
     e = np.asarray(effector, dtype=np.float64)
-    pushed, target, touchable = _plan(goal, start_scene, scene)
+    pushed, target, spacing = _plan(goal, start_scene, scene)
     centres = np.array([(b.x, b.y) for b in scene.blocks])
     p = centres[pushed]
     others = np.delete(centres, pushed, axis=0)
-    avoid = np.delete(centres, [pushed, *touchable], axis=0)
-    route = _route(p, target, avoid, (BLOCK_CLEARANCE, 2 * BLOCK_RADIUS - TIGHT), REACH)
+    kept = spacing > 0
+    tiers = [np.maximum(r, spacing[kept]) for r in (BLOCK_CLEARANCE, 2 * BLOCK_RADIUS - TIGHT, NUDGE)]
+    route = _route(p, target, centres[kept], tiers, REACH)
     u = _unit(along_path(p, route, LOOKAHEAD) - p)
-    # The pre-push point with the shortest way there (plus TURN_COST per radian turned): a
-    # minimum over goals, so following it step after step does not flip between them.
+    # The pre-push point with the cheapest way there: its length, TURN_COST per radian turned and
+    # TIGHT_COST (twice that) if only a way within CLEARANCE (CONTACT) of another block gets there. A minimum over
+    # goals, so following it step after step does not flip between them.
     candidates = _pre_pushes(u, p, others) or [(u, np.clip(p - STANDOFF * u, -EFFECTOR_REACH, EFFECTOR_REACH), 0.0)]
-    for clearance in (CLEARANCE, CONTACT):
-        best = (math.inf, None)
-        # Cheapest-looking first (straight-line distance + turn); stop once that bound is worse.
-        for v, behind, turn in sorted(candidates, key=lambda c: np.linalg.norm(c[1] - e) + TURN_COST * c[2]):
-            if np.linalg.norm(behind - e) + TURN_COST * turn >= best[0]:
-                break
-            if (p - e) @ v > math.cos(ALIGNED) * np.linalg.norm(e - p) and np.linalg.norm(e - p) < STANDOFF + 0.08:
-                side = np.array([-v[1], v[0]])
-                push = v * min(MAX_DELTA, np.linalg.norm(target - p) + 0.02) - side * ((e - p) @ side)
-                best = min(best, (TURN_COST * turn, push), key=lambda c: c[0])
-                continue
-            path = shortest_path(e, behind, centres, clearance, EFFECTOR_REACH)
-            if path is not None:
-                length = sum(np.linalg.norm(b - a) for a, b in zip([e, *path[:-1]], path, strict=True))
-                best = min(best, (length + TURN_COST * turn, along_path(e, path, MAX_DELTA) - e), key=lambda c: c[0])
-        if best[1] is not None:
-            delta = best[1]
+    best, delta = math.inf, None
+    # Cheapest-looking first (straight-line distance + turn); stop once that bound is worse.
+    for v, behind, turn in sorted(candidates, key=lambda c: np.linalg.norm(c[1] - e) + TURN_COST * c[2]):
+        if np.linalg.norm(behind - e) + TURN_COST * turn >= best:
             break
-    else:  # no way keeps the clearances: the least turned pre-push point, passing closer
-        delta = along_path(e, _route(e, candidates[0][1], centres, (CONTACT - TIGHT,), EFFECTOR_REACH), MAX_DELTA) - e
+        if (p - e) @ v > math.cos(ALIGNED) * np.linalg.norm(e - p) and np.linalg.norm(e - p) < STANDOFF + 0.08:
+            side = np.array([-v[1], v[0]])
+            best = TURN_COST * turn
+            delta = v * min(MAX_DELTA, np.linalg.norm(target - p) + 0.02) - side * ((e - p) @ side)
+            continue
+        for clearance, extra in ((CLEARANCE, 0.0), (CONTACT, TIGHT_COST), (CONTACT - TIGHT, 2 * TIGHT_COST)):
+            radii = np.full(len(centres), clearance)
+            radii[pushed] = max(clearance, CONTACT)  # never into the block to push
+            path = shortest_path(e, behind, centres, radii, EFFECTOR_REACH)
+            if path is not None:
+                cost = sum(np.linalg.norm(b - a) for a, b in zip([e, *path[:-1]], path, strict=True))
+                if cost + TURN_COST * turn + extra < best:
+                    best, delta = cost + TURN_COST * turn + extra, along_path(e, path, MAX_DELTA) - e
+                break
+    if delta is None:  # no way at all: straight to the least turned pre-push point
+        delta = candidates[0][1] - e
     delta = delta * min(1.0, MAX_DELTA / max(np.abs(delta).max(), 1e-9))  # keep its direction
     return to_bins(delta)
 
