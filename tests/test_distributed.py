@@ -3,10 +3,12 @@ half of the global batch, end with the weights one process reaches on the whole 
 
 lm, vit and bimodal (two passes through one GATS, both loss kinds) are compared. Their losses are
 means over counts that differ between the halves (real token pairs, masked codes), so a rank's
-mean of its own half would not do. The two-process lm run is also stopped before step 4 and
-resumed from its state of step 2. vq is left out: a code is an argmin over the codebook, and a
-batch of 2 instead of 4 moves the convolutions' output by ~1e-7, enough to move one of 1024
-vectors to its second-nearest code, one dead-code restart more or less, and the codebook apart.
+mean of its own half would not do. Half the captions are dropped, so that in some steps one
+rank's text projections get no gradient and the other's do. The two-process lm run is also
+stopped before step 4 and resumed from its state of step 2. vq is left out: a code is an argmin
+over the codebook, and a batch of 2 instead of 4 moves the convolutions' output by ~1e-7, enough
+to move one of 1024 vectors to its second-nearest code, one dead-code restart more or less, and
+the codebook apart.
 
 torchrun runs this file as a script for the two-process run:
 ``python tests/test_distributed.py DATA OUT FROZEN``.
@@ -58,7 +60,9 @@ def train_stages(data: Path, out: Path, frozen: Path | None = None, interrupt: b
         if distributed.is_main():
             shutil.copy(out / "lm.jsonl", out / "lm.stopped.jsonl")
     train_lm(resume=interrupt)
-    text_image = {"val_images": 4, "warmup": 2, "gats": {"depth": 1, "width": 16, "heads": 2}, **small}
+    # With half the captions dropped, vit steps 1-3 and bimodal steps 1 and 4 drop both of one rank's.
+    text_image = {"val_images": 4, "warmup": 2, "caption_drop": 0.5, "gats": {"depth": 1, "width": 16, "heads": 2}}
+    text_image |= small
     train_vit(
         data / "train", data / "val", out / "vit", frozen / "lm", vision={"width": 32, "depth": 2, "heads": 2},
         log=out / "vit.jsonl", **text_image,

@@ -107,14 +107,17 @@ def rows(batch_size: int) -> slice:
     return slice(rank() * part, (rank() + 1) * part)
 
 
-def wrap(model: nn.Module, losses: Callable[..., dict[str, Tensor]]) -> Callable[..., dict[str, Tensor]]:
+def wrap(
+    model: nn.Module, losses: Callable[..., dict[str, Tensor]], unused: bool = False
+) -> Callable[..., dict[str, Tensor]]:
     """``losses`` (a step's loss computation on ``model``, every pass of it) as one
     ``DistributedDataParallel`` forward over ``model``'s parameters; ``losses`` itself in one
-    process."""
+    process. ``unused``: some parameters may get no gradient on a rank in some steps (DDP's
+    ``find_unused_parameters``; they get the other ranks' average, as one process would)."""
     if not is_distributed():
         return losses
     ids = [device().index] if device().type == "cuda" else None
-    return DistributedDataParallel(_Objective(model, losses), device_ids=ids)
+    return DistributedDataParallel(_Objective(model, losses), device_ids=ids, find_unused_parameters=unused)
 
 
 def share(total: Tensor, count: Tensor) -> Tensor:

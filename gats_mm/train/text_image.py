@@ -189,7 +189,8 @@ def fit(
     tokenizer = load_tokenizer()
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
-    objective = distributed.wrap(model, losses)
+    # A rank whose captions are all dropped from GATS leaves the text projections without a gradient.
+    objective = distributed.wrap(model, losses, unused=True)
     for step in run:
         batch = sample(*data, rng, batch_size, tokenizer, caption_drop)
         parts = objective(Batch(*(t[rows].to(device) for t in batch)))
