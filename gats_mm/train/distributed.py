@@ -3,8 +3,9 @@
 ``torchrun --nproc_per_node=N`` starts N copies of a recipe and tells each, in the environment
 variables ``WORLD_SIZE``, ``RANK`` and ``LOCAL_RANK``, who it is. :func:`init` joins them into one
 process group (NCCL on CUDA, each rank on GPU ``LOCAL_RANK``; gloo on CPU). Without those
-variables it does nothing: one process on the CPU, exactly as before, and every function here is
-then the identity (no copy, no extra operation), so single-process results do not change.
+variables it does nothing: one process on the CPU, exactly as before, and every function here then
+computes what one process computed (no copy, no collective), so single-process results do not
+change, bit for bit.
 
 How a recipe uses it, so that N processes compute what one process computes on the same global
 batch:
@@ -157,10 +158,12 @@ def mean(value: Tensor) -> Tensor:
 
 
 def same_random_state() -> None:
-    """Give every rank rank 0's torch generators (the CPU one and, on a GPU, its device's). The
-    recipes draw identically on every rank anyway; a library that draws on one rank only (the VQ
-    codebook's k-means sampling) would otherwise leave the ranks apart, and a resumed run, which
-    restores rank 0's state on every rank, unlike the uninterrupted one."""
+    """Give every rank rank 0's torch generators (the CPU one and, on a GPU, its device's); the
+    loop calls it before every step. The recipes draw the same on every rank, so an uninterrupted
+    run is unchanged by it; it makes rank 0's saved state every rank's by construction, which a
+    resumed run relies on: it restores rank 0's generators on every rank, and on GPUs what rank 0
+    kept for device r is not the generator rank r drew from (the VQ codebook draws on each
+    rank's device)."""
     if not is_distributed():
         return
     cpu = torch.get_rng_state().to(device())
