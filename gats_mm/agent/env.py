@@ -14,8 +14,11 @@ episode, success judged from simulator state.
   instead. The target stays on the table ([-1, 1]^2: at the edge half the effector is in view,
   which lets it get behind a block in a corner) and the effector's position actuators follow
   it, pushing blocks through contacts.
-- **Control**: 5 Hz; each step runs ``SUBSTEPS`` = 100 physics steps of 2 ms (the World's
-  timestep, which keeps the block contacts of ``gats_mm.world.scene`` as they were tested).
+- **Control**: 5 Hz; each step runs ``SUBSTEPS`` = 50 physics steps of ``TIMESTEP`` = 4 ms.
+  The World's own 2 ms would take twice as long (physics is about half of a step's time), and
+  4 ms changes nothing that matters: blocks at rest drift 1.5e-5 units in 5 s at either, and the
+  expert succeeds as often (well inside MuJoCo's contact time constant of 20 ms, and the
+  effector's actuators, 45 rad/s, are stable at 0.18 rad per step).
 - **Observation**: ``{camera: uint8 [size, size, 3]}`` for each of ``cameras`` ("top", the
   orthographic top-down view, and/or "side", an oblique perspective one), taken after the step.
 - **Reward** 1.0 on success, else 0.0; ``terminated`` on success (``gats_mm.agent.tasks``);
@@ -62,7 +65,8 @@ from gats_mm.world.scene import CAMERAS, EFFECTOR_RADIUS, World
 from gats_mm.world.splits import ALL_COMBOS, SPLIT_IDS, TRAIN_COMBOS
 
 CONTROL_HZ = 5
-SUBSTEPS = 100  # physics steps of 2 ms per control step
+TIMESTEP = 0.004  # s, the environment's physics step (the World's default is 2 ms)
+SUBSTEPS = 50  # physics steps per control step: 0.2 s
 MAX_STEPS = 50
 EFFECTOR_REACH = 1.0  # the effector's centre stays on the table, [-1, 1]^2
 START_CLEARANCE = BLOCK_RADIUS + EFFECTOR_RADIUS + 0.05  # effector start to any block centre
@@ -99,6 +103,7 @@ class TableEnv:
         self.blocks, self.max_steps, self.cameras, self.split = blocks, max_steps, tuple(cameras), split
         self.families = tuple(f for f in FAMILIES if blocks >= (2 if f in _PAIR_FAMILIES else 1))
         self.world = World(size, max_blocks=blocks)
+        self.world.model.opt.timestep = TIMESTEP
         self._seeds = np.random.default_rng(seed)
         self._info: dict | None = None
 

@@ -2,26 +2,31 @@
 demonstrations; ours are scripted, from simulator state).
 
 Closed loop: every control step ``act`` looks at the current blocks and effector and plans
-afresh, in three moves.
+afresh, in three moves; the delta it chooses is discretised (``actions.to_bins``): the expert
+acts in bins only.
 
-1. **Where the block goes.** The goal gives the block to push and its target point: the target
-   cell's centre, one cell on in the named direction, the point on the named side of the
-   reference block, touching the reference block, or (separating) a point farther from the
-   other block than the threshold asks, straight away from it or turned by the least angle
-   that stays on the table.
+1. **Where the block goes** (``_plan``). The goal names the block to push and its target point:
+   the target cell's centre, one cell on in the named direction, the point on the named side of
+   the reference block, touching the reference block, or (separating) a point farther from the
+   other block than the threshold asks, straight away from it or turned by the least angle that
+   stays on the table. A target point crowded by other blocks moves, within every family's
+   tolerance, to where there is room (``_roomy``).
 2. **The block's path.** The shortest path of the block's centre to its target that keeps
-   ``BLOCK_CLEARANCE`` from every other block (a visibility graph over polygons round them,
-   ``shortest_path``); the push direction u points at its first corner.
+   ``BLOCK_CLEARANCE`` from every other block (``shortest_path``: a visibility graph over
+   polygons round them); where there is none, tighter ones (other blocks may be brushed, never
+   a reference block that must not be dragged), else the straight line. The push direction u
+   heads ``LOOKAHEAD`` along it.
 3. **The effector.** Pushing needs the effector behind the block, at the pre-push point
-   P - ``STANDOFF`` u. When it is about there (within ``ALIGNED`` of straight behind the block's
-   centre), it pushes along u,
-   steering back onto the line through the block's centre; otherwise it goes to the pre-push
-   point along the shortest path that keeps ``CLEARANCE`` from every block, the pushed one
-   included (round the block when it is on the wrong side). A pre-push point the effector cannot
-   reach (off its range at the table's edge, or inside another block) turns u by the least angle
-   that makes it reachable: a block at the edge is first pushed along it and inwards.
-
-The delta is then discretised (``actions.to_bins``): the expert acts in bins only.
+   P - ``STANDOFF`` u. When it is about there (within ``ALIGNED`` of straight behind the
+   block's centre), it pushes along u, steering back onto the line through the block's centre.
+   Otherwise it heads for a pre-push point along the shortest path that keeps ``CLEARANCE``
+   from every block (round the pushed block when it is on the wrong side), or only ``CONTACT``
+   from the others where that is the only way. Pre-push points come from u turned by up to 90
+   degrees (``_pre_pushes``): the point must be on the table, clear of other blocks, and the push
+   must not send the block off the table; the one chosen has the cheapest way there, its length
+   plus ``TURN_COST`` per radian turned (plus ``TIGHT_COST`` for a tight way). A block in a
+   corner is so pushed out along the edge first. Being a minimum over goals of the distance
+   still to go, the choice holds from one step to the next.
 """
 
 from __future__ import annotations
@@ -42,20 +47,15 @@ CLEARANCE = CONTACT + 0.03  # how far the effector keeps from block centres when
 STANDOFF = CONTACT + 0.06  # pre-push point, behind the block
 ALIGNED = math.radians(25)  # the effector pushes when this close (in angle) to straight behind
 BLOCK_CLEARANCE = 2 * BLOCK_RADIUS + 0.07  # pushed block's centre to other blocks' centres
-NUDGE = 2 * BLOCK_RADIUS - 0.15  # ... where nothing else gets it there: corners may brush
+NUDGE = 2 * BLOCK_RADIUS - 0.15  # the tightest the block's path comes to others: corners may brush
 TURN_COST = 2.5  # table units of effector travel worth one radian less turn of the push
 TIGHT_COST = 0.5  # table units of travel worth keeping CLEARANCE rather than CONTACT
-TIGHT = 0.05  # where no path keeps the clearances, one that passes this much closer is tried
+TIGHT = 0.05  # the tightest ways pass this much within CONTACT of other blocks
 LOOKAHEAD = 0.15  # the push heads for the point this far along the block's path
 SEPARATE_MARGIN = 0.15  # separate_blocks aims this much beyond its threshold
-_ROOM = 0.12  # how far a target point may move to get out of other blocks' way
+_ANGLES = np.linspace(0, 2 * np.pi, 12, endpoint=False)
 _ROOM_OFFSETS = np.concatenate(
-    [np.zeros((1, 2))]
-    + [
-        r * np.stack([np.cos(a), np.sin(a)], 1)
-        for r in (_ROOM / 2, _ROOM)
-        for a in [np.linspace(0, 2 * np.pi, 12, endpoint=False)]
-    ]
+    [np.zeros((1, 2)), *(r * np.stack([np.cos(_ANGLES), np.sin(_ANGLES)], 1) for r in (0.06, 0.12))]
 )
 _CORNERS = 16  # corners of the polygon round each obstacle
 _SLACK = 0.01  # how much closer than it is a start inside an obstacle's disc may pass it
@@ -190,7 +190,7 @@ def _plan(goal: Goal, start_scene: Scene, scene: Scene) -> tuple[int, np.ndarray
 
 
 def _roomy(target: np.ndarray, others: np.ndarray) -> np.ndarray:
-    """The point within ``_ROOM`` of ``target`` (inside the tolerance of every target family)
+    """The point within 0.12 of ``target`` (inside the tolerance of every target family)
     with the most room round it, up to BLOCK_CLEARANCE from the other blocks' centres, less
     half its distance from the target: the target itself when nothing is in its way."""
     if not len(others):
@@ -211,12 +211,11 @@ def act(goal: Goal, start_scene: Scene, scene: Scene, effector: tuple[float, flo
     tiers = [np.maximum(r, spacing[kept]) for r in (BLOCK_CLEARANCE, 2 * BLOCK_RADIUS - TIGHT, NUDGE)]
     route = _route(p, target, centres[kept], tiers, REACH)
     u = _unit(along_path(p, route, LOOKAHEAD) - p)
-    # The pre-push point with the cheapest way there: its length, TURN_COST per radian turned and
-    # TIGHT_COST (twice that) if only a way within CLEARANCE (CONTACT) of another block gets there. A minimum over
-    # goals, so following it step after step does not flip between them.
+    # The pre-push point with the cheapest way there (step 3 of the module docstring).
     candidates = _pre_pushes(u, p, others) or [(u, np.clip(p - STANDOFF * u, -EFFECTOR_REACH, EFFECTOR_REACH), 0.0)]
     best, delta = math.inf, None
-    # Cheapest-looking first (straight-line distance + turn); stop once that bound is worse.
+    # Cheapest-looking first (straight-line distance + turn); stop once that bound is worse. A
+    # way within CLEARANCE (CONTACT - TIGHT) of other blocks costs TIGHT_COST (twice that) more.
     for v, behind, turn in sorted(candidates, key=lambda c: np.linalg.norm(c[1] - e) + TURN_COST * c[2]):
         if np.linalg.norm(behind - e) + TURN_COST * turn >= best:
             break
