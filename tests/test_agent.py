@@ -1,10 +1,18 @@
 """The GATS agent (section 4.2): streaming equals parallel, guidance, checkpoints, training."""
 
+import json
+
+import pytest
 import torch
+from PIL import Image
 
 from gats_mm.agent.actions import BINS
+from gats_mm.agent.demos import Demos, record
 from gats_mm.agent.policy import Agent, action_model, agent_gats
+from gats_mm.cli import main
+from gats_mm.train.agent import Episodes, build_agent, train_agent, validation
 from gats_mm.transformer import Transformer
+from gats_mm.world.language import FAMILIES
 
 
 def tiny_agent(cameras=("top",), steer_vision=True, seed=0) -> Agent:
@@ -75,3 +83,71 @@ def test_a_second_camera_is_a_modality_by_configuration():
     loss = agent.loss(agent(text, mask, frames, valid), actions, valid)
     loss.backward()
     assert agent.gats.layers[0].proj["side"].weight.grad.abs().sum() > 0
+
+
+# -- trained on recorded demonstrations -------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """Four expert episodes, two shards, recorded in this process."""
+    return record(tmp_path_factory.mktemp("demos"), 4, seed=0, workers=1, shard_size=2, progress=False)
+
+
+@pytest.fixture(scope="module")
+def trained(demos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("agent") / "agent"
+    log = out.parent / "log.jsonl"
+    agent = train_agent(demos, out, steps=40, seed=0, batch_size=8, window=2, lr=1e-3, warmup=5, val_episodes=1,
+                        log_every=40, save_every=40, log=log, progress=False, **SMALL)  # fmt: skip
+    return agent, out, log
+
+
+SMALL = {"actor": {"width": 32, "depth": 2, "heads": 2}, "gats": {"width": 32, "heads": 2}}
+
+
+def test_a_few_training_steps_lower_the_loss_on_the_demonstrations(demos, trained):
+    agent, _, log = trained
+    recorded = Demos(demos)
+    windows = Episodes(recorded, [e for e in recorded.episodes if e["success"]], ("top",), 2).chunks(8)
+    torch.manual_seed(0)  # the recipe's initialisation
+    fresh = build_agent(context=4, **SMALL)
+    before, after = validation(fresh, windows)["val_loss"], validation(agent, windows)["val_loss"]
+    assert after < before - 0.03, (before, after)  # 40 steps learn little more than the bins' marginals
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["step"] for r in records] == list(range(1, 41)) and "val_action_accuracy" in records[-1]
+
+
+def test_the_checkpoint_round_trip_is_exact(demos, trained):
+    agent, out, _ = trained
+    loaded = Agent.from_pretrained(out)
+    recorded = Demos(demos)
+    batch = Episodes(recorded, recorded.episodes, ("top",), 3).chunks(4)[0]
+    with torch.no_grad():
+        assert torch.equal(loaded(*batch[:2], batch.frames, batch.valid), agent(*batch[:2], batch.frames, batch.valid))
+    assert not any(p.requires_grad for p in loaded.vision.parameters())
+
+
+def test_cli_evaluates_and_rolls_out_a_trained_agent(trained, tmp_path):
+    _, out, _ = trained
+    report = tmp_path / "eval.json"
+    code = main(["agent", "eval", "--checkpoint", str(out), "--episodes-per-family", "1", "--batch-size", "1",
+                 "--json", str(report)])  # fmt: skip
+    assert code == 0
+    result = json.loads(report.read_text())
+    assert set(result["per_family"]) == set(FAMILIES) and result["episodes"] == 5
+    assert 0 <= result["mean_success"] <= 1 and result["expert_mean_success"] >= 0.6
+    gif = tmp_path / "rollout.gif"
+    code = main(["agent", "rollout", "--instruction", "push the red moon to the top left corner", "-o", str(gif),
+                 "--checkpoint", str(out)])  # fmt: skip
+    assert code == 0
+    with Image.open(gif) as image:
+        assert image.n_frames >= 2 and image.size == (256, 256)
+
+
+def test_cli_refuses_an_instruction_outside_the_grammar(trained, tmp_path, capsys):
+    _, out, _ = trained
+    code = main(["agent", "rollout", "--instruction", "dance", "-o", str(tmp_path / "x.gif"), "--checkpoint", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "verb" in err
+    assert not (tmp_path / "x.gif").exists()

@@ -28,7 +28,11 @@ def add_train_parser(train) -> None:
     stage.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     stage.add_argument("--batch-size", type=int, default=16, help="windows per step (default 16)")
     stage.add_argument("--window", type=int, default=4, help="environment steps per training window (default 4)")
+    stage.add_argument(
+        "--context", type=int, default=4, help="frames the vision and action models see (default 4, the paper's)"
+    )
     stage.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    stage.add_argument("--warmup", type=int, default=100, help="linear warm-up steps (default 100)")
     stage.add_argument(
         "--instruction-drop", type=float, default=0.02, help="instruction drop probability (default 0.02)"
     )
@@ -94,7 +98,9 @@ def run(args: argparse.Namespace) -> dict | None:
             args.seed,
             args.batch_size,
             args.window,
+            args.context,
             lr=args.lr,
+            warmup=args.warmup,
             instruction_drop=args.instruction_drop,
             steer_vision=not args.no_vision_steering,
             cameras=tuple(args.cameras) if args.cameras else None,
@@ -109,7 +115,7 @@ def run(args: argparse.Namespace) -> dict | None:
     if args.action == "demos":
         from gats_mm.agent.demos import record
 
-        record(args.out, args.episodes, args.seed, args.blocks, tuple(args.cameras), args.workers, vq=args.vq)
+        record(args.out, args.episodes, args.seed, args.blocks, args.workers, vq=args.vq, cameras=tuple(args.cameras))
         print(f"{args.episodes} demonstrations in {args.out}")
         return None
     from gats_mm.agent.policy import Agent

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.policy import SHIPPED_VIT, Agent, action_model, agent_gats, with_context
 from gats_mm.text import load_tokenizer, tokenize
@@ -171,6 +172,11 @@ def train_agent(
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
     recorded = Demos(demos)
+    space = (recorded.request["bins"], recorded.request["max_delta"])
+    if space != (BINS, MAX_DELTA):
+        raise ValueError(
+            f"{demos} was recorded with {space[0]} bins of ±{space[1]}; this action space is {BINS} of ±{MAX_DELTA}"
+        )
     cameras = tuple(cameras or recorded.cameras)
     unknown = set(cameras) - set(recorded.cameras)
     if unknown:
