@@ -2,8 +2,8 @@
 demonstrations): the scripted expert's episodes, frames stored as VQ codes.
 
 A demonstrations folder holds ``demos.json`` (the request: episodes, seed, blocks, cameras,
-shard size, step limit, the action space and the VQ tokenizer's SHA-256) and, per shard k of
-``shard_size`` episodes:
+shard size, step limit, the action space, the physics step and the VQ tokenizer's SHA-256) and,
+per shard k of ``shard_size`` episodes:
 
 - ``codes-k.npy``: uint16 [F, C, 256], the VQ codes (16 x 16, row-major) of each camera's frame,
   C cameras in the request's order; frame t of an episode is the observation before action t.
@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from gats_mm.agent.actions import BINS, MAX_DELTA
-from gats_mm.agent.env import MAX_STEPS, TableEnv
+from gats_mm.agent.env import MAX_STEPS, SUBSTEPS, TIMESTEP, TableEnv
 from gats_mm.checkpoint import weights_sha256
 from gats_mm.vq import DEFAULT_PATH
 from gats_mm.world.dataset import _write_atomic
@@ -74,6 +74,8 @@ def record(
         "split": "train",
         "bins": BINS,
         "max_delta": MAX_DELTA,
+        "timestep": TIMESTEP,
+        "substeps": SUBSTEPS,
         "vq_sha256": weights_sha256(vq),
     }
     out.mkdir(parents=True, exist_ok=True)
