@@ -25,7 +25,8 @@ from gats_mm.vq import VQTokenizer
 EVAL_SPLIT = "val"
 
 
-def episode_seed(seed: int, index: int) -> int:
+def held_out_seed(seed: int, index: int) -> int:
+    """The environment seed of held-out episode ``index`` of an evaluation with ``seed``."""
     return 1_000_000 * seed + index
 
 
@@ -98,7 +99,7 @@ def evaluate_agent(
         for family in families:
             outcomes, baseline = [], []
             for first in range(0, episodes_per_family, len(envs)):
-                seeds = [episode_seed(seed, i) for i in range(first, min(first + len(envs), episodes_per_family))]
+                seeds = [held_out_seed(seed, i) for i in range(first, min(first + len(envs), episodes_per_family))]
                 batch = run_agent(agent, vq, envs[: len(seeds)], seeds, family, guidance)
                 outcomes += batch
                 if expert:
