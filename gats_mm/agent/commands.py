@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_AGENT = ROOT / "checkpoints" / "tiny" / "agent"
 DEFAULT_VIT = ROOT / "checkpoints" / "tiny" / "vit"
 DEFAULT_VQ = ROOT / "tokenizers" / "vq"
-DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4.3)
+DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Table results)
 CAMERA_CHOICES = ("top", "side")  # gats_mm.world.scene.CAMERAS
 
 

@@ -41,7 +41,7 @@ def run_agent(
 ) -> list[dict]:
     """One batch of episodes, env i from seed ``seeds[i]``: [{success, steps, seed}] per episode."""
     device = next(agent.parameters()).device
-    starts = [env.reset(seed=s, options={"family": family}) for env, s in zip(envs, seeds, strict=False)]
+    starts = [env.reset(seed=s, options={"family": family}) for env, s in zip(envs, seeds, strict=True)]
     observations = [obs for obs, _ in starts]
     text, mask = tokenize([info["instruction"] for _, info in starts])
     rollout = agent.rollout(text.to(device), mask.to(device), guidance)
@@ -49,7 +49,7 @@ def run_agent(
     while not all(done):
         frames = {c: frame_codes(vq, [o[c] for o in observations], device) for c in agent.cameras}
         bins = rollout.act(frames).cpu().numpy()
-        for i, env in enumerate(envs[: len(observations)]):
+        for i, env in enumerate(envs):
             if done[i] is None:
                 observations[i], _, terminated, truncated, info = env.step_bins(bins[i])
                 if terminated or truncated:
@@ -60,7 +60,7 @@ def run_agent(
 def run_expert(envs: Sequence[TableEnv], seeds: Sequence[int], family: str) -> list[dict]:
     """The scripted expert on the same episodes."""
     results = []
-    for env, s in zip(envs, seeds, strict=False):
+    for env, s in zip(envs, seeds, strict=True):
         _, info = env.reset(seed=s, options={"family": family})
         while True:
             bins = scripted.act(info["goal"], info["start_scene"], info["scene"], info["effector"])
