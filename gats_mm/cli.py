@@ -48,6 +48,14 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     build.add_argument("--shard-size", type=int, default=1000, help="images per shard file (default 1000)")
 
+    imported = data.add_parser("import", help="your own images and captions as a dataset folder for every stage")
+    imported.add_argument("--images", type=Path, required=True, help="folder the captions' files are relative to")
+    imported.add_argument("--captions", type=Path, required=True, help='JSON lines of {"file": ..., "caption": ...}')
+    imported.add_argument("--out", type=Path, required=True, help="dataset folder (created)")
+    imported.add_argument("--size", type=int, default=64, help="image size in pixels (default 64)")
+    imported.add_argument("--heldout", type=float, default=0.1, help="fraction held out (default 0.1)")
+    imported.add_argument("--seed", type=int, default=0, help="seed of the shuffle (default 0)")
+
     corpus = data.add_parser("corpus", help="write the language model's text corpus (grammar only, no images)")
     corpus.add_argument("--out", type=Path, required=True, help="text file, one caption or instruction per line")
     corpus.add_argument("--n", type=int, default=50_000, help="number of texts (default 50000)")
@@ -65,6 +73,7 @@ def _parser() -> argparse.ArgumentParser:
     lm.add_argument("--steps", type=int, default=2000, help="optimiser steps (default 2000)")
     lm.add_argument("--seed", type=int, default=0, help="random seed of the corpus and training (default 0)")
     lm.add_argument("--texts", type=int, default=50_000, help="training texts (default 50000)")
+    lm.add_argument("--data", type=Path, default=None, help="train on an import's captions (`gats-mm data import`)")
     lm.add_argument("--log", type=Path, default=Path("runs/lm/log.jsonl"), help="JSON-lines log (default %(default)s)")
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
     _run_arguments(lm)
@@ -145,6 +154,9 @@ def _parser() -> argparse.ArgumentParser:
     _generation_arguments(t2i)
     caption_eval = evaluate.add_parser("caption", help="captions of held-out renders, parsed and compared")
     _caption_arguments(caption_eval)
+    caption_eval.add_argument(
+        "--data", type=Path, default=None, help="score exact captions of an import's held-out part instead"
+    )
     cycle = evaluate.add_parser("cycle", help="text -> image -> caption: does the caption give back the prompt?")
     _generation_arguments(cycle, DEFAULT_BIMODAL)
     for sub in (vq_eval, detector, t2i, caption_eval, cycle):
@@ -243,6 +255,17 @@ def _run(args: argparse.Namespace) -> dict | None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("\n".join(texts) + "\n")
         print(f"{len(texts)} texts written to {args.out}")
+    elif args.command == "data" and args.action == "import":
+        from gats_mm.data import import_captions
+
+        if not 16 <= args.size <= 256:
+            raise ValueError("--size must lie in 16..256")
+        report = import_captions(args.images, args.captions, args.out, args.size, args.heldout, args.seed)
+        skipped = sum(report["skipped"].values())
+        reasons = ", ".join(f"{count} {reason}" for reason, count in report["skipped"].items())
+        print(f"imported {report['imported']} of {report['rows']} rows into {args.out} ({report['heldout']} held out)")
+        if skipped:
+            print(f"skipped {skipped} broken rows: {reasons} (each in {args.out / 'skipped.jsonl'})", file=sys.stderr)
     elif args.command == "data":
         from gats_mm.world.dataset import build
 
@@ -259,7 +282,9 @@ def _run(args: argparse.Namespace) -> dict | None:
         from gats_mm.train.lm import train_lm
 
         sizes = _sized(args.preset, "lm")
-        return train_lm(args.out, args.steps, args.seed, args.texts, log=args.log, resume=args.resume, **sizes)[1]
+        return train_lm(
+            args.out, args.steps, args.seed, args.texts, log=args.log, resume=args.resume, data=args.data, **sizes
+        )[1]
     elif args.command == "train" and args.action == "vit":
         from gats_mm.train.vit import train_vit
 
@@ -351,9 +376,11 @@ def _run(args: argparse.Namespace) -> dict | None:
             else:
                 print(f"{path}: {result.text}" if len(args.images) > 1 else result.text)
     elif args.command == "eval" and args.action == "caption":
-        from gats_mm.evaluate.caption import evaluate_caption
+        from gats_mm.evaluate.caption import evaluate_caption, evaluate_imported_captions
 
         model, vq = _load(args, captions=True)
+        if args.data is not None:
+            return evaluate_imported_captions(model, vq, args.data, args.n)
         return evaluate_caption(model, vq, args.n, args.seed)
     elif args.command == "eval" and args.action == "cycle":
         from gats_mm.evaluate.caption import evaluate_cycle

@@ -36,7 +36,7 @@ from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.env import MAX_STEPS, SUBSTEPS, TIMESTEP, TableEnv
 from gats_mm.checkpoint import weights_sha256
 from gats_mm.vq import DEFAULT_PATH
-from gats_mm.world.dataset import _write_atomic
+from gats_mm.world.dataset import write_atomic
 
 MANIFEST = "demos.json"
 
@@ -85,7 +85,7 @@ def record(
         if existing != request:
             raise ValueError(f"{out} holds other demonstrations ({existing}); choose another folder")
     else:
-        _write_atomic(manifest, json.dumps(request, indent=2).encode())
+        write_atomic(manifest, json.dumps(request, indent=2).encode())
     shards = [(k, k * shard_size, min(episodes, (k + 1) * shard_size)) for k in range(-(-episodes // shard_size))]
     jobs = [(out, k, start, stop, request, str(vq)) for k, start, stop in shards if not _shard_done(out, k)]
     done = episodes - sum(stop - start for _, _, start, stop, _, _ in jobs)
@@ -170,9 +170,9 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
             }
         )
     env.close()
-    _write_atomic(out / f"episodes-{k:05d}.json", json.dumps(episodes).encode())
-    _write_atomic(out / f"actions-{k:05d}.npy", _npy(np.stack(actions).astype(np.int64)))
-    _write_atomic(out / f"codes-{k:05d}.npy", _npy(np.concatenate(codes)))  # last: marks the shard done
+    write_atomic(out / f"episodes-{k:05d}.json", json.dumps(episodes).encode())
+    write_atomic(out / f"actions-{k:05d}.npy", _npy(np.stack(actions).astype(np.int64)))
+    write_atomic(out / f"codes-{k:05d}.npy", _npy(np.concatenate(codes)))  # last: marks the shard done
     return stop - start
 
 

@@ -8,17 +8,25 @@ blocks with the same colours, shapes and cells. Attribute F1: for colour, shape 
 of the multiset of values the caption states against the scene's (an unparsable caption states
 none), pooled over all images; ``attribute_f1`` is their mean. The frozen LM alone decodes the
 same prompt without any image: one caption for every scene, the chance level.
+
+With ``--data`` (a folder from ``gats-mm data import``) the images are the folder's held-out
+part and a caption is exact when it equals the imported caption after the tokenizer's
+normalisation (case and spacing); decoding starts from ``[BOS]`` alone, as the captions were
+trained, and the LM alone decodes from ``[BOS]`` too.
 """
 
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
 from gats_mm.bimodal import Bimodal
 from gats_mm.captioning import caption_images, lm_alone
+from gats_mm.data import load
 from gats_mm.evaluate.t2i import prompts
+from gats_mm.text import normalise
 from gats_mm.text_to_image import DEFAULT_GUIDANCE, generate_images
 from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import Scene
@@ -83,6 +91,28 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
         "parsed": sum(s is not None for s in stated) / n,
         "n": n,
         "seed": seed,
+    }
+
+
+def evaluate_imported_captions(model: Bimodal, vq: VQTokenizer, data: str | Path, n: int = 500) -> dict:
+    """Caption the first ``n`` held-out images of an imported folder greedily and count exact
+    matches with their own captions (see the module docstring)."""
+    if n < 1:
+        raise ValueError("--n must be >= 1")
+    images, references = load(data, "heldout")
+    if images.shape[1] != vq.config.image_size:
+        raise ValueError(f"{data} holds {images.shape[1]}px images, the tokenizer reads {vq.config.image_size}px")
+    images, references = images[:n], references[:n]
+    written = [c.text for c in caption_images(model, vq, images, prompt="")]
+    alone = lm_alone(model, prompt="")
+    wanted = [normalise(r) for r in references]
+    return {
+        "exact": sum(normalise(w) == r for w, r in zip(written, wanted, strict=True)) / len(wanted),
+        "lm_alone_exact": sum(normalise(alone) == r for r in wanted) / len(wanted),
+        "lm_alone_caption": alone,
+        "examples": [{"caption": w, "reference": r} for w, r in zip(written[:5], references[:5], strict=False)],
+        "n": len(wanted),
+        "data": str(data),
     }
 
 

@@ -4,9 +4,10 @@ The paper's language models are pretrained on text and then frozen (sections 3.2
 a causal :class:`Transformer` trained with next-token loss on the grammar's corpus (captions and
 instructions of training-split scenes, never an image). Held-out perplexity is measured on texts
 of the ``val`` split (other scenes and wordings) and of the ``test`` split (which also names the
-held-out colour x shape combinations). One JSON line per step goes to ``log`` (the validation
-perplexity every ``log_every`` steps). Under torchrun each rank trains on its rows of the global
-batch (:mod:`gats_mm.train.distributed`).
+held-out colour x shape combinations). With ``data`` (a folder from ``gats-mm data import``) the
+corpus is its training captions instead, and perplexity is measured on its held-out captions.
+One JSON line per step goes to ``log`` (the validation perplexity every ``log_every`` steps).
+Under torchrun each rank trains on its rows of the global batch (:mod:`gats_mm.train.distributed`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gats_mm.data import describe, load
 from gats_mm.language_model import next_token_loss, tied_logits, token_pairs
 from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.train import distributed
@@ -58,6 +60,7 @@ def train_lm(
     log: str | Path = "runs/lm/log.jsonl",
     resume: bool = False,
     progress: bool = True,
+    data: str | Path | None = None,
 ) -> tuple[Transformer, dict]:
     """Train, save the model in ``out`` and return it with its held-out figures; ``resume``
     continues the run logged at ``log`` from its last saved state (:class:`Run`)."""
@@ -67,10 +70,14 @@ def train_lm(
     rows = distributed.rows(batch_size)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    ids, mask = tokenize(corpus(texts, seed))
-    val, test = (
-        tuple(t.to(device) for t in tokenize(corpus(held_out, seed, split=split))) for split in ("val", "test")
-    )
+    if data is None:
+        train_texts, held = corpus(texts, seed), {s: corpus(held_out, seed, split=s) for s in ("val", "test")}
+    else:
+        train_texts = [describe(d, rng) for d in load(data, "train")[1]]
+        held = {"val": [describe(d, rng) for d in load(data, "heldout")[1]]}
+    ids, mask = tokenize(train_texts)
+    held = {s: tuple(t.to(device) for t in tokenize(held_texts)) for s, held_texts in held.items()}
+    val = held["val"]
     vocab = load_tokenizer().get_vocab_size()
     model = Transformer(vocab_size=vocab, width=width, depth=depth, heads=heads, mlp_width=mlp_width).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
@@ -94,6 +101,6 @@ def train_lm(
         run.record(step, {"loss": loss.item()}, norm, batch_size, validation)
         run.end_of(step)
     model.eval()
-    results = {"val_perplexity": perplexity(model, *val), "test_perplexity": perplexity(model, *test)}
-    results |= {"steps": steps, "seed": seed, "texts": texts, "held_out_texts": held_out}
+    results = {f"{s}_perplexity": perplexity(model, *t) for s, t in held.items()}
+    results |= {"steps": steps, "seed": seed, "texts": len(train_texts), "held_out_texts": len(val[0])}
     return model, results

@@ -29,6 +29,7 @@ from tokenizers import Tokenizer
 from torch import Tensor
 from tqdm import tqdm
 
+from gats_mm.data import describe, is_import, load
 from gats_mm.maskgit import mask_tokens, maskgit_loss
 from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.train import distributed
@@ -37,8 +38,6 @@ from gats_mm.train.run import Run
 from gats_mm.vit import MASK_CODE, ViT
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
 from gats_mm.vq import VQTokenizer
-from gats_mm.world.dataset import load
-from gats_mm.world.language import caption
 
 
 class Batch(NamedTuple):
@@ -53,14 +52,15 @@ class Batch(NamedTuple):
 
 
 def image_codes(
-    data: str | Path, vq: str | Path = DEFAULT_VQ, batch_size: int = 500, progress: bool = True
+    data: str | Path, vq: str | Path = DEFAULT_VQ, batch_size: int = 500, progress: bool = True, part: str = "train"
 ) -> tuple[np.ndarray, list]:
-    """VQ codes (int16 [N, grid * grid]) and scenes of a dataset folder. The codes are cached in
-    the folder, keyed by the tokenizer's weights, so a second run does not re-encode."""
+    """VQ codes (int16 [N, grid * grid]) and descriptions (scenes, or an import's captions) of a
+    dataset folder's ``part`` (:func:`gats_mm.data.load`). The codes are cached in the folder,
+    keyed by the tokenizer's weights (and an import's part), so a second run does not re-encode."""
     data, vq = Path(data), Path(vq)
-    images, scenes = load(data)
+    images, scenes = load(data, part)
     digest = hashlib.sha256((vq / "model.safetensors").read_bytes()).hexdigest()[:16]
-    cache = data / f"codes-{digest}.npy"
+    cache = data / (f"codes-{digest}-{part}.npy" if is_import(data) else f"codes-{digest}.npy")
     if cache.is_file():
         codes = np.load(cache)
         if len(codes) == len(images):
@@ -103,9 +103,9 @@ def validation_loss(vit: ViT, batches: list[Batch], drop: bool) -> float:
 def validation_batches(
     data: str | Path, vq: str | Path, n: int, seed: int, batch_size: int = 64, progress: bool = True
 ) -> list[Batch]:
-    """The first ``n`` images of a dataset folder, each with one caption and one masking drawn
-    from ``seed`` (none dropped)."""
-    codes, scenes = image_codes(data, vq, progress=progress)
+    """The first ``n`` held-out images of a dataset folder (a world build's, or an import's
+    held-out part), each with one caption and one masking drawn from ``seed`` (none dropped)."""
+    codes, scenes = image_codes(data, vq, progress=progress, part="heldout")
     n = min(n, len(codes))
     rng = np.random.default_rng([seed, 1])
     generator = torch.Generator().manual_seed(seed)
@@ -113,7 +113,7 @@ def validation_batches(
     batches = []
     for start in range(0, n, batch_size):
         stop = min(n, start + batch_size)
-        text, text_mask = tokenize([caption(scenes[i], rng) for i in range(start, stop)], tokenizer)
+        text, text_mask = tokenize([describe(scenes[i], rng) for i in range(start, stop)], tokenizer)
         targets = torch.from_numpy(codes[start:stop]).long()
         inputs, masked = mask_tokens(targets, MASK_CODE, generator)
         batches.append(Batch(text, text_mask, targets, inputs, masked, torch.zeros(len(text), dtype=torch.bool)))
@@ -144,10 +144,10 @@ def sample(
     tokenizer: Tokenizer,
     caption_drop: float,
 ) -> Batch:
-    """A training batch: images drawn by ``rng``, each with a fresh caption, masking (torch's
+    """A training batch: images drawn by ``rng``, each with a fresh caption (an import's own caption), masking (torch's
     global generator) and a caption-drop flag with probability ``caption_drop``."""
     index = rng.integers(len(codes), size=batch_size)
-    text, text_mask = tokenize([caption(scenes[i], rng) for i in index], tokenizer)
+    text, text_mask = tokenize([describe(scenes[i], rng) for i in index], tokenizer)
     targets = torch.from_numpy(codes[index]).long()
     inputs, masked = mask_tokens(targets, MASK_CODE)
     return Batch(text, text_mask, targets, inputs, masked, torch.rand(batch_size) < caption_drop)

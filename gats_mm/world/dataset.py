@@ -58,7 +58,7 @@ def build(
         if existing != request:
             raise ValueError(f"{out} holds a different dataset ({existing}); choose another --out")
     else:
-        _write_atomic(manifest, json.dumps(request, indent=2).encode())
+        write_atomic(manifest, json.dumps(request, indent=2).encode())
     shards = [(k, k * shard_size, min(images, (k + 1) * shard_size)) for k in range(-(-images // shard_size))]
     todo = [s for s in shards if not _shard_done(out, s[0])]
     jobs = [(out, k, start, stop, request) for k, start, stop in todo]
@@ -105,12 +105,8 @@ def _render_shard(job: tuple[Path, int, int, int, dict]) -> int:
     out, k, start, stop, request = job
     scenes = [split_scene(request["split"], request["seed"], i, request["max_blocks"]) for i in range(start, stop)]
     images = np.stack([render(scene, request["size"]) for scene in scenes])
-    _write_atomic(out / f"scenes-{k:05d}.json", json.dumps([s.to_json() for s in scenes]).encode())
-    with open(out / f".images-{k:05d}.npy.tmp", "wb") as f:
-        np.save(f, images)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(out / f".images-{k:05d}.npy.tmp", out / f"images-{k:05d}.npy")  # last: marks the shard done
+    write_atomic(out / f"scenes-{k:05d}.json", json.dumps([s.to_json() for s in scenes]).encode())
+    save_array_atomic(out / f"images-{k:05d}.npy", images)  # last: marks the shard done
     return stop - start
 
 
@@ -118,7 +114,18 @@ def _shard_done(directory: Path, k: int) -> bool:
     return (directory / f"images-{k:05d}.npy").is_file() and (directory / f"scenes-{k:05d}.json").is_file()
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
+def save_array_atomic(path: Path, array: np.ndarray) -> None:
+    """``np.save`` to a temporary name, fsync, rename: a reader never sees half an array."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        np.save(f, array)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary name, fsync, rename."""
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as f:
         f.write(data)
