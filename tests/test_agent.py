@@ -109,9 +109,10 @@ SMALL = {"actor": {"width": 32, "depth": 2, "heads": 2}, "gats": {"width": 32, "
 def test_a_few_training_steps_lower_the_loss_on_the_demonstrations(demos, trained):
     agent, _, log = trained
     recorded = Demos(demos)
-    windows = Episodes(recorded, [e for e in recorded.episodes if e["success"]], ("top",), 2).chunks(8)
     torch.manual_seed(0)  # the recipe's initialisation
     fresh = build_agent(context=4, **SMALL)
+    windows = Episodes(recorded, [e for e in recorded.episodes if e["success"]], ("top",), 2, fresh.instructions)
+    windows = windows.chunks(8)
     before, after = validation(fresh, windows)["val_loss"], validation(agent, windows)["val_loss"]
     assert after < before - 0.03, (before, after)  # 40 steps learn little more than the bins' marginals
     records = [json.loads(line) for line in log.read_text().splitlines()]
@@ -122,7 +123,7 @@ def test_the_checkpoint_round_trip_is_exact(demos, trained):
     agent, out, _ = trained
     loaded = Agent.from_pretrained(out)
     recorded = Demos(demos)
-    batch = Episodes(recorded, recorded.episodes, ("top",), 3).chunks(4)[0]
+    batch = Episodes(recorded, recorded.episodes, ("top",), 3, agent.instructions).chunks(4)[0]
     with torch.no_grad():
         assert torch.equal(loaded(*batch[:2], batch.frames, batch.valid), agent(*batch[:2], batch.frames, batch.valid))
     assert not any(p.requires_grad for p in loaded.vision.parameters())
@@ -151,3 +152,22 @@ def test_cli_refuses_an_instruction_outside_the_grammar(trained, tmp_path, capsy
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1 and "verb" in err
     assert not (tmp_path / "x.gif").exists()
+
+
+def test_minilm_as_the_agents_language_model_trains_saves_and_streams(demos, tmp_path):
+    out = tmp_path / "agent"
+    agent = train_agent(demos, out, steps=3, seed=0, batch_size=4, window=2, warmup=1, val_episodes=1,
+                        log_every=3, save_every=3, log=tmp_path / "log.jsonl", progress=False, language="minilm",
+                        **SMALL)  # fmt: skip
+    assert agent.lm.width == 384 and not any(p.requires_grad for p in agent.lm.parameters())
+    text, mask = agent.instructions(["push the red moon to the top left corner", "slide the blue star left"])
+    assert text.shape[0] == 2 and int(text[0, 0]) == 101  # MiniLM's WordPiece ids, [CLS] first
+    loaded = Agent.from_pretrained(out)
+    assert loaded.language == "minilm"
+    frames = {"top": torch.from_numpy(Demos(demos).codes[:3, 0].astype("int64"))[None].repeat(2, 1, 1)}
+    with torch.no_grad():
+        parallel = loaded(text, mask, frames, torch.ones(2, 3, dtype=torch.bool))
+        torch.testing.assert_close(parallel, agent(text, mask, frames, torch.ones(2, 3, dtype=torch.bool)))
+    rollout = loaded.rollout(text, mask, guidance=0.0)
+    streamed = torch.stack([rollout.logits({"top": frames["top"][:, t]}) for t in range(3)], dim=1)
+    torch.testing.assert_close(streamed, parallel, atol=1e-5, rtol=0)

@@ -40,6 +40,12 @@ def add_train_parser(train) -> None:
         "--no-vision-steering", action="store_true", help="GATS steers the action model only (Table 1's ablation)"
     )
     stage.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=None, help="default: all recorded")
+    stage.add_argument(
+        "--language",
+        choices=("lm", "minilm"),
+        default="lm",
+        help="frozen instruction encoder: the ViT's LM, or MiniLM from its wheel (needs gats-mm[hf]; default lm)",
+    )
     stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
     log = Path("runs/agent/log.jsonl")
     stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
@@ -109,6 +115,7 @@ def run(args: argparse.Namespace) -> dict | None:
             val_episodes=args.val_episodes,
             log=args.log,
             resume=args.resume,
+            language=args.language,
         )
         print(f"agent saved in {args.out}; log in {args.log}")
         return None

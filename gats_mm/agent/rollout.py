@@ -19,7 +19,6 @@ from PIL import Image
 from gats_mm.agent.env import CONTROL_HZ, TableEnv
 from gats_mm.agent.evaluate import EVAL_SPLIT, frame_codes
 from gats_mm.agent.policy import Agent
-from gats_mm.text import tokenize
 from gats_mm.vq import VQTokenizer
 
 
@@ -30,7 +29,7 @@ def rollout(agent: Agent, vq: VQTokenizer, instruction: str, guidance: float = 0
     env = TableEnv(cameras=agent.cameras, split=EVAL_SPLIT)
     try:
         obs, info = env.reset(seed=seed, options={"instruction": instruction})
-        text, mask = tokenize([info["instruction"]])
+        text, mask = agent.instructions([info["instruction"]])
         policy = agent.rollout(text.to(device), mask.to(device), guidance)
         frames = [np.concatenate([obs[c] for c in agent.cameras], axis=1)]
         while True:

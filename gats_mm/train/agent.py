@@ -1,7 +1,8 @@
 """Recipe: train the GATS agent by behaviour cloning on expert demonstrations (``gats-mm train
 agent``, section 4.2).
 
-The language and vision models are frozen (the shipped LM and the pretrained ViT's vision model);
+The language and vision models are frozen (the shipped LM, or MiniLM with ``language="minilm"``,
+and the pretrained ViT's vision model);
 the action model, its input tokens, the action head and the GATS are trained from scratch with
 cross-entropy on the expert's discretised actions. A sample is a window of up to ``window``
 consecutive environment steps of one successful demonstration, ending at a uniformly drawn step
@@ -18,6 +19,7 @@ resumes exactly (:class:`gats_mm.train.run.Run`).
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -26,8 +28,7 @@ import torch
 
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.demos import Demos
-from gats_mm.agent.policy import SHIPPED_VIT, Agent, action_model, agent_gats, with_context
-from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.agent.policy import SHIPPED_VIT, Agent, action_model, agent_gats, minilm_component, with_context
 from gats_mm.train.optim import optimizer_step, warmup_cosine
 from gats_mm.train.run import Run
 from gats_mm.vit import ViT
@@ -48,13 +49,15 @@ class Windows(NamedTuple):
 class Episodes:
     """Successful demonstrations of a :class:`Demos` folder, cut into training windows."""
 
-    def __init__(self, demos: Demos, episodes: list[dict], cameras: tuple[str, ...], window: int):
+    def __init__(
+        self, demos: Demos, episodes: list[dict], cameras: tuple[str, ...], window: int, instructions: Callable
+    ):
         if not episodes:
             raise ValueError("no successful demonstrations to train on")
         self.demos, self.episodes, self.window = demos, episodes, window
         self.camera_index = [demos.cameras.index(c) for c in cameras]
         self.cameras = cameras
-        self.tokenizer = load_tokenizer()
+        self.instructions = instructions  # texts -> ids, mask (the agent's language model's tokenizer)
 
     def batch(self, picks: list[tuple[int, int]], drop: np.ndarray) -> Windows:
         """Windows of ``window`` steps: (episode, first step) per sample; ``drop`` [B] bool."""
@@ -69,7 +72,7 @@ class Episodes:
             codes[i, :n] = self.demos.codes[rows][:, self.camera_index]
             actions[i, :n] = self.demos.actions[rows]
             valid[i, :n] = True
-        text, text_mask = tokenize([self.episodes[e]["instruction"] for e, _ in picks], self.tokenizer)
+        text, text_mask = self.instructions([self.episodes[e]["instruction"] for e, _ in picks])
         frames = {c: torch.from_numpy(codes[:, :, k]) for k, c in enumerate(self.cameras)}
         return Windows(
             text, text_mask, frames, torch.from_numpy(actions), torch.from_numpy(valid), torch.from_numpy(drop)
@@ -116,18 +119,20 @@ def build_agent(
     tokens_per_step: int = 8,
     actor: dict | None = None,
     gats: dict | None = None,
+    language: str = "lm",
 ) -> Agent:
-    """A fresh agent on the pretrained ViT at ``vit``: its LM and vision model (with a frame
-    ``context``) frozen, an action model (:func:`action_model` arguments ``actor``) and a GATS
-    (:func:`agent_gats` arguments ``gats``) from scratch."""
+    """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
+    and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
+    arguments ``actor``) and a GATS (:func:`agent_gats` arguments ``gats``) from scratch."""
     pretrained = ViT.from_pretrained(vit)
+    lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
     return Agent(
-        pretrained.lm,
+        lm,
         with_context(pretrained.vision, context),
         actor_model,
         agent_gats(
-            pretrained.lm.width,
+            lm.width,
             pretrained.vision.width,
             actor_model.width,
             cameras=cameras,
@@ -138,6 +143,7 @@ def build_agent(
         ),
         tokens_per_step=tokens_per_step,
         vit_path=vit,
+        language=language,
     )
 
 
@@ -163,10 +169,12 @@ def train_agent(
     log: str | Path = "runs/agent/log.jsonl",
     resume: bool = False,
     progress: bool = True,
+    language: str = "lm",
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
-    action models see (the paper's 4)."""
+    action models see (the paper's 4); ``language``: the frozen instruction encoder, the ViT's
+    LM or MiniLM (:data:`gats_mm.agent.policy.LANGUAGES`)."""
     if steps < 1 or batch_size < 1 or window < 1:
         raise ValueError("--steps, --batch-size and --window must be >= 1")
     if not 0 <= instruction_drop <= 1:
@@ -184,12 +192,13 @@ def train_agent(
     good = [e for e in recorded.episodes if e["success"]]
     if len(good) <= val_episodes:
         raise ValueError(f"{demos}: {len(good)} successful episodes, need more than --val-episodes {val_episodes}")
-    train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window)
-    held_out = Episodes(recorded, good[len(good) - val_episodes :], cameras, window).chunks(64) if val_episodes else []
-
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats)
+    agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language)
+    train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window, agent.instructions)
+    held = good[len(good) - val_episodes :]
+    held_out = Episodes(recorded, held, cameras, window, agent.instructions).chunks(64) if val_episodes else []
+
     trained = [p for p in agent.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trained, lr=lr)
     schedule = warmup_cosine(optimizer, warmup, steps)
