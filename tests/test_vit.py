@@ -8,7 +8,7 @@ from helpers import randomize_scatter
 from gats_mm.checkpoint import CheckpointError
 from gats_mm.cli import DEFAULT_GUIDANCE as CLI_GUIDANCE
 from gats_mm.cli import DEFAULT_LM, main
-from gats_mm.evaluate.t2i import color_cell_match, placement, prompts, score, shape_hits
+from gats_mm.evaluate.t2i import color_cell_match, placement, prompts, score, sensitivity, shape_hits
 from gats_mm.text import tokenize
 from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images, tile
 from gats_mm.train.vit import train_vit
@@ -185,6 +185,21 @@ def test_placement_of_a_caption_blind_model_is_chance():
     assert blind["placement_row_chance"] == pytest.approx(1 / 3) and blind["placement_cell_chance"] == pytest.approx(
         1 / 9
     )
+
+
+def test_sensitivity_is_zero_for_a_caption_blind_model_and_not_for_one_that_reads(vq):
+    """A fresh GATS ignores the caption, so changing its colour or shape word, or dropping it,
+    changes nothing; with random scatters (a GATS that reads the caption) the words count."""
+    torch.manual_seed(0)
+    lm = Transformer.from_pretrained(DEFAULT_LM)
+    vit = ViT(lm, vision_model(width=32, depth=2, heads=2), vit_gats(lm.width, 32, depth=2, width=16, heads=2)).eval()
+    blind = sensitivity(vit, vq, n=8)
+    assert blind["block_code_nll"] > 0
+    for key in ("colour_swap_gap", "shape_swap_gap", "caption_drop_gap"):
+        assert blind[key] == pytest.approx(0.0, abs=1e-6)
+    randomize_scatter(vit.gats, std=1.0)
+    reading = sensitivity(vit, vq, n=8)
+    assert abs(reading["colour_swap_gap"]) > 1e-4 and abs(reading["caption_drop_gap"]) > 1e-4
 
 
 def test_tile_lays_out_a_grid():

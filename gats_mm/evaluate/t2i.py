@@ -14,11 +14,20 @@ Two diagnostics: ``no_block_found`` (images in which the detector sees no block 
 every cell, how much of the fully masked image's predicted non-table probability lies in the
 prompt's row, column and cell of the 3 x 3 grid (a model that ignores the caption's place puts
 about a third in each row and column).
+
+``sensitivity`` asks which words of the caption the prediction reads at all: on held-out
+one-block scenes, the fully masked image's cross-entropy at the codes of the block's patches
+(patches holding any block pixel of the render), with the true caption, with the block's colour
+(or shape) changed in the caption alone (the same template and synonyms), and with the caption
+dropped. ``colour_swap_gap`` and ``shape_swap_gap`` are the rises in nats per block code when the
+word lies; zero means the word is ignored, and a model that read the colour would pay up to
+log 6 for the wrong one.
 """
 
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -26,9 +35,10 @@ import torch
 from gats_mm.text_to_image import encode_prompts, generate_images
 from gats_mm.vit import MASK_CODE, ViT
 from gats_mm.vq import VQTokenizer
-from gats_mm.world.description import CELLS, Scene
+from gats_mm.world.description import CELLS, COLORS, SHAPES, Scene
 from gats_mm.world.detector import detect
 from gats_mm.world.language import caption
+from gats_mm.world.scene import TABLE_RGB, render
 from gats_mm.world.splits import HELDOUT_COMBOS, split_scene
 
 
@@ -108,6 +118,49 @@ def placement(model: ViT, colors: tuple[str, ...] = ("red", "blue", "green")) ->
     }
 
 
+@torch.no_grad()
+def sensitivity(model: ViT, vq: VQTokenizer, n: int = 100, seed: int = 0) -> dict[str, float]:
+    """Which caption words the fully masked prediction reads (see the module docstring): mean
+    cross-entropy per block code with the true caption (``block_code_nll``), the rises when the
+    colour or the shape word is changed, and when the caption is dropped."""
+    scenes = [split_scene("test", seed, i, max_blocks=1) for i in range(n)]
+    images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
+    device = next(model.parameters()).device
+    codes = vq.encode(torch.from_numpy(images).to(device)).flatten(1)
+    side = int(codes.shape[1] ** 0.5)
+    patch = images.shape[1] // side
+    table = np.round(np.asarray(TABLE_RGB) * 255)
+    off_table = (np.abs(images.astype(np.float64) - table).max(-1) > 24).reshape(n, side, patch, side, patch)
+    block = torch.from_numpy(off_table.any((2, 4)).reshape(n, -1)).to(device)
+    colours, shapes = list(COLORS), list(SHAPES)
+
+    def told(change) -> list[str]:
+        return [caption(change(s), np.random.default_rng([seed, 4, i])) for i, s in enumerate(scenes)]
+
+    def nll(texts: list[str], drop: bool = False) -> float:
+        text, mask = (t.to(device) for t in encode_prompts(model, texts))
+        dropped = torch.full((n,), drop, device=device)
+        logits = model(text, mask, torch.full_like(codes, MASK_CODE), dropped)
+        loss = torch.nn.functional.cross_entropy(logits.transpose(1, 2), codes, reduction="none")
+        return float(loss[block].mean())
+
+    def recolour(s: Scene) -> Scene:
+        b = s.blocks[0]
+        return Scene((replace(b, color=colours[(colours.index(b.color) + 1) % len(colours)]),))
+
+    def reshape(s: Scene) -> Scene:
+        b = s.blocks[0]
+        return Scene((replace(b, shape=shapes[(shapes.index(b.shape) + 1) % len(shapes)]),))
+
+    true = nll(told(lambda s: s))
+    return {
+        "block_code_nll": true,
+        "colour_swap_gap": nll(told(recolour)) - true,
+        "shape_swap_gap": nll(told(reshape)) - true,
+        "caption_drop_gap": nll(told(lambda s: s), drop=True) - true,
+    }
+
+
 def evaluate_t2i(
     model: ViT, vq: VQTokenizer, n: int = 500, seed: int = 0, guidance: float = 3.0, iterations: int = 8
 ) -> dict:
@@ -133,6 +186,7 @@ def evaluate_t2i(
         / n
     )
     results |= placement(model)
+    results |= sensitivity(model, vq, min(n, 100), seed)
     results |= {
         "guidance": guidance,
         "steps": iterations,
