@@ -78,7 +78,7 @@ def _parser() -> argparse.ArgumentParser:
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
     _run_arguments(lm)
     vq = train.add_parser("vq", help="the VQ image tokenizer")
-    vq.add_argument("--data", type=Path, required=True, help="a dataset folder from `gats-mm data build`")
+    vq.add_argument("--data", type=Path, required=True, help="a dataset folder (`gats-mm data build` or `data import`)")
     vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
     vq.add_argument("--steps", type=int, default=2400, help="optimiser steps (default 2400, the shipped run)")
     vq.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -169,9 +169,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, out: Path, steps: int) -> None:
     """The flags ``train vit`` and ``train bimodal`` share."""
-    parser.add_argument("--data", type=Path, required=True, help="training dataset folder (`gats-mm data build`)")
     parser.add_argument(
-        "--val-data", type=Path, required=True, help="validation dataset folder (a `--split val` build)"
+        "--data", type=Path, required=True, help="training dataset folder (`gats-mm data build` or `data import`)"
+    )
+    parser.add_argument(
+        "--val-data", type=Path, required=True, help="validation folder: a `--split val` build, or an import (held-out part)"
     )
     parser.add_argument("--out", type=Path, default=out, help=f"checkpoint folder (default {out})")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")

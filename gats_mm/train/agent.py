@@ -2,13 +2,13 @@
 agent``, section 4.2).
 
 The language and vision models are frozen (the shipped LM, or MiniLM with ``language="minilm"``,
-and the pretrained ViT's vision model);
-the action model, its input tokens, the action head and the GATS are trained from scratch with
-cross-entropy on the expert's discretised actions. A sample is a window of up to ``window``
-consecutive environment steps of one successful demonstration, ending at a uniformly drawn step
-(so early steps, which have less history, are trained as often as any); shorter windows are
-padded. The instruction is dropped from GATS with probability ``instruction_drop`` (the paper's
-p = 0.02) to train the unconditional policy of classifier-free guidance.
+and the pretrained ViT's vision model); the action model, its input tokens, the action head and
+the GATS are trained from scratch with cross-entropy on the expert's discretised actions. A
+sample is a window of up to ``window`` consecutive environment steps of one successful
+demonstration, ending at a uniformly drawn step (so early steps, which have less history, are
+trained as often as any); shorter windows are padded. The instruction is dropped from GATS with
+probability ``instruction_drop`` (the paper's p = 0.02) to train the unconditional policy of
+classifier-free guidance.
 
 Validation: the last ``val_episodes`` successful demonstrations are held out (never trained on);
 every ``log_every`` steps their loss and the fraction of steps whose two action bins are both

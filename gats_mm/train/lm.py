@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gats_mm.data import describe, load
+from gats_mm.data import describe, is_import, load
 from gats_mm.language_model import next_token_loss, tied_logits, token_pairs
 from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.train import distributed
@@ -72,6 +72,8 @@ def train_lm(
     rng = np.random.default_rng(seed)
     if data is None:
         train_texts, held = corpus(texts, seed), {s: corpus(held_out, seed, split=s) for s in ("val", "test")}
+    elif not is_import(data):  # a world build is one split: its "held-out" texts would be its own
+        raise ValueError(f"{data}: --data takes a folder from `gats-mm data import`; the world's text is its grammar")
     else:
         train_texts = [describe(d, rng) for d in load(data, "train")[1]]
         held = {"val": [describe(d, rng) for d in load(data, "heldout")[1]]}
