@@ -173,7 +173,7 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
         "--data", type=Path, required=True, help="training dataset folder (`gats-mm data build` or `data import`)"
     )
     parser.add_argument(
-        "--val-data", type=Path, required=True, help="validation folder: a `--split val` build, or an import (held-out part)"
+        "--val-data", type=Path, required=True, help="validation: a `--split val` build, or an import (held-out part)"
     )
     parser.add_argument("--out", type=Path, default=out, help=f"checkpoint folder (default {out})")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
