@@ -106,13 +106,13 @@ class HFComponent(nn.Module):
         if isinstance(model, transformers.BertModel):
             if getattr(config, "position_embedding_type", "absolute") != "absolute" or config.is_decoder:
                 raise ValueError("gats_mm.hf wraps BERT encoders with absolute positions only")
-            self.kind, layers, self.norm = "bert", model.encoder.layer, nn.Identity()
+            self.kind, layers = "bert", model.encoder.layer
             self.blocks: Sequence = tuple(_BertLayer(layer) for layer in layers)
             self.max_positions = config.max_position_embeddings
         else:
             if config.scale_attn_by_inverse_layer_idx or not config.scale_attn_weights or config.add_cross_attention:
                 raise ValueError("gats_mm.hf wraps GPT-2 models with the standard 1/sqrt(d) attention only")
-            self.kind, layers, self.norm = "gpt2", model.h, model.ln_f
+            self.kind, layers = "gpt2", model.h
             self.blocks = tuple(_GPT2Layer(layer) for layer in layers)
             self.max_positions = config.n_positions
         self.model = model.eval()
@@ -126,6 +126,11 @@ class HFComponent(nn.Module):
         super().train(mode)
         self.model.eval()
         return self
+
+    def norm(self, x: Tensor) -> Tensor:
+        """The final norm: GPT-2's ``ln_f``; none for BERT (post-LN, its blocks end normalised).
+        A method, not a second registration of ``ln_f``: its weights appear once in a state dict."""
+        return self.model.ln_f(x) if self.kind == "gpt2" else x
 
     def embed(self, inputs: Tensor, layout: StreamLayout | None = None) -> Tensor:
         """Token ids [B, T] -> the model's input embeddings [B, T, D] (token + absolute position,

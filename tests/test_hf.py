@@ -78,6 +78,7 @@ def test_the_wrapper_changes_nothing_of_the_model():
     assert type(model) is transformers.GPT2LMHeadModel and not model.training
     assert component.model is model.transformer
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert set(component.state_dict()) == {f"model.{k}" for k in model.transformer.state_dict()}  # each tensor once
 
 
 def test_a_wrapped_gpt2_streams_token_by_token_as_its_parallel_pass():
