@@ -32,8 +32,8 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from gats_mm.streams import StreamLayout, as_batch
-from gats_mm.transformer import KV, block_causal
+from gats_mm.streams import StreamLayout
+from gats_mm.transformer import KV, block_causal, run_alone
 
 try:
     import transformers
@@ -158,12 +158,7 @@ class HFComponent(nn.Module):
     def forward(self, inputs: Tensor, steps: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
         """The model alone, as :meth:`gats_mm.Transformer.forward`: ids [B, T], steps [T] or
         [B, T] (default one per token), mask [B, T] -> final hidden states [B, T, D] (0 at padding)."""
-        layout = StreamLayout.build(as_batch(inputs, "inputs"), inputs.shape[1], steps, mask, device=inputs.device)
-        x = self.embed(inputs, layout)
-        ctx = self.attention_context(layout, layout)
-        for block in self.blocks:
-            x, _ = block(x, ctx)
-        return self.norm(x).masked_fill(~layout.valid[..., None], 0.0)
+        return run_alone(self, inputs, steps, mask)
 
 
 def wrap(model: nn.Module, context: int | None = None) -> HFComponent:

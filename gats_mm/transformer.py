@@ -201,12 +201,18 @@ class Transformer(nn.Module):
     def forward(self, inputs: Tensor, steps: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
         """The model alone: inputs [B, T] or [B, T, D], steps [T] or [B, T] (default: one per
         token), mask [B, T] (True for real tokens) -> final hidden states [B, T, D] (0 at padding)."""
-        layout = StreamLayout.build(as_batch(inputs, "inputs"), inputs.shape[1], steps, mask, device=inputs.device)
-        x = self.embed(inputs, layout)
-        ctx = self.attention_context(layout, layout)
-        for block in self.blocks:
-            x, _ = block(x, ctx)
-        return self.norm(x).masked_fill(~layout.valid[..., None], 0.0)
+        return run_alone(self, inputs, steps, mask)
+
+
+def run_alone(component: nn.Module, inputs: Tensor, steps: Tensor | None, mask: Tensor | None) -> Tensor:
+    """Any component (``embed``, ``attention_context``, ``blocks``, ``norm``) run by itself, no
+    GATS: inputs [B, T] or [B, T, D] -> final hidden states [B, T, D], 0 at padding."""
+    layout = StreamLayout.build(as_batch(inputs, "inputs"), inputs.shape[1], steps, mask, device=inputs.device)
+    x = component.embed(inputs, layout)
+    ctx = component.attention_context(layout, layout)
+    for block in component.blocks:
+        x, _ = block(x, ctx)
+    return component.norm(x).masked_fill(~layout.valid[..., None], 0.0)
 
 
 def patch_positions(grid: int, width: int, scale: float = 0.02) -> Tensor:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
@@ -38,6 +37,7 @@ from gats_mm.train.run import Run
 from gats_mm.vit import MASK_CODE, ViT
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
 from gats_mm.vq import VQTokenizer
+from gats_mm.world.dataset import save_array_atomic
 
 
 class Batch(NamedTuple):
@@ -75,12 +75,7 @@ def image_codes(
                 )
             ]
         )
-    tmp = cache.with_name(f".{cache.name}.tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, codes)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, cache)
+    save_array_atomic(cache, codes)
     return codes, scenes
 
 
