@@ -313,6 +313,7 @@ def minilm_component() -> nn.Module:
 
 
 def minilm_tokenizer():
+    """MiniLM's own tokenizer, from its wheel."""
     from gats_mm.hf import MiniLMTokenizer, minilm_path
 
     return MiniLMTokenizer(minilm_path() / "tokenizer.json")
