@@ -20,8 +20,8 @@ one-block scenes, the fully masked image's cross-entropy at the codes of the blo
 (patches holding any block pixel of the render), with the true caption, with the block's colour
 (or shape) changed in the caption alone (the same template and synonyms), and with the caption
 dropped. ``colour_swap_gap`` and ``shape_swap_gap`` are the rises in nats per block code when the
-word lies; zero means the word is ignored, and a model that read the colour would pay up to
-log 6 for the wrong one.
+word lies; zero means the word is ignored, and a model that reads the colour pays for a wrong
+one.
 """
 
 from __future__ import annotations
