@@ -5,7 +5,7 @@ code after 1600 steps). Does a text encoder whose every token carries the senten
 Same vision model, GATS and MaskGIT loss as ``gats-mm train vit`` (batch 32, caption dropped with
 p = 0.1, Adam lr 1e-3 after 100 warm-up steps, held constant), the caption fed to MiniLM as one
 step and the image one step later. Every 100 steps the sensitivity of
-:func:`gats_mm.evaluate.t2i.sensitivity` is measured on the same 100 held-out one-block test
+:func:`gats_mm.evaluate.t2i.word_sensitivity` is measured on the same 100 held-out one-block test
 renders and appended as a JSON line to the log.
 
     python experiments/minilm_vit.py --steps 3000 --log minilm-vit.jsonl --data /work/data/train20k
@@ -14,21 +14,18 @@ renders and appended as a JSON line to the log.
 import argparse
 import json
 import time
-from dataclasses import replace
 
 import numpy as np
 import torch
 
 from gats_mm import Composite
+from gats_mm.evaluate.t2i import word_sensitivity
 from gats_mm.hf import minilm, wrap
 from gats_mm.maskgit import mask_tokens, maskgit_loss
 from gats_mm.train.text_image import image_codes
 from gats_mm.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, vision_model, vit_gats
 from gats_mm.vq import DEFAULT_PATH, VQTokenizer
-from gats_mm.world.description import COLORS, SHAPES, Scene
 from gats_mm.world.language import caption
-from gats_mm.world.scene import TABLE_RGB, render
-from gats_mm.world.splits import split_scene
 
 
 def main() -> None:
@@ -55,43 +52,15 @@ def main() -> None:
             vision.tokens.weight[:CODEBOOK].T
         )
 
-    # the probe: held-out one-block renders, the codes of the block's patches
-    test = [split_scene("test", 0, i, max_blocks=1) for i in range(100)]
-    images = np.stack([render(s, 64) for s in test])
-    with torch.no_grad():
-        test_codes = vq.encode(torch.from_numpy(images)).flatten(1)
-    off = (np.abs(images.astype(float) - np.round(np.asarray(TABLE_RGB) * 255)).max(-1) > 24).reshape(100, 16, 4, 16, 4)
-    block = torch.from_numpy(off.any((2, 4)).reshape(100, -1))
-    colours, shapes = list(COLORS), list(SHAPES)
-
-    def told(change):
-        return [caption(change(s), np.random.default_rng([0, 4, i])) for i, s in enumerate(test)]
-
-    def recolour(s):
-        b = s.blocks[0]
-        return Scene((replace(b, color=colours[(colours.index(b.color) + 1) % 6]),))
-
-    def reshape(s):
-        b = s.blocks[0]
-        return Scene((replace(b, shape=shapes[(shapes.index(b.shape) + 1) % 6]),))
-
-    @torch.no_grad()
-    def nll(texts, drop=False):
+    def predict(texts, drop, image):
         joint.eval()
-        t, m = tok(texts)
-        out = logits(t, m, torch.full_like(test_codes, MASK_CODE), torch.full((100,), drop))
+        text, mask = tok(texts)
+        out = logits(text, mask, image, torch.full((len(texts),), drop))
         joint.train()
-        return float(torch.nn.functional.cross_entropy(out.transpose(1, 2), test_codes, reduction="none")[block].mean())
+        return out
 
     def probe(step):
-        true = nll(told(lambda s: s))
-        record = {
-            "step": step,
-            "block_code_nll": true,
-            "colour_swap_gap": nll(told(recolour)) - true,
-            "shape_swap_gap": nll(told(reshape)) - true,
-            "caption_drop_gap": nll(told(lambda s: s), True) - true,
-        }
+        record = {"step": step, **word_sensitivity(predict, vq, n=100, seed=0)}
         print(json.dumps(record), flush=True)
         with open(args.log, "a") as f:
             f.write(json.dumps(record) + "\n")

@@ -27,10 +27,12 @@ one.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from gats_mm.text_to_image import encode_prompts, generate_images
 from gats_mm.vit import MASK_CODE, ViT
@@ -118,14 +120,30 @@ def placement(model: ViT, colors: tuple[str, ...] = ("red", "blue", "green")) ->
     }
 
 
-@torch.no_grad()
 def sensitivity(model: ViT, vq: VQTokenizer, n: int = 100, seed: int = 0) -> dict[str, float]:
-    """Which caption words the fully masked prediction reads (see the module docstring): mean
-    cross-entropy per block code with the true caption (``block_code_nll``), the rises when the
-    colour or the shape word is changed, and when the caption is dropped."""
+    """:func:`word_sensitivity` of a ViT."""
+
+    def predict(texts: list[str], drop: bool, codes: Tensor) -> Tensor:
+        text, mask = (t.to(codes.device) for t in encode_prompts(model, texts))
+        return model(text, mask, codes, torch.full((len(texts),), drop, device=codes.device))
+
+    return word_sensitivity(predict, vq, n, seed, next(model.parameters()).device)
+
+
+@torch.no_grad()
+def word_sensitivity(
+    predict: Callable[[list[str], bool, Tensor], Tensor],
+    vq: VQTokenizer,
+    n: int = 100,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+) -> dict[str, float]:
+    """Which caption words a text-to-image model's fully masked prediction reads (see the module
+    docstring): mean cross-entropy per block code with the true caption (``block_code_nll``), the
+    rises when the colour or the shape word is changed, and when the caption is dropped.
+    ``predict(captions, dropped, codes [n, N])`` returns image logits [n, N, codebook]."""
     scenes = [split_scene("test", seed, i, max_blocks=1) for i in range(n)]
     images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
-    device = next(model.parameters()).device
     codes = vq.encode(torch.from_numpy(images).to(device)).flatten(1)
     side = int(codes.shape[1] ** 0.5)
     patch = images.shape[1] // side
@@ -138,9 +156,7 @@ def sensitivity(model: ViT, vq: VQTokenizer, n: int = 100, seed: int = 0) -> dic
         return [caption(change(s), np.random.default_rng([seed, 4, i])) for i, s in enumerate(scenes)]
 
     def nll(texts: list[str], drop: bool = False) -> float:
-        text, mask = (t.to(device) for t in encode_prompts(model, texts))
-        dropped = torch.full((n,), drop, device=device)
-        logits = model(text, mask, torch.full_like(codes, MASK_CODE), dropped)
+        logits = predict(texts, drop, torch.full_like(codes, MASK_CODE))
         loss = torch.nn.functional.cross_entropy(logits.transpose(1, 2), codes, reduction="none")
         return float(loss[block].mean())
 
