@@ -42,7 +42,7 @@ def main() -> None:
     print("| batch | λ | steps/s | ms @ step 5 | ms @ step 200 | ratio | VQ encode ms | cache (keys) |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for batch in args.batch:
-        text, mask = agent.instructions(["push the red moon to the top left corner"] * batch)
+        text, mask = agent.tokenize(["push the red moon to the top left corner"] * batch)
         frame = torch.randint(0, 512, (batch, 256), device=args.device)
         image = torch.randint(0, 256, (batch, 64, 64, 3), dtype=torch.uint8, device=args.device)
         encode = statistics.median(time_ms(functools.partial(vq.encode, image), args.device) for _ in range(10))

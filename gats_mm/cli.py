@@ -91,6 +91,12 @@ def _parser() -> argparse.ArgumentParser:
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
     _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1600)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
+    vit.add_argument(
+        "--language",
+        choices=("lm", "minilm"),
+        default="lm",
+        help="who reads the caption: the LM at --lm, or MiniLM from its wheel (needs gats-mm[hf]; default lm)",
+    )
     vit.add_argument("--width", type=int, default=None, help="vision model width (default: the preset's)")
     vit.add_argument("--depth", type=int, default=None, help="vision model blocks (default: the preset's)")
     bimodal = train.add_parser(
@@ -182,6 +188,12 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     parser.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
     parser.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
+    parser.add_argument(
+        "--schedule",
+        choices=("cosine", "constant"),
+        default="cosine",
+        help="learning rate after warm-up (default cosine decay)",
+    )
     parser.add_argument("--gats-width", type=int, default=None, help="GATS width (default: the preset's)")
     parser.add_argument("--gats-depth", type=int, default=None, help="GATS layers (default: the preset's)")
     log = Path("runs") / stage / "log.jsonl"
@@ -305,6 +317,8 @@ def _run(args: argparse.Namespace) -> dict | None:
             gats=_sized(args.preset, "vit_gats", width=args.gats_width, depth=args.gats_depth),
             log=args.log,
             resume=args.resume,
+            schedule=args.schedule,
+            language=args.language,
         )
         print(f"ViT saved in {args.out}; log in {args.log}")
     elif args.command == "train" and args.action == "vq":
@@ -411,6 +425,7 @@ def _run(args: argparse.Namespace) -> dict | None:
             ),
             log=args.log,
             resume=args.resume,
+            schedule=args.schedule,
         )
         print(f"bimodal model saved in {args.out}; log in {args.log}")
     elif args.command == "eval" and args.action == "t2i":

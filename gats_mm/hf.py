@@ -180,7 +180,13 @@ def minilm() -> tuple[transformers.BertModel, MiniLMTokenizer]:
     """sentence-transformers' all-MiniLM-L6-v2 (6 layers, width 384, 12 heads), loaded offline
     from safetensors, and its tokenizer."""
     path = minilm_path()
-    model = transformers.BertModel.from_pretrained(path, use_safetensors=True, local_files_only=True)
+    bar = transformers.utils.logging.is_progress_bar_enabled()
+    transformers.utils.logging.disable_progress_bar()  # no "Loading weights" bar on the command line
+    try:
+        model = transformers.BertModel.from_pretrained(path, use_safetensors=True, local_files_only=True)
+    finally:
+        if bar:
+            transformers.utils.logging.enable_progress_bar()
     return model.eval(), MiniLMTokenizer(path / "tokenizer.json")
 
 

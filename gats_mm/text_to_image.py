@@ -12,7 +12,6 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
-from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.vit import MASK_CODE, TEXT, ViT
 from gats_mm.vq import VQTokenizer
 
@@ -29,7 +28,7 @@ def encode_prompts(model: ViT, prompts: Sequence[str]) -> tuple[torch.Tensor, to
             raise ValueError("the prompt is empty; describe the image, e.g. 'An image of a red cube in the center.'")
         if len(prompt) > MAX_PROMPT_CHARACTERS:
             raise ValueError(f"the prompt is {len(prompt)} characters; at most {MAX_PROMPT_CHARACTERS} are accepted")
-    ids, mask = tokenize(prompts, load_tokenizer())
+    ids, mask = model.tokenize(prompts)
     longest = int(mask.sum(1).max())
     if longest > context:
         raise ValueError(f"the prompt is {longest} tokens; this model reads at most {context}")

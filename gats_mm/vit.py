@@ -1,7 +1,8 @@
 """The paper's ViT (section 5.2): a frozen language model and a vision transformer over VQ image
 codes, joined by a small GATS and trained for text-to-image generation with the MaskGIT loss.
 
-Streams. The caption is the ``text`` stream, one step per token (the LM is causal); the image is
+Streams. The caption is the ``text`` stream, one step per token when our causal LM reads it, all
+at one step when MiniLM does (``language="minilm"``, :mod:`gats_mm.languages`); the image is
 the ``image`` stream, all of its codes at one step after the caption (the vision model attends
 over the whole image at once, as MaskGIT needs). GATS steers only the image: the loss is on the
 image alone, and the text tokens come before the image, so their gathered sets never hold it
@@ -33,6 +34,7 @@ from gats_mm.checkpoint import (
 )
 from gats_mm.compose import Composite
 from gats_mm.gats import GATS, Modality
+from gats_mm.languages import LANGUAGES, ReadsText, check, minilm_component
 from gats_mm.maskgit import decode, guided_logits
 from gats_mm.transformer import Transformer
 
@@ -77,26 +79,37 @@ def vit_gats(
     )
 
 
-class ViT(nn.Module):
+class ViT(ReadsText, nn.Module):
     """Frozen LM + vision model + GATS (section 5.2). ``self.model`` is the :class:`Composite`.
 
     Args:
         lm: the pretrained language model (frozen here). vision: the vision model (trained).
         gats: a GATS over ``text`` and ``image`` (see :func:`vit_gats`).
         lm_path: where ``lm`` was loaded from, recorded in the checkpoint (with its hash).
+        language: which language model ``lm`` is (:data:`gats_mm.languages.LANGUAGES`): "lm",
+            ours, or "minilm", MiniLM wrapped by :func:`gats_mm.hf.wrap` (no ``lm_path``: the
+            checkpoint names it).
     """
 
     kind = "vit"  # the checkpoint kind this class saves and loads
     frozen = (TEXT,)  # the components it never trains
 
-    def __init__(self, lm: Transformer, vision: Transformer, gats: GATS, lm_path: str | Path | None = None):
+    def __init__(
+        self,
+        lm: nn.Module,
+        vision: Transformer,
+        gats: GATS,
+        lm_path: str | Path | None = None,
+        language: str = "lm",
+    ):
         super().__init__()
+        self.language = check(language)
         self.model = Composite({TEXT: lm, IMAGE: vision}, gats, placement="paper", frozen=self.frozen)
         self.lm_path = Path(lm_path) if lm_path is not None else None
         self.image_tokens = gats.modalities[IMAGE].context
 
     @property
-    def lm(self) -> Transformer:
+    def lm(self) -> nn.Module:
         return self.model.components[TEXT]
 
     @property
@@ -120,7 +133,7 @@ class ViT(nn.Module):
             raise ValueError(f"an image is {self.image_tokens} codes, got {image.shape[1]}")
         length = text.shape[1]
         steps = {
-            TEXT: torch.arange(length, device=text.device),
+            TEXT: self.text_steps(length, text.device),
             IMAGE: torch.full((image.shape[1],), length, device=text.device),
         }
         hidden = self.model(
@@ -161,7 +174,7 @@ class ViT(nn.Module):
         repeat = 2 if guided else 1
         session.step(
             {TEXT: text.repeat(repeat, 1)},
-            steps={TEXT: torch.arange(length, device=text.device)},
+            steps={TEXT: self.text_steps(length, text.device)},
             mask={TEXT: text_mask.repeat(repeat, 1)},
         )
 
@@ -188,41 +201,49 @@ class ViT(nn.Module):
     # -- checkpoints ------------------------------------------------------------------------------
 
     def save_pretrained(self, directory: str | Path) -> Path:
-        """The vision model and its GATS (not the frozen LM, which is referenced by path and
-        SHA-256 of its weights, relative to ``directory`` when it can be)."""
-        if self.lm_path is None:
+        """The vision model and its GATS (not the frozen LM: ours is referenced by path and SHA-256
+        of its weights, relative to ``directory`` when it can be; MiniLM by name)."""
+        if self.language == "lm" and self.lm_path is None:
             raise ValueError("save_pretrained needs the LM's folder (pass lm_path when building the ViT)")
         directory = Path(directory)
         config = {
             "kind": self.kind,
             "vision": self.vision.config,
             "gats": {**self.gats.config, "modalities": [asdict(m) for m in self.gats.modalities.values()]},
-            "lm": reference(self.lm_path, directory),
+            "language": self.language,
         }
+        if self.language == "lm":
+            config["lm"] = reference(self.lm_path, directory)
         return save_checkpoint(_Trained(self), config, directory)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, lm: str | Path | None = None) -> ViT:
-        """Load a ViT checkpoint; the LM from ``lm`` or the folder its config names, which must
-        hold the same weights it was trained with (checked by hash)."""
+        """Load a ViT checkpoint; our LM from ``lm`` or the folder its config names, which must
+        hold the same weights it was trained with (checked by hash); MiniLM from its wheel."""
         directory = Path(directory)
         config = read_config(directory)
         if config.get("kind") != cls.kind:
             raise CheckpointError(f"{directory}: not a {cls.kind} checkpoint (kind {config.get('kind')!r})")
-        if lm is not None:
-            lm_path = Path(lm)
-            if weights_sha256(lm_path) != config["lm"]["sha256"]:
-                raise CheckpointError(f"{lm_path}: not the language model {directory} was trained with (hash differs)")
+        language = config.get("language", "lm")
+        if language not in LANGUAGES:
+            raise CheckpointError(f"{directory}: unknown language model {language!r} (expected one of {LANGUAGES})")
+        if language == "minilm":
+            if lm is not None:
+                raise CheckpointError(f"{directory} reads text with MiniLM; it takes no language model folder")
+            lm_path, text_model = None, minilm_component()
         else:
-            lm_path = find_referenced(directory, config["lm"], SHIPPED_LM, "language model")
+            if lm is not None:
+                lm_path = Path(lm)
+                if weights_sha256(lm_path) != config["lm"]["sha256"]:
+                    raise CheckpointError(
+                        f"{lm_path}: not the language model {directory} was trained with (hash differs)"
+                    )
+            else:
+                lm_path = find_referenced(directory, config["lm"], SHIPPED_LM, "language model")
+            text_model = Transformer.from_pretrained(lm_path)
         gats_config = dict(config["gats"])
         modalities = [Modality(**m) for m in gats_config.pop("modalities")]
-        vit = cls(
-            Transformer.from_pretrained(lm_path),
-            Transformer(**config["vision"]),
-            GATS(modalities, **gats_config),
-            lm_path,
-        )
+        vit = cls(text_model, Transformer(**config["vision"]), GATS(modalities, **gats_config), lm_path, language)
         load_weights(_Trained(vit), directory)
         return vit.eval()
 

@@ -160,7 +160,7 @@ def test_minilm_as_the_agents_language_model_trains_saves_and_streams(demos, tmp
                         log_every=3, save_every=3, log=tmp_path / "log.jsonl", progress=False, language="minilm",
                         **SMALL)  # fmt: skip
     assert agent.lm.width == 384 and not any(p.requires_grad for p in agent.lm.parameters())
-    text, mask = agent.instructions(["push the red moon to the top left corner", "slide the blue star left"])
+    text, mask = agent.tokenize(["push the red moon to the top left corner", "slide the blue star left"])
     assert text.shape[0] == 2 and int(text[0, 0]) == 101  # MiniLM's WordPiece ids, [CLS] first
     loaded = Agent.from_pretrained(out)
     assert loaded.language == "minilm"

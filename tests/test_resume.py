@@ -13,7 +13,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from gats_mm.train.optim import warmup_cosine
+from gats_mm.train.optim import warmup_schedule
 from gats_mm.train.state import load_latest, save_state
 
 LM_RUN = """
@@ -56,7 +56,7 @@ def tiny_run(seed=0):
     torch.manual_seed(seed)
     model = torch.nn.Linear(3, 2)
     optimizer = torch.optim.Adam(model.parameters(), lr=0.1)
-    return model, optimizer, warmup_cosine(optimizer, 2, 10), np.random.default_rng(seed)
+    return model, optimizer, warmup_schedule(optimizer, 2, 10), np.random.default_rng(seed)
 
 
 def train_steps(model, optimizer, schedule, rng, n):

@@ -153,6 +153,32 @@ def test_a_few_vit_steps_lower_the_maskgit_loss(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(vit.vision.parameters(), loaded.vision.parameters(), strict=True))
 
 
+def test_a_vit_reading_with_minilm_trains_round_trips_and_generates(tmp_path, vq):
+    """``language="minilm"``: MiniLM's WordPiece ids, the caption at one step, a constant
+    learning rate after warm-up, a checkpoint naming MiniLM (no LM folder), exact reload."""
+    build(tmp_path / "train", 16, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
+    vit = train_vit(
+        tmp_path / "train", tmp_path / "val", tmp_path / "vit", DEFAULT_LM, steps=4, batch_size=4, warmup=2,
+        vision={"width": 32, "depth": 2, "heads": 2}, gats={"width": 16, "heads": 2}, val_images=8, log_every=2,
+        log=tmp_path / "log.jsonl", progress=False, schedule="constant", language="minilm",
+    )  # fmt: skip
+    rates = [json.loads(line)["lr"] for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert rates == pytest.approx([1e-3] * 4)  # warm-up 2: the rate after steps 1..4 is 1e-3
+    config = json.loads((tmp_path / "vit" / "config.json").read_text())
+    assert config["language"] == "minilm" and "lm" not in config
+    text, mask = vit.tokenize(PROMPTS)
+    assert int(text[0, 0]) == 101 and torch.equal(vit.text_steps(3, "cpu"), torch.zeros(3, dtype=torch.long))
+    loaded = ViT.from_pretrained(tmp_path / "vit")
+    codes = torch.full((2, 256), MASK_CODE)
+    with torch.no_grad():
+        assert torch.equal(vit(text, mask, codes), loaded(text, mask, codes))
+    a = generate_images(loaded, vq, PROMPTS, iterations=3, seed=1)
+    assert np.array_equal(a, generate_images(vit, vq, PROMPTS, iterations=3, seed=1))
+    with pytest.raises(CheckpointError, match="reads text with MiniLM"):
+        ViT.from_pretrained(tmp_path / "vit", lm=DEFAULT_LM)
+
+
 def test_scoring_reads_colour_cell_and_shape():
     red = Block("red", "cube", -0.6, 0.6)
     blue = Block("blue", "moon", 0.6, -0.6)

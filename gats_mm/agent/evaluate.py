@@ -42,7 +42,7 @@ def run_agent(
     device = next(agent.parameters()).device
     starts = [env.reset(seed=s, options={"family": family}) for env, s in zip(envs, seeds, strict=True)]
     observations = [obs for obs, _ in starts]
-    text, mask = agent.instructions([info["instruction"] for _, info in starts])
+    text, mask = agent.tokenize([info["instruction"] for _, info in starts])
     rollout = agent.rollout(text.to(device), mask.to(device), guidance)
     done = [None] * len(observations)
     while not all(done):

@@ -35,14 +35,13 @@ from gats_mm.agent.actions import BINS
 from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
 from gats_mm.compose import Composite
 from gats_mm.gats import GATS, Modality
+from gats_mm.languages import ReadsText, check, minilm_component
 from gats_mm.maskgit import guided_logits
-from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.transformer import Transformer
 from gats_mm.vit import ViT
 
 TEXT, ACTION = "text", "action"
 CAMERAS = ("top",)  # the top-down camera; a second camera (the paper's YCB case) is another name
-LANGUAGES = ("lm", "minilm")  # the ViT's LM (ours), or MiniLM from its wheel (gats_mm.hf)
 SHIPPED_VIT = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny" / "vit"
 
 
@@ -89,7 +88,7 @@ def with_context(vision: Transformer, context: int) -> Transformer:
     return copy
 
 
-class Agent(nn.Module):
+class Agent(ReadsText, nn.Module):
     """Language + vision (+ more cameras) + action, joined by GATS (section 4.2).
 
     Args:
@@ -98,9 +97,9 @@ class Agent(nn.Module):
         actor: the action :class:`Transformer` (embeddings in). gats: see :func:`agent_gats`.
         tokens_per_step: learned action-input tokens fed at every step. bins: bins per axis.
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
-        language: which language model ``lm`` is, one of :data:`LANGUAGES` ("lm": the ViT's
+        language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
             causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
-            the instruction as one step), and so which tokenizer :meth:`instructions` uses.
+            the instruction as one step), and so which tokenizer :meth:`tokenize` uses (:mod:`gats_mm.languages`).
     """
 
     kind = "agent"
@@ -118,10 +117,7 @@ class Agent(nn.Module):
         language: str = "lm",
     ):
         super().__init__()
-        if language not in LANGUAGES:
-            raise ValueError(f"the agent's language model is one of {LANGUAGES}, got {language!r}")
-        self.language = language
-        self._tokenizer = None
+        self.language = check(language)
         self.cameras = tuple(m for m in gats.modalities if m not in (TEXT, ACTION))
         if not self.cameras:
             raise ValueError("the agent's GATS needs at least one camera modality besides text and action")
@@ -136,19 +132,6 @@ class Agent(nn.Module):
     @property
     def lm(self) -> nn.Module:
         return self.model.components[TEXT]
-
-    def instructions(self, texts: Sequence[str]) -> tuple[Tensor, Tensor]:
-        """Instructions -> ids [B, L] and mask [B, L] in the language model's own tokenizer."""
-        if self._tokenizer is None:
-            self._tokenizer = load_tokenizer() if self.language == "lm" else minilm_tokenizer()
-        return tokenize(texts, self._tokenizer) if self.language == "lm" else self._tokenizer(texts)
-
-    def text_steps(self, length: int, device: torch.device | str) -> Tensor:
-        """Steps of an instruction of ``length`` tokens: one per token for the causal LM, all 0
-        for the bidirectional encoder (it attends over the whole instruction, as it was trained)."""
-        if self.language == "lm":
-            return torch.arange(length, device=device)
-        return torch.zeros(length, dtype=torch.long, device=device)
 
     @property
     def vision(self) -> Transformer:
@@ -303,20 +286,6 @@ class Rollout:
             return logits.argmax(dim=-1)
         probs = logits.softmax(dim=-1).flatten(0, 1)
         return torch.multinomial(probs, 1, generator=generator).view(self.batch, 2)
-
-
-def minilm_component() -> nn.Module:
-    """MiniLM (all-MiniLM-L6-v2, from its wheel) as a frozen GATS component."""
-    from gats_mm.hf import minilm, wrap
-
-    return wrap(minilm()[0])
-
-
-def minilm_tokenizer():
-    """MiniLM's own tokenizer, from its wheel."""
-    from gats_mm.hf import MiniLMTokenizer, minilm_path
-
-    return MiniLMTokenizer(minilm_path() / "tokenizer.json")
 
 
 class _Trained(nn.Module):

@@ -29,7 +29,7 @@ def rollout(agent: Agent, vq: VQTokenizer, instruction: str, guidance: float = 0
     env = TableEnv(cameras=agent.cameras, split=EVAL_SPLIT)
     try:
         obs, info = env.reset(seed=seed, options={"instruction": instruction})
-        text, mask = agent.instructions([info["instruction"]])
+        text, mask = agent.tokenize([info["instruction"]])
         policy = agent.rollout(text.to(device), mask.to(device), guidance)
         frames = [np.concatenate([obs[c] for c in agent.cameras], axis=1)]
         while True:

@@ -28,8 +28,9 @@ import torch
 
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.demos import Demos
-from gats_mm.agent.policy import SHIPPED_VIT, Agent, action_model, agent_gats, minilm_component, with_context
-from gats_mm.train.optim import optimizer_step, warmup_cosine
+from gats_mm.agent.policy import SHIPPED_VIT, Agent, action_model, agent_gats, with_context
+from gats_mm.languages import minilm_component
+from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
 from gats_mm.vit import ViT
 
@@ -72,7 +73,7 @@ class Episodes:
             codes[i, :n] = self.demos.codes[rows][:, self.camera_index]
             actions[i, :n] = self.demos.actions[rows]
             valid[i, :n] = True
-        text, text_mask = self.instructions([self.episodes[e]["instruction"] for e, _ in picks])
+        text, text_mask = self.tokenize([self.episodes[e]["instruction"] for e, _ in picks])
         frames = {c: torch.from_numpy(codes[:, :, k]) for k, c in enumerate(self.cameras)}
         return Windows(
             text, text_mask, frames, torch.from_numpy(actions), torch.from_numpy(valid), torch.from_numpy(drop)
@@ -174,7 +175,7 @@ def train_agent(
     """Train an agent on the demonstrations in ``demos`` and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
     action models see (the paper's 4); ``language``: the frozen instruction encoder, the ViT's
-    LM or MiniLM (:data:`gats_mm.agent.policy.LANGUAGES`)."""
+    LM or MiniLM (:data:`gats_mm.languages.LANGUAGES`)."""
     if steps < 1 or batch_size < 1 or window < 1:
         raise ValueError("--steps, --batch-size and --window must be >= 1")
     if not 0 <= instruction_drop <= 1:
@@ -201,7 +202,7 @@ def train_agent(
 
     trained = [p for p in agent.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trained, lr=lr)
-    schedule = warmup_cosine(optimizer, warmup, steps)
+    schedule = warmup_schedule(optimizer, warmup, steps)
     save = functools.partial(agent.save_pretrained, out)
     run = Run(steps, agent, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
     for step in run:

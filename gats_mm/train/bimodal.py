@@ -19,6 +19,7 @@ import torch
 
 from gats_mm.bimodal import Bimodal, swap
 from gats_mm.language_model import next_token_loss, token_pairs
+from gats_mm.languages import tokenizer
 from gats_mm.maskgit import maskgit_loss
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
@@ -63,13 +64,14 @@ def train_bimodal(
     log: str | Path = "runs/bimodal/log.jsonl",
     resume: bool = False,
     progress: bool = True,
+    schedule: str = "cosine",
 ) -> Bimodal:
     """Swap the GATS of the ViT at ``vision`` (its LM from ``lm``, default the one it names) for
     a new one (``gats``: :func:`bimodal_gats` arguments), train it in two passes per batch, and
     save the bimodal model in ``out``."""
     if maskgit_weight < 0 or caption_weight < 0 or maskgit_weight + caption_weight == 0:
         raise ValueError("the loss weights must be >= 0 and not both 0")
-    train_data, val, rng = prepare(data, val_data, vq, val_images, seed, progress)
+    train_data, val, rng = prepare(data, val_data, vq, val_images, seed, progress, tokenizer("lm"))
     model = swap(ViT.from_pretrained(vision, lm=lm), **(gats or {}))
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
@@ -91,4 +93,5 @@ def train_bimodal(
         model, out, losses, validate, train_data, rng,
         steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, caption_drop=caption_drop,
         log=log, log_every=log_every, save_every=save_every, progress=progress, resume=resume,
+        schedule=schedule,
     )  # fmt: skip

@@ -23,7 +23,7 @@ from gats_mm.data import describe, is_import, load
 from gats_mm.language_model import next_token_loss, tied_logits, token_pairs
 from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.train import distributed
-from gats_mm.train.optim import optimizer_step, warmup_cosine
+from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
 from gats_mm.transformer import Transformer
 from gats_mm.world.language import corpus
@@ -83,7 +83,7 @@ def train_lm(
     vocab = load_tokenizer().get_vocab_size()
     model = Transformer(vocab_size=vocab, width=width, depth=depth, heads=heads, mlp_width=mlp_width).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    schedule = warmup_cosine(optimizer, 100, steps)
+    schedule = warmup_schedule(optimizer, 100, steps)
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
 

@@ -9,12 +9,22 @@ from torch import Tensor
 
 from gats_mm.train import distributed
 
+SCHEDULES = ("cosine", "constant")  # what the learning rate does after warm-up
 
-def warmup_cosine(optimizer: torch.optim.Optimizer, warmup: int, steps: int) -> torch.optim.lr_scheduler.LambdaLR:
-    """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``steps``."""
-    return torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps))
-    )
+
+def warmup_schedule(
+    optimizer: torch.optim.Optimizer, warmup: int, steps: int, decay: str = "cosine"
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``steps`` (``decay``
+    "cosine") or the peak rate held to the end ("constant")."""
+    if decay not in SCHEDULES:
+        raise ValueError(f"the learning-rate schedule is one of {SCHEDULES}, got {decay!r}")
+
+    def factor(s: int) -> float:
+        ramp = min(1.0, (s + 1) / warmup)
+        return ramp if decay == "constant" else ramp * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
 def optimizer_step(

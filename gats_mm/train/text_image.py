@@ -24,20 +24,20 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from tokenizers import Tokenizer
 from torch import Tensor
 from tqdm import tqdm
 
 from gats_mm.data import describe, is_import, load
 from gats_mm.maskgit import mask_tokens, maskgit_loss
-from gats_mm.text import load_tokenizer, tokenize
 from gats_mm.train import distributed
-from gats_mm.train.optim import optimizer_step, warmup_cosine
+from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
 from gats_mm.vit import MASK_CODE, ViT
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
 from gats_mm.vq import VQTokenizer
 from gats_mm.world.dataset import save_array_atomic
+
+Tokenize = Callable[[list[str]], tuple[Tensor, Tensor]]  # texts -> ids, mask [B, L]
 
 
 class Batch(NamedTuple):
@@ -96,19 +96,19 @@ def validation_loss(vit: ViT, batches: list[Batch], drop: bool) -> float:
 
 
 def validation_batches(
-    data: str | Path, vq: str | Path, n: int, seed: int, batch_size: int = 64, progress: bool = True
+    data: str | Path, vq: str | Path, n: int, seed: int, tokenize: Tokenize, batch_size: int = 64, progress: bool = True
 ) -> list[Batch]:
     """The first ``n`` held-out images of a dataset folder (a world build's, or an import's
-    held-out part), each with one caption and one masking drawn from ``seed`` (none dropped)."""
+    held-out part), each with one caption (through ``tokenize``, the text model's tokenizer) and
+    one masking drawn from ``seed`` (none dropped)."""
     codes, scenes = image_codes(data, vq, progress=progress, part="heldout")
     n = min(n, len(codes))
     rng = np.random.default_rng([seed, 1])
     generator = torch.Generator().manual_seed(seed)
-    tokenizer = load_tokenizer()
     batches = []
     for start in range(0, n, batch_size):
         stop = min(n, start + batch_size)
-        text, text_mask = tokenize([describe(scenes[i], rng) for i in range(start, stop)], tokenizer)
+        text, text_mask = tokenize([describe(scenes[i], rng) for i in range(start, stop)])
         targets = torch.from_numpy(codes[start:stop]).long()
         inputs, masked = mask_tokens(targets, MASK_CODE, generator)
         batches.append(Batch(text, text_mask, targets, inputs, masked, torch.zeros(len(text), dtype=torch.bool)))
@@ -116,7 +116,13 @@ def validation_batches(
 
 
 def prepare(
-    data: str | Path, val_data: str | Path, vq: str | Path, val_images: int, seed: int, progress: bool
+    data: str | Path,
+    val_data: str | Path,
+    vq: str | Path,
+    val_images: int,
+    seed: int,
+    progress: bool,
+    tokenize: Tokenize,
 ) -> tuple[tuple[np.ndarray, list], list[Batch], np.random.Generator]:
     """What a recipe needs before it builds its model: the process group under torchrun, the
     training codes and scenes, the fixed validation batches (on the rank's device), and its random
@@ -125,7 +131,7 @@ def prepare(
     device = distributed.init()
     with distributed.main_first():  # rank 0 writes the codes' caches, the others read them
         codes, scenes = image_codes(data, vq, progress=progress)
-        val = validation_batches(val_data, vq, val_images, seed, progress=progress)
+        val = validation_batches(val_data, vq, val_images, seed, tokenize, progress=progress)
     val = [Batch(*(t.to(device) for t in b)) for b in val]
     torch.manual_seed(seed)
     return (codes, scenes), val, np.random.default_rng(seed)
@@ -136,13 +142,13 @@ def sample(
     scenes: list,
     rng: np.random.Generator,
     batch_size: int,
-    tokenizer: Tokenizer,
+    tokenize: Tokenize,
     caption_drop: float,
 ) -> Batch:
     """A training batch: images drawn by ``rng``, each with a fresh caption (an import's own caption), masking (torch's
     global generator) and a caption-drop flag with probability ``caption_drop``."""
     index = rng.integers(len(codes), size=batch_size)
-    text, text_mask = tokenize([describe(scenes[i], rng) for i in index], tokenizer)
+    text, text_mask = tokenize([describe(scenes[i], rng) for i in index])
     targets = torch.from_numpy(codes[index]).long()
     inputs, masked = mask_tokens(targets, MASK_CODE)
     return Batch(text, text_mask, targets, inputs, masked, torch.rand(batch_size) < caption_drop)
@@ -165,8 +171,10 @@ def fit(
     save_every: int,
     progress: bool,
     resume: bool = False,
+    schedule: str = "cosine",
 ) -> ViT:
-    """Adam on ``model``'s trainable parameters, warm-up and cosine decay, minimising
+    """Adam on ``model``'s trainable parameters, warm-up then ``schedule`` (cosine decay, or
+    constant: :func:`warmup_schedule`), minimising
     ``losses(batch)["loss"]``; one JSON line per step with each loss, the gradient norm, the
     learning rate and throughput, and every ``log_every`` steps ``validate()``'s figures. Saves ``model`` to
     ``out`` (and the run's state, :class:`Run`) every ``save_every`` steps and at the end;
@@ -180,16 +188,15 @@ def fit(
     model.to(device)
     trained = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trained, lr=lr)
-    schedule = warmup_cosine(optimizer, warmup, steps)
-    tokenizer = load_tokenizer()
+    rates = warmup_schedule(optimizer, warmup, steps, schedule)
     save = functools.partial(model.save_pretrained, out)
-    run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
+    run = Run(steps, model, optimizer, rates, rng, log, save, resume, save_every, progress=progress)
     # A rank whose captions are all dropped from GATS leaves the text projections without a gradient.
     objective = distributed.wrap(model, losses, unused=True)
     for step in run:
-        batch = sample(*data, rng, batch_size, tokenizer, caption_drop)
+        batch = sample(*data, rng, batch_size, model.tokenize, caption_drop)
         parts = objective(Batch(*(t[rows].to(device) for t in batch)))
-        norm = optimizer_step(parts["loss"], optimizer, schedule, step)
+        norm = optimizer_step(parts["loss"], optimizer, rates, step)
         validation = validate if step % log_every == 0 or step == steps else None
         run.record(step, {name: value.item() for name, value in parts.items()}, norm, batch_size, validation)
         run.end_of(step)

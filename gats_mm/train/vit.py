@@ -1,6 +1,7 @@
 """Recipe: pretrain the ViT through GATS against the frozen LM (``gats-mm train vit``, section 5.2).
 
-One pass per batch: the caption (one step per token) then the image's VQ codes (one step), masked
+One pass per batch: the caption (one step per token; all at one step when MiniLM reads it,
+``language="minilm"``) then the image's VQ codes (one step), masked
 at a cosine-schedule ratio; the MaskGIT loss is the cross-entropy on masked codes only. The vision
 model and the GATS are trained from scratch; the LM is frozen. The caption is dropped from GATS
 with probability ``caption_drop`` per sample, which trains the unconditional model that
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from gats_mm.languages import minilm_component, tokenizer
 from gats_mm.maskgit import maskgit_loss
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
@@ -44,17 +46,21 @@ def train_vit(
     log: str | Path = "runs/vit/log.jsonl",
     resume: bool = False,
     progress: bool = True,
+    schedule: str = "cosine",
+    language: str = "lm",
 ) -> ViT:
-    """Train the vision model and a GATS from scratch against the frozen LM at ``lm``; save the
-    ViT in ``out``. ``vision``: :func:`vision_model` arguments; ``gats``: :func:`vit_gats` ones."""
-    (codes, scenes), val, rng = prepare(data, val_data, vq, val_images, seed, progress)
-    language_model = Transformer.from_pretrained(lm)
+    """Train the vision model and a GATS from scratch against the frozen LM at ``lm`` (or MiniLM,
+    ``language="minilm"``, when ``lm`` is ignored); save the ViT in ``out``. ``vision``:
+    :func:`vision_model` arguments; ``gats``: :func:`vit_gats` ones."""
+    (codes, scenes), val, rng = prepare(data, val_data, vq, val_images, seed, progress, tokenizer(language))
+    language_model = Transformer.from_pretrained(lm) if language == "lm" else minilm_component()
     vision_transformer = vision_model(**(vision or {}))
     vit = ViT(
         language_model,
         vision_transformer,
         vit_gats(language_model.width, vision_transformer.width, image_tokens=codes.shape[1], **(gats or {})),
-        lm_path=lm,
+        lm_path=lm if language == "lm" else None,
+        language=language,
     )
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
@@ -71,4 +77,5 @@ def train_vit(
         vit, out, losses, validate, (codes, scenes), rng,
         steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, caption_drop=caption_drop,
         log=log, log_every=log_every, save_every=save_every, progress=progress, resume=resume,
+        schedule=schedule,
     )  # fmt: skip

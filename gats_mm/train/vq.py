@@ -26,7 +26,7 @@ from vector_quantize_pytorch.vector_quantize_pytorch import batched_sample_vecto
 
 from gats_mm.data import load
 from gats_mm.train import distributed
-from gats_mm.train.optim import optimizer_step, warmup_cosine
+from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
 from gats_mm.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
 
@@ -73,7 +73,7 @@ def train_vq(
         codebook = model.quantizer._codebook
         codebook.sample_fn = codebook.replace_sample_fn = sample_global
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    schedule = warmup_cosine(optimizer, warmup, steps)
+    schedule = warmup_schedule(optimizer, warmup, steps)
     save = functools.partial(model.save_pretrained, out)
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
     used = torch.tensor(run.extra.get("used", [False] * config.codebook_size), device=device)
