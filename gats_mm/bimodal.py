@@ -7,7 +7,8 @@ model joined by one new, larger GATS that steers both, trained in two passes per
   next-token loss on the caption, through its tied head.
 
 Both passes run through the same GATS parameters. The GATS swap (section 5.3): the ViT's GATS is
-discarded; :func:`swap` builds a bimodal model from a ViT's vision model and LM and a fresh GATS.
+discarded; :func:`swap` builds a bimodal model from a ViT's vision model and LM (our LM, when the
+ViT read its captions with MiniLM) and a fresh GATS.
 Captioning decodes through a :class:`Session`: the image step once, then the prompt, then one
 token per step against the KV caches.
 """
@@ -23,6 +24,7 @@ from torch import Tensor
 from gats_mm.checkpoint import CheckpointError, read_config
 from gats_mm.language_model import tied_logits
 from gats_mm.text import BOS_ID, EOS_ID
+from gats_mm.transformer import Transformer
 from gats_mm.vit import IMAGE, TEXT, ViT, vit_gats
 
 
@@ -32,11 +34,17 @@ def bimodal_gats(text_width: int, image_width: int, depth: int = 2, width: int =
     return vit_gats(text_width, image_width, depth=depth, width=width, heads=heads, steer_text=True, **kwargs)
 
 
-def swap(vit: ViT, **gats_kwargs) -> Bimodal:
+def swap(vit: ViT, lm: Transformer | None = None, lm_path: str | Path | None = None, **gats_kwargs) -> Bimodal:
     """Section 5.3: keep the ViT's LM and vision model (both frozen), discard its GATS and build a
-    new one from scratch (:func:`bimodal_gats` arguments)."""
-    gats = bimodal_gats(vit.lm.width, vit.vision.width, image_tokens=vit.image_tokens, **gats_kwargs)
-    return Bimodal(vit.lm, vit.vision, gats, lm_path=vit.lm_path)
+    new one from scratch (:func:`bimodal_gats` arguments). ``lm`` (loaded from ``lm_path``)
+    replaces the ViT's language model: a ViT that read its captions with MiniLM, which cannot
+    write one, hands on only its vision model, and the bimodal model needs our causal LM."""
+    if lm is None:
+        if vit.language != "lm":
+            raise ValueError(f"this ViT read its captions with {vit.language}, which cannot caption; give the LM")
+        lm, lm_path = vit.lm, vit.lm_path
+    gats = bimodal_gats(lm.width, vit.vision.width, image_tokens=vit.image_tokens, **gats_kwargs)
+    return Bimodal(lm, vit.vision, gats, lm_path=lm_path)
 
 
 @dataclass(frozen=True)

@@ -111,7 +111,7 @@ def test_a_few_training_steps_lower_the_loss_on_the_demonstrations(demos, traine
     recorded = Demos(demos)
     torch.manual_seed(0)  # the recipe's initialisation
     fresh = build_agent(context=4, **SMALL)
-    windows = Episodes(recorded, [e for e in recorded.episodes if e["success"]], ("top",), 2, fresh.instructions)
+    windows = Episodes(recorded, [e for e in recorded.episodes if e["success"]], ("top",), 2, fresh.tokenize)
     windows = windows.chunks(8)
     before, after = validation(fresh, windows)["val_loss"], validation(agent, windows)["val_loss"]
     assert after < before - 0.03, (before, after)  # 40 steps learn little more than the bins' marginals
@@ -123,7 +123,7 @@ def test_the_checkpoint_round_trip_is_exact(demos, trained):
     agent, out, _ = trained
     loaded = Agent.from_pretrained(out)
     recorded = Demos(demos)
-    batch = Episodes(recorded, recorded.episodes, ("top",), 3, agent.instructions).chunks(4)[0]
+    batch = Episodes(recorded, recorded.episodes, ("top",), 3, agent.tokenize).chunks(4)[0]
     with torch.no_grad():
         assert torch.equal(loaded(*batch[:2], batch.frames, batch.valid), agent(*batch[:2], batch.frames, batch.valid))
     assert not any(p.requires_grad for p in loaded.vision.parameters())

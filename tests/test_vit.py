@@ -5,6 +5,7 @@ import pytest
 import torch
 from helpers import randomize_scatter
 
+from gats_mm.bimodal import swap
 from gats_mm.checkpoint import CheckpointError
 from gats_mm.cli import DEFAULT_GUIDANCE as CLI_GUIDANCE
 from gats_mm.cli import DEFAULT_LM, main
@@ -177,6 +178,11 @@ def test_a_vit_reading_with_minilm_trains_round_trips_and_generates(tmp_path, vq
     assert np.array_equal(a, generate_images(vit, vq, PROMPTS, iterations=3, seed=1))
     with pytest.raises(CheckpointError, match="reads text with MiniLM"):
         ViT.from_pretrained(tmp_path / "vit", lm=DEFAULT_LM)
+    with pytest.raises(ValueError, match="cannot caption"):  # the GATS swap keeps the vision model only
+        swap(loaded)
+    lm = Transformer.from_pretrained(DEFAULT_LM)
+    bimodal = swap(loaded, lm, DEFAULT_LM)
+    assert bimodal.language == "lm" and bimodal.lm is lm and bimodal.vision is loaded.vision
 
 
 def test_scoring_reads_colour_cell_and_shape():

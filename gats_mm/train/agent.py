@@ -51,14 +51,14 @@ class Episodes:
     """Successful demonstrations of a :class:`Demos` folder, cut into training windows."""
 
     def __init__(
-        self, demos: Demos, episodes: list[dict], cameras: tuple[str, ...], window: int, instructions: Callable
+        self, demos: Demos, episodes: list[dict], cameras: tuple[str, ...], window: int, tokenize: Callable
     ):
         if not episodes:
             raise ValueError("no successful demonstrations to train on")
         self.demos, self.episodes, self.window = demos, episodes, window
         self.camera_index = [demos.cameras.index(c) for c in cameras]
         self.cameras = cameras
-        self.instructions = instructions  # texts -> ids, mask (the agent's language model's tokenizer)
+        self.tokenize = tokenize  # texts -> ids, mask (the agent's language model's tokenizer)
 
     def batch(self, picks: list[tuple[int, int]], drop: np.ndarray) -> Windows:
         """Windows of ``window`` steps: (episode, first step) per sample; ``drop`` [B] bool."""
@@ -196,9 +196,9 @@ def train_agent(
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language)
-    train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window, agent.instructions)
+    train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window, agent.tokenize)
     held = good[len(good) - val_episodes :]
-    held_out = Episodes(recorded, held, cameras, window, agent.instructions).chunks(64) if val_episodes else []
+    held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
 
     trained = [p for p in agent.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trained, lr=lr)

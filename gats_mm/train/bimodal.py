@@ -18,11 +18,13 @@ from pathlib import Path
 import torch
 
 from gats_mm.bimodal import Bimodal, swap
+from gats_mm.checkpoint import read_config
 from gats_mm.language_model import next_token_loss, token_pairs
 from gats_mm.languages import tokenizer
 from gats_mm.maskgit import maskgit_loss
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
+from gats_mm.transformer import Transformer
 from gats_mm.vit import ViT
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
 
@@ -66,13 +68,19 @@ def train_bimodal(
     progress: bool = True,
     schedule: str = "cosine",
 ) -> Bimodal:
-    """Swap the GATS of the ViT at ``vision`` (its LM from ``lm``, default the one it names) for
+    """Swap the GATS of the ViT at ``vision`` (its LM from ``lm``, default the one it names; a ViT
+    that read with MiniLM keeps only its vision model and needs ``lm``) for
     a new one (``gats``: :func:`bimodal_gats` arguments), train it in two passes per batch, and
     save the bimodal model in ``out``."""
     if maskgit_weight < 0 or caption_weight < 0 or maskgit_weight + caption_weight == 0:
         raise ValueError("the loss weights must be >= 0 and not both 0")
     train_data, val, rng = prepare(data, val_data, vq, val_images, seed, progress, tokenizer("lm"))
-    model = swap(ViT.from_pretrained(vision, lm=lm), **(gats or {}))
+    if read_config(vision).get("language", "lm") == "lm":
+        model = swap(ViT.from_pretrained(vision, lm=lm), **(gats or {}))
+    elif lm is None:
+        raise ValueError(f"{vision} read its captions with MiniLM, which cannot caption; name our LM with --lm")
+    else:
+        model = swap(ViT.from_pretrained(vision), Transformer.from_pretrained(lm), lm, **(gats or {}))
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
         image = maskgit_loss(model(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked, reduction="sum")
