@@ -466,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"gats-mm {args.command}: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError, RuntimeError, ArithmeticError) as error:
+    except (ValueError, OSError, RuntimeError, ArithmeticError, ImportError) as error:  # ImportError: an extra missing
         print(f"gats-mm {args.command}: error: {error}", file=sys.stderr)
         return 2
     return 0

@@ -1,0 +1,72 @@
+"""Experiment (docs/text_to_image.md): let the ViT's GATS steer the caption stream too.
+
+The shipped ViT reads the caption's place words but not its colour word: our causal LM keeps the
+colour at the colour token alone, and the image queries never learn to find that one token among
+~276. MiniLM, whose every token carries the sentence, gets the colour read but not the place
+(its last layers hardly tell "top left" from "bottom right"). Here GATS also writes into the
+caption (``vit_gats(steer_text=True)``): caption tokens gather the caption tokens before them (a
+softmax over ~20, not ~276) and can copy the colour into the tokens after it, where a diffuse
+image query picks it up. Starts from the shipped ViT (vision model and GATS; the new text
+read-outs and gates start at GATS's identity) and fine-tunes both at a constant learning rate
+after warm-up, the rest as ``gats-mm train vit``; logs the validation loss, ``placement`` and
+the word sensitivity every ``--log-every`` steps.
+
+    python experiments/steer_text_vit.py --steps 600 --out /work/data/vit-steer-text
+"""
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from gats_mm.evaluate.t2i import placement, sensitivity
+from gats_mm.languages import tokenizer
+from gats_mm.maskgit import maskgit_loss
+from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
+from gats_mm.vit import ViT, vit_gats
+from gats_mm.vq import DEFAULT_PATH, VQTokenizer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="folder for the model and its log")
+    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--lr", type=float, default=5e-4)
+    parser.add_argument("--log-every", type=int, default=100)
+    parser.add_argument("--data", default="/work/data/train20k")
+    parser.add_argument("--val-data", default="/work/data/val1k")
+    parser.add_argument("--init", type=Path, default=ROOT / "checkpoints" / "tiny" / "vit")
+    args = parser.parse_args()
+
+    data, val, rng = prepare(args.data, args.val_data, DEFAULT_PATH, 256, 0, True, tokenizer("lm"))
+    shipped = ViT.from_pretrained(args.init)
+    config = shipped.gats.config
+    gats = vit_gats(
+        shipped.lm.width, shipped.vision.width, depth=config["depth"], width=config["width"],
+        heads=config["heads"], mlp_width=config["mlp_width"], steer_text=True,
+    )  # fmt: skip
+    missing, unexpected = gats.load_state_dict(shipped.gats.state_dict(), strict=False)
+    assert not unexpected and all(".text." in name for name in missing), (missing, unexpected)
+    vit = ViT(shipped.lm, shipped.vision, gats, lm_path=shipped.lm_path)
+    vq = VQTokenizer.from_pretrained().eval()
+
+    def losses(b: Batch) -> dict[str, torch.Tensor]:
+        return {"loss": maskgit_loss(vit(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked)}
+
+    def validate() -> dict[str, float]:
+        vit.eval()
+        with torch.no_grad():
+            probes = placement(vit) | sensitivity(vit, vq, 100, 0)
+        return {"val_loss": validation_loss(vit, val, drop=False)} | probes
+
+    fit(
+        vit, args.out / "model", losses, validate, data, rng, steps=args.steps, batch_size=32, lr=args.lr,
+        warmup=50, caption_drop=0.1, log=args.out / "log.jsonl", log_every=args.log_every, save_every=100,
+        progress=True, schedule="constant",
+    )  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
