@@ -97,6 +97,12 @@ def _parser() -> argparse.ArgumentParser:
         default="lm",
         help="who reads the caption: the LM at --lm, or MiniLM from its wheel (needs gats-mm[hf]; default lm)",
     )
+    vit.add_argument(
+        "--steer-text", action="store_true", help="the GATS writes into the caption stream too (default: image only)"
+    )
+    vit.add_argument(
+        "--init", type=Path, default=None, help="start the vision model and GATS from this ViT (default: from scratch)"
+    )
     vit.add_argument("--width", type=int, default=None, help="vision model width (default: the preset's)")
     vit.add_argument("--depth", type=int, default=None, help="vision model blocks (default: the preset's)")
     bimodal = train.add_parser(
@@ -187,6 +193,7 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    parser.add_argument("--warmup", type=int, default=None, help="warm-up steps (default: the stage's)")
     parser.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
     parser.add_argument(
         "--schedule",
@@ -302,6 +309,10 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "vit":
         from gats_mm.train.vit import train_vit
 
+        sizes = (args.width, args.depth, args.gats_width, args.gats_depth)
+        if args.init is not None and (any(v is not None for v in sizes) or args.preset != "tiny"):
+            raise ValueError("--init takes the vision model's and the GATS's sizes from its checkpoint; give no sizes")
+        fresh = args.init is None
         train_vit(
             args.data,
             args.val_data,
@@ -313,12 +324,15 @@ def _run(args: argparse.Namespace) -> dict | None:
             args.batch_size,
             args.lr,
             caption_drop=args.caption_drop,
-            vision=_sized(args.preset, "vision", width=args.width, depth=args.depth),
-            gats=_sized(args.preset, "vit_gats", width=args.gats_width, depth=args.gats_depth),
+            vision=_sized(args.preset, "vision", width=args.width, depth=args.depth) if fresh else None,
+            gats=_sized(args.preset, "vit_gats", width=args.gats_width, depth=args.gats_depth) if fresh else None,
             log=args.log,
             resume=args.resume,
             schedule=args.schedule,
             language=args.language,
+            init=args.init,
+            steer_text=args.steer_text,
+            **({} if args.warmup is None else {"warmup": args.warmup}),
         )
         print(f"ViT saved in {args.out}; log in {args.log}")
     elif args.command == "train" and args.action == "vq":
@@ -426,6 +440,7 @@ def _run(args: argparse.Namespace) -> dict | None:
             log=args.log,
             resume=args.resume,
             schedule=args.schedule,
+            **({} if args.warmup is None else {"warmup": args.warmup}),
         )
         print(f"bimodal model saved in {args.out}; log in {args.log}")
     elif args.command == "eval" and args.action == "t2i":

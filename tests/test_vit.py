@@ -12,7 +12,7 @@ from gats_mm.cli import DEFAULT_LM, main
 from gats_mm.evaluate.t2i import color_cell_match, placement, prompts, score, sensitivity, shape_hits
 from gats_mm.text import tokenize
 from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images, tile
-from gats_mm.train.vit import train_vit
+from gats_mm.train.vit import steering_text, train_vit
 from gats_mm.transformer import Transformer
 from gats_mm.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, ViT, vision_model, vit_gats
 from gats_mm.vq import VQTokenizer
@@ -183,6 +183,27 @@ def test_a_vit_reading_with_minilm_trains_round_trips_and_generates(tmp_path, vq
     lm = Transformer.from_pretrained(DEFAULT_LM)
     bimodal = swap(loaded, lm, DEFAULT_LM)
     assert bimodal.language == "lm" and bimodal.lm is lm and bimodal.vision is loaded.vision
+
+
+def test_steering_the_caption_starts_from_the_gats_it_continues(tmp_path):
+    """``train vit --steer-text --init``: the copied GATS gives the same logits until its new
+    caption read-outs learn, and it writes into the caption stream."""
+    vit = tiny_vit()
+    steered = ViT(vit.lm, vit.vision, steering_text(vit.gats, True), lm_path=DEFAULT_LM)
+    assert steered.gats.modalities[TEXT].steered and not vit.gats.modalities[TEXT].steered
+    text, mask = tokenize(PROMPTS)
+    codes = torch.full((2, 256), MASK_CODE)
+    with torch.no_grad():
+        assert torch.equal(vit(text, mask, codes), steered(text, mask, codes))
+    readouts = [p for n, p in steered.gats.named_parameters() if ".readout.text." in n]
+    with torch.no_grad():
+        for p in readouts:
+            p.normal_(std=0.1)
+        assert not torch.equal(vit(text, mask, codes), steered(text, mask, codes))
+    vit.save_pretrained(tmp_path / "vit")
+    code = main(["train", "vit", "--data", str(tmp_path), "--val-data", str(tmp_path), "--init", str(tmp_path / "vit"),
+                 "--width", "16", "--out", str(tmp_path / "out")])  # fmt: skip
+    assert code == 2 and not (tmp_path / "out").exists()
 
 
 def test_scoring_reads_colour_cell_and_shape():

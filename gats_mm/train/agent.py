@@ -50,9 +50,7 @@ class Windows(NamedTuple):
 class Episodes:
     """Successful demonstrations of a :class:`Demos` folder, cut into training windows."""
 
-    def __init__(
-        self, demos: Demos, episodes: list[dict], cameras: tuple[str, ...], window: int, tokenize: Callable
-    ):
+    def __init__(self, demos: Demos, episodes: list[dict], cameras: tuple[str, ...], window: int, tokenize: Callable):
         if not episodes:
             raise ValueError("no successful demonstrations to train on")
         self.demos, self.episodes, self.window = demos, episodes, window

@@ -13,16 +13,19 @@ worth).
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
+from gats_mm.checkpoint import read_config
+from gats_mm.gats import GATS, Modality
 from gats_mm.languages import minilm_component, tokenizer
 from gats_mm.maskgit import maskgit_loss
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.transformer import Transformer
-from gats_mm.vit import ViT, vision_model, vit_gats
+from gats_mm.vit import TEXT, ViT, vision_model, vit_gats
 from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
 
 
@@ -48,20 +51,39 @@ def train_vit(
     progress: bool = True,
     schedule: str = "cosine",
     language: str = "lm",
+    init: str | Path | None = None,
+    steer_text: bool = False,
 ) -> ViT:
     """Train the vision model and a GATS from scratch against the frozen LM at ``lm`` (or MiniLM,
     ``language="minilm"``, when ``lm`` is ignored); save the ViT in ``out``. ``vision``:
-    :func:`vision_model` arguments; ``gats``: :func:`vit_gats` ones."""
+    :func:`vision_model` arguments; ``gats``: :func:`vit_gats` ones. ``steer_text``: the GATS
+    writes into the caption stream too. ``init``: a ViT checkpoint to start the vision model and
+    the GATS from instead of from scratch (its sizes and language model; with ``steer_text``
+    the caption's new read-outs and gates start at GATS's identity)."""
+    if init is not None:
+        if vision or gats:
+            raise ValueError("--init takes the vision model's and the GATS's sizes from the checkpoint; give no sizes")
+        language = read_config(init).get("language", "lm")
     (codes, scenes), val, rng = prepare(data, val_data, vq, val_images, seed, progress, tokenizer(language))
-    language_model = Transformer.from_pretrained(lm) if language == "lm" else minilm_component()
-    vision_transformer = vision_model(**(vision or {}))
-    vit = ViT(
-        language_model,
-        vision_transformer,
-        vit_gats(language_model.width, vision_transformer.width, image_tokens=codes.shape[1], **(gats or {})),
-        lm_path=lm if language == "lm" else None,
-        language=language,
-    )
+    if init is not None:
+        start = ViT.from_pretrained(init, lm=lm if language == "lm" else None)
+        vit = ViT(start.lm, start.vision, steering_text(start.gats, steer_text), start.lm_path, language)
+    else:
+        language_model = Transformer.from_pretrained(lm) if language == "lm" else minilm_component()
+        vision_transformer = vision_model(**(vision or {}))
+        vit = ViT(
+            language_model,
+            vision_transformer,
+            vit_gats(
+                language_model.width,
+                vision_transformer.width,
+                image_tokens=codes.shape[1],
+                steer_text=steer_text,
+                **(gats or {}),
+            ),
+            lm_path=lm if language == "lm" else None,
+            language=language,
+        )
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
         total = maskgit_loss(vit(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked, reduction="sum")
@@ -79,3 +101,15 @@ def train_vit(
         log=log, log_every=log_every, save_every=save_every, progress=progress, resume=resume,
         schedule=schedule,
     )  # fmt: skip
+
+
+def steering_text(gats: GATS, steer: bool) -> GATS:
+    """A copy of ``gats`` (same sizes and weights) whose caption stream is steered when ``steer``
+    (or when ``gats``'s already was); the read-outs and gates it adds start at identity."""
+    modalities = [
+        Modality(**{**asdict(m), "steered": m.steered or (steer and m.name == TEXT)}) for m in gats.modalities.values()
+    ]
+    copy = GATS(modalities, **gats.config)
+    missing, unexpected = copy.load_state_dict(gats.state_dict(), strict=False)
+    assert not unexpected and all(f".{TEXT}." in name for name in missing), (missing, unexpected)
+    return copy
