@@ -18,7 +18,7 @@ DEFAULT_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
 DEFAULT_VIT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "vit"
 DEFAULT_BIMODAL = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "bimodal"
 APP = Path(__file__).resolve().parents[1] / "app" / "demo.py"
-DEFAULT_GUIDANCE = 3.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
+DEFAULT_GUIDANCE = 1.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 
 
 class _Parser(argparse.ArgumentParser):

@@ -15,7 +15,7 @@ import torch
 from gats_mm.vit import MASK_CODE, TEXT, ViT
 from gats_mm.vq import VQTokenizer
 
-DEFAULT_GUIDANCE = 3.0  # picked by the sweep in docs/text_to_image.md
+DEFAULT_GUIDANCE = 1.0  # picked by the sweep in docs/text_to_image.md
 MAX_PROMPT_CHARACTERS = 1000
 
 

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gats_mm.text_to_image import encode_prompts, generate_images
+from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images
 from gats_mm.vit import MASK_CODE, ViT
 from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import CELLS, COLORS, SHAPES, Scene
@@ -178,7 +178,7 @@ def word_sensitivity(
 
 
 def evaluate_t2i(
-    model: ViT, vq: VQTokenizer, n: int = 500, seed: int = 0, guidance: float = 3.0, iterations: int = 8
+    model: ViT, vq: VQTokenizer, n: int = 500, seed: int = 0, guidance: float = DEFAULT_GUIDANCE, iterations: int = 8
 ) -> dict:
     """Generate one image per held-out prompt (and once more with the caption dropped) and score
     them; see the module docstring. Keys as ``gats-mm eval t2i`` writes them."""
