@@ -6,12 +6,16 @@ colour at the colour token alone, and the image queries never learn to find that
 (its last layers hardly tell "top left" from "bottom right"). Here GATS also writes into the
 caption (``vit_gats(steer_text=True)``): caption tokens gather the caption tokens before them (a
 softmax over ~20, not ~276) and can copy the colour into the tokens after it, where a diffuse
-image query picks it up. Starts from the shipped ViT (vision model and GATS; the new text
-read-outs and gates start at GATS's identity) and fine-tunes both at a constant learning rate
+image query picks it up. Starts from a ViT (``--init``: the first-stage ViT of
+docs/text_to_image.md; its vision model and GATS, the new text read-outs and gates at GATS's
+identity) and fine-tunes both at a constant learning rate
 after warm-up, the rest as ``gats-mm train vit``; logs the validation loss, ``placement`` and
 the word sensitivity every ``--log-every`` steps.
 
-    python experiments/steer_text_vit.py --steps 600 --out /work/data/vit-steer-text
+    python experiments/steer_text_vit.py --init checkpoints/tiny/vit --steps 600 --out /work/data/vit-steer-text
+
+(the shipped ``checkpoints/tiny/vit`` is this run's output; the first stage is that folder at
+commit 2df13e0.) ``gats-mm train vit --init ... --steer-text`` trains the same recipe.
 """
 
 import argparse
@@ -26,8 +30,6 @@ from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.vit import ViT, vit_gats
 from gats_mm.vq import DEFAULT_PATH, VQTokenizer
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -37,7 +39,7 @@ def main() -> None:
     parser.add_argument("--log-every", type=int, default=100)
     parser.add_argument("--data", default="/work/data/train20k")
     parser.add_argument("--val-data", default="/work/data/val1k")
-    parser.add_argument("--init", type=Path, default=ROOT / "checkpoints" / "tiny" / "vit")
+    parser.add_argument("--init", type=Path, required=True, help="the ViT to continue (the first stage)")
     args = parser.parse_args()
 
     data, val, rng = prepare(args.data, args.val_data, DEFAULT_PATH, 256, 0, True, tokenizer("lm"))
