@@ -4,9 +4,11 @@ codes, joined by a small GATS and trained for text-to-image generation with the 
 Streams. The caption is the ``text`` stream, one step per token when our causal LM reads it, all
 at one step when MiniLM does (``language="minilm"``, :mod:`gats_mm.languages`); the image is
 the ``image`` stream, all of its codes at one step after the caption (the vision model attends
-over the whole image at once, as MaskGIT needs). GATS steers only the image: the loss is on the
-image alone, and the text tokens come before the image, so their gathered sets never hold it
-(``docs/decisions.md``). The vision model's input vocabulary is the VQ codebook plus one
+over the whole image at once, as MaskGIT needs). By default GATS steers only the image: the loss
+is on the image alone, and the text tokens come before the image, so their gathered sets never
+hold it (``docs/decisions.md``). ``vit_gats(steer_text=True)`` lets it write into the caption
+too, still from the caption alone, which is how the shipped ViT reads the colour word (GATS
+spreads it over the tokens after it; ``docs/text_to_image.md``). The vision model's input vocabulary is the VQ codebook plus one
 ``[MASK]`` id; its logits come through its own (tied) embedding matrix.
 
 Dropping the caption from GATS (``drop``) is the unconditional model of classifier-free guidance
