@@ -8,8 +8,9 @@ over the whole image at once, as MaskGIT needs). By default GATS steers only the
 is on the image alone, and the text tokens come before the image, so their gathered sets never
 hold it (``docs/decisions.md``). ``vit_gats(steer_text=True)`` lets it write into the caption
 too, still from the caption alone, which is how the shipped ViT reads the colour word (GATS
-spreads it over the tokens after it; ``docs/text_to_image.md``). The vision model's input vocabulary is the VQ codebook plus one
-``[MASK]`` id; its logits come through its own (tied) embedding matrix.
+spreads it over the tokens after it; ``docs/text_to_image.md``). The vision model's input
+vocabulary is the VQ codebook plus one ``[MASK]`` id; its logits come through its own (tied)
+embedding matrix.
 
 Dropping the caption from GATS (``drop``) is the unconditional model of classifier-free guidance
 (section 3.1). Generation runs the prompt through the frozen LM once, in a :class:`Session`, and
