@@ -312,6 +312,8 @@ def _run(args: argparse.Namespace) -> dict | None:
         sizes = (args.width, args.depth, args.gats_width, args.gats_depth)
         if args.init is not None and (any(v is not None for v in sizes) or args.preset != "tiny"):
             raise ValueError("--init takes the vision model's and the GATS's sizes from its checkpoint; give no sizes")
+        if args.init is not None and args.language != "lm":
+            raise ValueError("--init takes the language model from its checkpoint; give no --language")
         fresh = args.init is None
         train_vit(
             args.data,
