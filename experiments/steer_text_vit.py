@@ -27,7 +27,8 @@ from gats_mm.evaluate.t2i import placement, sensitivity
 from gats_mm.languages import tokenizer
 from gats_mm.maskgit import maskgit_loss
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
-from gats_mm.vit import ViT, vit_gats
+from gats_mm.train.vit import steering_text
+from gats_mm.vit import ViT
 from gats_mm.vq import DEFAULT_PATH, VQTokenizer
 
 
@@ -43,15 +44,8 @@ def main() -> None:
     args = parser.parse_args()
 
     data, val, rng = prepare(args.data, args.val_data, DEFAULT_PATH, 256, 0, True, tokenizer("lm"))
-    shipped = ViT.from_pretrained(args.init)
-    config = shipped.gats.config
-    gats = vit_gats(
-        shipped.lm.width, shipped.vision.width, depth=config["depth"], width=config["width"],
-        heads=config["heads"], mlp_width=config["mlp_width"], steer_text=True,
-    )  # fmt: skip
-    missing, unexpected = gats.load_state_dict(shipped.gats.state_dict(), strict=False)
-    assert not unexpected and all(".text." in name for name in missing), (missing, unexpected)
-    vit = ViT(shipped.lm, shipped.vision, gats, lm_path=shipped.lm_path)
+    start = ViT.from_pretrained(args.init)
+    vit = ViT(start.lm, start.vision, steering_text(start.gats, True), lm_path=start.lm_path)
     vq = VQTokenizer.from_pretrained().eval()
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:

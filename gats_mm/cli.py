@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 
 from gats_mm.agent import commands as agent_commands
+from gats_mm.languages import LANGUAGES
+from gats_mm.train.optim import SCHEDULES
 
 # gats_mm.vq.DEFAULT_PATH, named here so that `--help` does not import torch.
 DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
@@ -93,7 +95,7 @@ def _parser() -> argparse.ArgumentParser:
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
     vit.add_argument(
         "--language",
-        choices=("lm", "minilm"),
+        choices=LANGUAGES,
         default="lm",
         help="who reads the caption: the LM at --lm, or MiniLM from its wheel (needs gats-mm[hf]; default lm)",
     )
@@ -197,7 +199,7 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     parser.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
     parser.add_argument(
         "--schedule",
-        choices=("cosine", "constant"),
+        choices=SCHEDULES,
         default="cosine",
         help="learning rate after warm-up (default cosine decay)",
     )

@@ -1,12 +1,14 @@
 """The agent's commands: ``gats-mm train agent`` and ``gats-mm agent demos|eval|rollout``.
 
-Parsers only import argparse here (``--help`` stays fast); each command imports what it runs.
+The parsers need only argparse and the choice lists; each command imports what it runs.
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from gats_mm.languages import LANGUAGES
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_AGENT = ROOT / "checkpoints" / "tiny" / "agent"
@@ -42,7 +44,7 @@ def add_train_parser(train) -> None:
     stage.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=None, help="default: all recorded")
     stage.add_argument(
         "--language",
-        choices=("lm", "minilm"),
+        choices=LANGUAGES,
         default="lm",
         help="frozen instruction encoder: the ViT's LM, or MiniLM from its wheel (needs gats-mm[hf]; default lm)",
     )
