@@ -4,8 +4,8 @@ latency early vs late in an episode.
 The agent is the shipped one's shape (``gats_mm.train.agent.build_agent`` on the shipped ViT:
 the tiny LM and vision model, an action model of width 64 and depth 4, a 2-layer GATS of width
 64), freshly initialised: cost does not depend on the trained weights. Per control step a
-rollout feeds one frame (256 VQ codes) per camera and 8 action tokens, with the instruction
-cached; classifier-free guidance (λ = 0.5) doubles the batch. Rendering is excluded; the VQ
+rollout feeds one frame (256 VQ codes) per camera, the effector's position and 8 action tokens,
+with the instruction cached; classifier-free guidance (λ = 0.5) doubles the batch. Rendering is excluded; the VQ
 encoding of the frame is timed separately (a camera frame must be encoded every step).
 
 Columns: steps/s (the inverse of the median step latency over all ``--steps``), the median
@@ -44,11 +44,12 @@ def main() -> None:
     for batch in args.batch:
         text, mask = agent.tokenize(["push the red moon to the top left corner"] * batch)
         frame = torch.randint(0, 512, (batch, 256), device=args.device)
+        effector = torch.zeros(batch, 2, device=args.device)
         image = torch.randint(0, 256, (batch, 64, 64, 3), dtype=torch.uint8, device=args.device)
         encode = statistics.median(time_ms(functools.partial(vq.encode, image), args.device) for _ in range(10))
         for guidance in args.guidance:
             rollout = agent.rollout(text.to(args.device), mask.to(args.device), guidance)
-            act = functools.partial(rollout.act, {"top": frame})
+            act = functools.partial(rollout.act, {"top": frame}, effector)
             times = [time_ms(act, args.device) for _ in range(args.steps)]
             early, late = statistics.median(times[:10]), statistics.median(times[190:210])
             rate = 1000 / statistics.median(times)

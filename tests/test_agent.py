@@ -1,6 +1,7 @@
 """The GATS agent (section 4.2): streaming equals parallel, guidance, checkpoints, training."""
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -15,14 +16,14 @@ from gats_mm.transformer import Transformer
 from gats_mm.world.language import FAMILIES
 
 
-def tiny_agent(cameras=("top",), steer_vision=True, seed=0) -> Agent:
+def tiny_agent(cameras=("top",), steer_vision=True, seed=0, proprioception=False) -> Agent:
     torch.manual_seed(seed)
     lm = Transformer(vocab_size=64, width=32, depth=2, heads=2)
     vision = Transformer(vocab_size=33, width=32, depth=2, heads=2, context=2, patch_grid=4)
     actor = action_model(width=16, depth=2, heads=2, context=2)
     gats = agent_gats(32, 32, 16, cameras, frame_tokens=16, tokens_per_step=3, steer_vision=steer_vision,
                       depth=2, width=16, heads=2)  # fmt: skip
-    agent = Agent(lm, vision, actor, gats, tokens_per_step=3, head_width=32)
+    agent = Agent(lm, vision, actor, gats, tokens_per_step=3, head_width=32, proprioception=proprioception)
     for p in agent.gats.parameters():  # a trained-looking GATS: scatters are no longer zero
         torch.nn.init.normal_(p, std=0.2)
     return agent.eval()
@@ -47,6 +48,26 @@ def test_rollout_equals_the_parallel_forward_over_the_episode():
     torch.testing.assert_close(streamed, parallel, atol=1e-5, rtol=0)
     sizes = rollout.session.cache_size()
     assert sizes == {"text": 6, "top": 16, "action": 3}  # a two-step context keeps one past step
+
+
+def test_proprioception_streams_like_the_parallel_forward_and_is_required():
+    agent = tiny_agent(proprioception=True)
+    text, mask, frames = episode(agent, steps=4)
+    effector = torch.rand(2, 4, 2, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    valid = torch.ones(2, 4, dtype=torch.bool)
+    with torch.no_grad():
+        parallel = agent(text, mask, frames, valid, effector=effector)
+        elsewhere = agent(text, mask, frames, valid, effector=effector.flip(0))
+    assert not torch.allclose(parallel, elsewhere)  # the action model reads where the effector is
+    rollout = agent.rollout(text, mask, guidance=0.5)
+    streamed = torch.stack(
+        [rollout.logits({c: f[:, t] for c, f in frames.items()}, effector[:, t]) for t in range(4)], 1
+    )
+    with torch.no_grad():
+        unconditional = agent(text, mask, frames, valid, torch.ones(2, dtype=torch.bool), effector)
+    torch.testing.assert_close(streamed, parallel + 0.5 * (parallel - unconditional), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="reads proprioception"):
+        agent(text, mask, frames, valid)
 
 
 def test_guidance_zero_is_the_conditional_policy_and_guidance_follows_the_paper():
@@ -119,13 +140,30 @@ def test_a_few_training_steps_lower_the_loss_on_the_demonstrations(demos, traine
     assert [r["step"] for r in records] == list(range(1, 41)) and "val_action_accuracy" in records[-1]
 
 
+def test_demonstrations_without_effector_positions_train_only_without_proprioception(demos, tmp_path):
+    old = tmp_path / "old"
+    shutil.copytree(demos, old)
+    for f in old.glob("effector-*.npy"):  # as recorded before proprioception
+        f.unlink()
+    assert Demos(old).effector is None
+    with pytest.raises(ValueError, match="no effector positions"):
+        train_agent(old, tmp_path / "a", steps=1, val_episodes=1, log=tmp_path / "log.jsonl", progress=False)
+    agent = train_agent(old, tmp_path / "b", steps=1, batch_size=2, window=2, val_episodes=1, log_every=1,
+                        log=tmp_path / "log2.jsonl", progress=False, proprioception=False, **SMALL)  # fmt: skip
+    assert agent.proprioception is None and Agent.from_pretrained(tmp_path / "b").proprioception is None
+
+
 def test_the_checkpoint_round_trip_is_exact(demos, trained):
     agent, out, _ = trained
     loaded = Agent.from_pretrained(out)
     recorded = Demos(demos)
     batch = Episodes(recorded, recorded.episodes, ("top",), 3, agent.tokenize).chunks(4)[0]
     with torch.no_grad():
-        assert torch.equal(loaded(*batch[:2], batch.frames, batch.valid), agent(*batch[:2], batch.frames, batch.valid))
+        assert torch.equal(
+            loaded(*batch[:2], batch.frames, batch.valid, effector=batch.effector),
+            agent(*batch[:2], batch.frames, batch.valid, effector=batch.effector),
+        )
+    assert loaded.proprioception is not None
     assert not any(p.requires_grad for p in loaded.vision.parameters())
 
 
@@ -164,10 +202,13 @@ def test_minilm_as_the_agents_language_model_trains_saves_and_streams(demos, tmp
     assert text.shape[0] == 2 and int(text[0, 0]) == 101  # MiniLM's WordPiece ids, [CLS] first
     loaded = Agent.from_pretrained(out)
     assert loaded.language == "minilm"
-    frames = {"top": torch.from_numpy(Demos(demos).codes[:3, 0].astype("int64"))[None].repeat(2, 1, 1)}
+    recorded = Demos(demos)
+    frames = {"top": torch.from_numpy(recorded.codes[:3, 0].astype("int64"))[None].repeat(2, 1, 1)}
+    effector = torch.from_numpy(recorded.effector[:3])[None].repeat(2, 1, 1)
+    valid = torch.ones(2, 3, dtype=torch.bool)
     with torch.no_grad():
-        parallel = loaded(text, mask, frames, torch.ones(2, 3, dtype=torch.bool))
-        torch.testing.assert_close(parallel, agent(text, mask, frames, torch.ones(2, 3, dtype=torch.bool)))
+        parallel = loaded(text, mask, frames, valid, effector=effector)
+        torch.testing.assert_close(parallel, agent(text, mask, frames, valid, effector=effector))
     rollout = loaded.rollout(text, mask, guidance=0.0)
-    streamed = torch.stack([rollout.logits({"top": frames["top"][:, t]}) for t in range(3)], dim=1)
+    streamed = torch.stack([rollout.logits({"top": frames["top"][:, t]}, effector[:, t]) for t in range(3)], dim=1)
     torch.testing.assert_close(streamed, parallel, atol=1e-5, rtol=0)

@@ -182,20 +182,22 @@ def test_record_writes_resumes_and_refuses(tmp_path):
     frames = sum(e["length"] for e in demos.episodes)
     assert demos.codes.shape == (frames, 1, 256) and demos.codes.dtype == np.uint16
     assert demos.actions.shape == (frames, 2) and demos.actions.dtype == np.int64
+    assert demos.effector.shape == (frames, 2) and demos.effector.dtype == np.float32
     assert [e["start"] for e in demos.episodes] == [0, *np.cumsum([e["length"] for e in demos.episodes])[:-1]]
     assert [e["seed"] for e in demos.episodes] == [episode_seed(0, i) for i in range(3)]
     assert [e["family"] for e in demos.episodes] == list(FAMILIES[:3])
     shard1 = json.loads((out / "episodes-00001.json").read_text())
     assert [e["start"] for e in shard1] == [0]  # shard-local
 
-    # Replaying episode 0 from its seed with its actions gives its frames' codes.
+    # Replaying episode 0 from its seed with its actions gives its frames' codes and effector.
     first = demos.episodes[0]
     env = TableEnv(split="train")
     obs, info = env.reset(seed=first["seed"], options={"family": first["family"]})
     assert info["instruction"] == first["instruction"]
     frames_0 = []
-    for bins in demos.actions[: first["length"]]:
+    for t, bins in enumerate(demos.actions[: first["length"]]):
         assert np.array_equal(bins, act(info["goal"], info["start_scene"], info["scene"], info["effector"]))
+        assert np.allclose(demos.effector[t], info["effector"], atol=1e-6)
         frames_0.append(obs["top"])
         obs, _, terminated, _, info = env.step_bins(bins)
     assert terminated == first["success"]

@@ -41,6 +41,9 @@ def add_train_parser(train) -> None:
     stage.add_argument(
         "--no-vision-steering", action="store_true", help="GATS steers the action model only (Table 1's ablation)"
     )
+    stage.add_argument(
+        "--no-proprioception", action="store_true", help="the action model does not read the effector's position"
+    )
     stage.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=None, help="default: all recorded")
     stage.add_argument(
         "--language",
@@ -111,6 +114,7 @@ def run(args: argparse.Namespace) -> dict | None:
             warmup=args.warmup,
             instruction_drop=args.instruction_drop,
             steer_vision=not args.no_vision_steering,
+            proprioception=not args.no_proprioception,
             cameras=tuple(args.cameras) if args.cameras else None,
             actor=preset(args.preset, "actor"),
             gats=preset(args.preset, "agent_gats"),

@@ -8,6 +8,8 @@ per shard k of ``shard_size`` episodes:
 - ``codes-k.npy``: uint16 [F, C, 256], the VQ codes (16 x 16, row-major) of each camera's frame,
   C cameras in the request's order; frame t of an episode is the observation before action t.
 - ``actions-k.npy``: int64 [F, 2], the expert's action bins (``gats_mm.agent.actions``).
+- ``effector-k.npy``: float32 [F, 2], the effector's (x, y) in table units at each frame: the
+  proprioception the agent's action model reads (folders recorded before it lack this file).
 - ``episodes-k.json``: one {"seed", "family", "instruction", "start", "length", "success"} per
   episode; its frames are rows start .. start + length - 1 of the shard's arrays. An episode
   ends on success or at the step limit; failures are kept as they happened, flagged
@@ -104,7 +106,8 @@ def record(
 class Demos:
     """A complete demonstrations folder: ``episodes`` (dicts as in ``episodes-k.json``, with
     "start" indexing the arrays below), ``codes`` (uint16 [F, C, 256], all shards),
-    ``actions`` (int64 [F, 2]), ``cameras`` and ``request`` (the manifest)."""
+    ``actions`` (int64 [F, 2]), ``effector`` (float32 [F, 2], or None for a folder recorded
+    without it), ``cameras`` and ``request`` (the manifest)."""
 
     def __init__(self, directory: str | Path):
         directory = Path(directory)
@@ -119,6 +122,8 @@ class Demos:
         codes = [np.load(directory / f"codes-{k:05d}.npy", mmap_mode="r") for k in range(n_shards)]
         self.codes = codes[0] if n_shards == 1 else np.concatenate(codes)
         self.actions = np.concatenate([np.load(directory / f"actions-{k:05d}.npy") for k in range(n_shards)])
+        effector = [directory / f"effector-{k:05d}.npy" for k in range(n_shards)]
+        self.effector = np.concatenate([np.load(f) for f in effector]) if all(f.is_file() for f in effector) else None
         self.episodes, offset = [], 0
         for k, shard in enumerate(codes):
             for episode in json.loads((directory / f"episodes-{k:05d}.json").read_text()):
@@ -145,7 +150,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     tokenizer = VQTokenizer.from_pretrained(vq_path)
     env = TableEnv(blocks=request["blocks"], size=tokenizer.config.image_size, max_steps=request["max_steps"],
                    cameras=tuple(request["cameras"]), split=request["split"])  # fmt: skip
-    codes, actions, episodes = [], [], []
+    codes, actions, effector, episodes = [], [], [], []
     for i in range(start, stop):
         family = env.families[i % len(env.families)]
         obs, info = env.reset(seed=episode_seed(request["seed"], i), options={"family": family})
@@ -154,6 +159,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
             bins = act(info["goal"], info["start_scene"], info["scene"], info["effector"])
             frames.append(np.stack([obs[c] for c in env.cameras]))
             actions.append(bins)
+            effector.append(info["effector"])
             obs, _, terminated, truncated, info = env.step_bins(bins)
             if terminated or truncated:
                 break
@@ -172,6 +178,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     env.close()
     write_atomic(out / f"episodes-{k:05d}.json", json.dumps(episodes).encode())
     write_atomic(out / f"actions-{k:05d}.npy", _npy(np.stack(actions).astype(np.int64)))
+    write_atomic(out / f"effector-{k:05d}.npy", _npy(np.asarray(effector, dtype=np.float32)))
     write_atomic(out / f"codes-{k:05d}.npy", _npy(np.concatenate(codes)))  # last: marks the shard done
     return stop - start
 

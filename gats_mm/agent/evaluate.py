@@ -35,6 +35,11 @@ def frame_codes(vq: VQTokenizer, frames: Sequence[np.ndarray], device: torch.dev
     return vq.encode(images).flatten(1)
 
 
+def proprioception(effector: Sequence[tuple[float, float]], device: torch.device | str = "cpu") -> torch.Tensor:
+    """The effector's (x, y) of each environment (``info["effector"]``) -> float [B, 2]."""
+    return torch.tensor(effector, dtype=torch.float32, device=device)
+
+
 def run_agent(
     agent: Agent, vq: VQTokenizer, envs: Sequence[TableEnv], seeds: Sequence[int], family: str, guidance: float
 ) -> list[dict]:
@@ -42,15 +47,17 @@ def run_agent(
     device = next(agent.parameters()).device
     starts = [env.reset(seed=s, options={"family": family}) for env, s in zip(envs, seeds, strict=True)]
     observations = [obs for obs, _ in starts]
+    effector = [info["effector"] for _, info in starts]
     text, mask = agent.tokenize([info["instruction"] for _, info in starts])
     rollout = agent.rollout(text.to(device), mask.to(device), guidance)
     done = [None] * len(observations)
     while not all(done):
         frames = {c: frame_codes(vq, [o[c] for o in observations], device) for c in agent.cameras}
-        bins = rollout.act(frames).cpu().numpy()
+        bins = rollout.act(frames, proprioception(effector, device)).cpu().numpy()
         for i, env in enumerate(envs):
             if done[i] is None:
                 observations[i], _, terminated, truncated, info = env.step_bins(bins[i])
+                effector[i] = info["effector"]
                 if terminated or truncated:
                     done[i] = {"success": bool(info["success"]), "steps": info["step"], "seed": info["seed"]}
     return done

@@ -9,7 +9,10 @@ action-input tokens at step L + t, L being the instruction's padded length: a fr
 each other, the action tokens of step t see frames up to t. Each camera is its own GATS
 modality, all run by the one vision model (the paper's YCB adaptation, section 4.2); the vision
 model and the action model see their last ``context`` environment steps (the paper's 4 frames).
-The action model gets no past actions.
+The action model gets no past actions. With ``proprioception`` (the paper's section 2.5: "the
+action model processes proprioception inputs") a linear map of the effector's (x, y) is added to
+every one of the step's input tokens; without it the action model must find the effector in the
+frame through GATS.
 
 The action head is an MLP on the mean of a step's final action hidden states, giving logits for
 each axis of the discretised 2-D delta (:mod:`gats_mm.agent.actions`), trained with
@@ -96,6 +99,7 @@ class Agent(ReadsText, nn.Module):
             its frame context (frozen; shared by every camera).
         actor: the action :class:`Transformer` (embeddings in). gats: see :func:`agent_gats`.
         tokens_per_step: learned action-input tokens fed at every step. bins: bins per axis.
+        proprioception: add a linear map of the effector's (x, y) to the step's input tokens.
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
         language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
             causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
@@ -115,6 +119,7 @@ class Agent(ReadsText, nn.Module):
         head_width: int = 256,
         vit_path: str | Path | None = None,
         language: str = "lm",
+        proprioception: bool = False,
     ):
         super().__init__()
         self.language = check(language)
@@ -126,6 +131,7 @@ class Agent(ReadsText, nn.Module):
         self.model = Composite(components, gats, placement="paper", frozen=(TEXT, *self.cameras))
         self.tokens_per_step, self.bins, self.head_width = tokens_per_step, bins, head_width
         self.inputs = nn.Parameter(torch.randn(tokens_per_step, actor.width) * 0.02)
+        self.proprioception = nn.Linear(2, actor.width) if proprioception else None
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
         self.vit_path = Path(vit_path) if vit_path is not None else None
 
@@ -145,6 +151,17 @@ class Agent(ReadsText, nn.Module):
     def gats(self) -> GATS:
         return self.model.gats
 
+    def action_inputs(self, batch: int, steps: int, effector: Tensor | None) -> Tensor:
+        """The action model's inputs [B, steps * tokens_per_step, D]: the learned tokens, plus
+        the proprioception of ``effector`` [B, steps, 2] when the agent reads it."""
+        inputs = self.inputs.expand(batch, steps, -1, -1)
+        if self.proprioception is not None:
+            if effector is None or effector.shape != (batch, steps, 2):
+                got = None if effector is None else tuple(effector.shape)
+                raise ValueError(f"this agent reads proprioception: effector must be [{batch}, {steps}, 2], got {got}")
+            inputs = inputs + self.proprioception(effector.to(inputs.dtype))[:, :, None]
+        return inputs.flatten(1, 2)
+
     def action_logits(self, hidden: Tensor) -> Tensor:
         """Final action hidden states [B, W * tokens_per_step, D] -> logits [B, W, 2, bins]."""
         steps = hidden.unflatten(1, (-1, self.tokens_per_step)).mean(dim=2)
@@ -157,18 +174,20 @@ class Agent(ReadsText, nn.Module):
         frames: Mapping[str, Tensor],
         valid: Tensor,
         drop: Tensor | None = None,
+        effector: Tensor | None = None,
     ) -> Tensor:
         """Parallel pass over windows of W environment steps (training).
 
         text, text_mask: [B, L] instruction ids and bool; frames: {camera: [B, W, frame_tokens]}
         VQ codes; valid: [B, W] bool, False for padded steps; drop: [B] bool, instruction
-        removed from GATS. Returns action logits [B, W, 2, bins] (garbage at padded steps).
+        removed from GATS; effector: [B, W, 2] its (x, y) per step (agents with
+        proprioception). Returns action logits [B, W, 2, bins] (garbage at padded steps).
         """
         b, length = text.shape
         w = valid.shape[1]
         device = text.device
         env_steps = length + torch.arange(w, device=device)
-        inputs: dict[str, Tensor] = {TEXT: text, ACTION: self.inputs.expand(b, w, -1, -1).flatten(1, 2)}
+        inputs: dict[str, Tensor] = {TEXT: text, ACTION: self.action_inputs(b, w, effector)}
         steps = {TEXT: self.text_steps(length, device), ACTION: env_steps.repeat_interleave(self.tokens_per_step)}
         mask = {TEXT: text_mask, ACTION: valid.repeat_interleave(self.tokens_per_step, dim=1)}
         for camera in self.cameras:
@@ -208,6 +227,7 @@ class Agent(ReadsText, nn.Module):
             "vision_context": self.vision.context,
             "vit": reference(self.vit_path, directory),
             "language": self.language,
+            "proprioception": self.proprioception is not None,
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -233,6 +253,7 @@ class Agent(ReadsText, nn.Module):
             config["head_width"],
             vit_path,
             language,
+            config.get("proprioception", False),
         )
         load_weights(_Trained(agent), directory)
         return agent.eval()
@@ -264,12 +285,13 @@ class Rollout:
         self.next_step = length
 
     @torch.inference_mode()
-    def logits(self, frames: Mapping[str, Tensor]) -> Tensor:
-        """Feed one environment step: frames {camera: [B, frame_tokens] codes} -> the (guided)
-        action logits [B, 2, bins]."""
+    def logits(self, frames: Mapping[str, Tensor], effector: Tensor | None = None) -> Tensor:
+        """Feed one environment step: frames {camera: [B, frame_tokens] codes} and, for an agent
+        with proprioception, effector [B, 2] -> the (guided) action logits [B, 2, bins]."""
         agent = self.agent
         inputs = {c: frames[c].repeat(self.repeat, 1) for c in agent.cameras}
-        inputs[ACTION] = agent.inputs.expand(self.repeat * self.batch, -1, -1)
+        effector = None if effector is None else effector[:, None].repeat(self.repeat, 1, 1)
+        inputs[ACTION] = agent.action_inputs(self.repeat * self.batch, 1, effector)
         hidden = self.session.step(inputs, step=self.next_step)[ACTION]
         self.next_step += 1
         logits = agent.action_logits(hidden)[:, 0]
@@ -278,10 +300,12 @@ class Rollout:
         conditional, unconditional = logits.chunk(2)
         return guided_logits(conditional, unconditional, self.guidance)
 
-    def act(self, frames: Mapping[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """The next action's bins [B, 2]: the most likely bin per axis, or sampled from the
-        policy when a ``generator`` is given."""
-        logits = self.logits(frames)
+    def act(
+        self, frames: Mapping[str, Tensor], effector: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """The next action's bins [B, 2] (arguments as :meth:`logits`): the most likely bin per
+        axis, or sampled from the policy when a ``generator`` is given."""
+        logits = self.logits(frames, effector)
         if generator is None:
             return logits.argmax(dim=-1)
         probs = logits.softmax(dim=-1).flatten(0, 1)
@@ -294,4 +318,4 @@ class _Trained(nn.Module):
     def __init__(self, agent: Agent):
         super().__init__()
         self.actor, self.gats, self.head = agent.actor, agent.gats, agent.head
-        self.inputs = agent.inputs
+        self.inputs, self.proprioception = agent.inputs, agent.proprioception

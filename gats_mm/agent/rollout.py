@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from gats_mm.agent.env import CONTROL_HZ, TableEnv
-from gats_mm.agent.evaluate import EVAL_SPLIT, frame_codes
+from gats_mm.agent.evaluate import EVAL_SPLIT, frame_codes, proprioception
 from gats_mm.agent.policy import Agent
 from gats_mm.vq import VQTokenizer
 
@@ -33,7 +33,8 @@ def rollout(agent: Agent, vq: VQTokenizer, instruction: str, guidance: float = 0
         policy = agent.rollout(text.to(device), mask.to(device), guidance)
         frames = [np.concatenate([obs[c] for c in agent.cameras], axis=1)]
         while True:
-            bins = policy.act({c: frame_codes(vq, [obs[c]], device) for c in agent.cameras})
+            frames_now = {c: frame_codes(vq, [obs[c]], device) for c in agent.cameras}
+            bins = policy.act(frames_now, proprioception([info["effector"]], device))
             obs, _, terminated, truncated, info = env.step_bins(bins[0].cpu().numpy())
             frames.append(np.concatenate([obs[c] for c in agent.cameras], axis=1))
             if terminated or truncated:

@@ -37,7 +37,8 @@ from gats_mm.vit import ViT
 
 class Windows(NamedTuple):
     """A batch of windows: text, text_mask [B, L]; frames {camera: [B, W, 256]}; actions
-    [B, W, 2]; valid [B, W]; drop [B]."""
+    [B, W, 2]; valid [B, W]; drop [B]; effector [B, W, 2] (zeros where the demonstrations hold
+    none)."""
 
     text: torch.Tensor
     text_mask: torch.Tensor
@@ -45,6 +46,7 @@ class Windows(NamedTuple):
     actions: torch.Tensor
     valid: torch.Tensor
     drop: torch.Tensor
+    effector: torch.Tensor
 
 
 class Episodes:
@@ -63,6 +65,7 @@ class Episodes:
         b, w = len(picks), self.window
         codes = np.zeros((b, w, len(self.cameras), self.demos.codes.shape[-1]), dtype=np.int64)
         actions = np.zeros((b, w, 2), dtype=np.int64)
+        effector = np.zeros((b, w, 2), dtype=np.float32)
         valid = np.zeros((b, w), dtype=bool)
         for i, (e, first) in enumerate(picks):
             episode = self.episodes[e]
@@ -70,11 +73,19 @@ class Episodes:
             rows = slice(episode["start"] + first, episode["start"] + first + n)
             codes[i, :n] = self.demos.codes[rows][:, self.camera_index]
             actions[i, :n] = self.demos.actions[rows]
+            if self.demos.effector is not None:
+                effector[i, :n] = self.demos.effector[rows]
             valid[i, :n] = True
         text, text_mask = self.tokenize([self.episodes[e]["instruction"] for e, _ in picks])
         frames = {c: torch.from_numpy(codes[:, :, k]) for k, c in enumerate(self.cameras)}
         return Windows(
-            text, text_mask, frames, torch.from_numpy(actions), torch.from_numpy(valid), torch.from_numpy(drop)
+            text,
+            text_mask,
+            frames,
+            torch.from_numpy(actions),
+            torch.from_numpy(valid),
+            torch.from_numpy(drop),
+            torch.from_numpy(effector),
         )
 
     def sample(self, rng: np.random.Generator, batch_size: int, drop: float) -> Windows:
@@ -101,7 +112,7 @@ def validation(agent: Agent, batches: list[Windows]) -> dict[str, float]:
     agent.eval()
     loss, right, count = 0.0, 0, 0
     for b in batches:
-        logits = agent(b.text, b.text_mask, b.frames, b.valid)
+        logits = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector)
         steps = int(b.valid.sum())
         loss += agent.loss(logits, b.actions, b.valid).item() * steps
         right += int((logits.argmax(-1) == b.actions).all(-1)[b.valid].sum())
@@ -119,10 +130,12 @@ def build_agent(
     actor: dict | None = None,
     gats: dict | None = None,
     language: str = "lm",
+    proprioception: bool = True,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
-    arguments ``actor``) and a GATS (:func:`agent_gats` arguments ``gats``) from scratch."""
+    arguments ``actor``, reading the effector's position with ``proprioception``) and a GATS
+    (:func:`agent_gats` arguments ``gats``) from scratch."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -143,6 +156,7 @@ def build_agent(
         tokens_per_step=tokens_per_step,
         vit_path=vit,
         language=language,
+        proprioception=proprioception,
     )
 
 
@@ -169,11 +183,13 @@ def train_agent(
     resume: bool = False,
     progress: bool = True,
     language: str = "lm",
+    proprioception: bool = True,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
     action models see (the paper's 4); ``language``: the frozen instruction encoder, the ViT's
-    LM or MiniLM (:data:`gats_mm.languages.LANGUAGES`)."""
+    LM or MiniLM (:data:`gats_mm.languages.LANGUAGES`); ``proprioception``: the action model reads
+    the effector's position (which the demonstrations must hold)."""
     if steps < 1 or batch_size < 1 or window < 1:
         raise ValueError("--steps, --batch-size and --window must be >= 1")
     if not 0 <= instruction_drop <= 1:
@@ -188,12 +204,16 @@ def train_agent(
     unknown = set(cameras) - set(recorded.cameras)
     if unknown:
         raise ValueError(f"{demos} holds no frames of cameras {sorted(unknown)}; it has {list(recorded.cameras)}")
+    if proprioception and recorded.effector is None:
+        raise ValueError(f"{demos} holds no effector positions (recorded by an older version); record it again "
+                         "or train without proprioception")  # fmt: skip
     good = [e for e in recorded.episodes if e["success"]]
     if len(good) <= val_episodes:
         raise ValueError(f"{demos}: {len(good)} successful episodes, need more than --val-episodes {val_episodes}")
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language)
+    agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
+                        proprioception=proprioception)  # fmt: skip
     train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window, agent.tokenize)
     held = good[len(good) - val_episodes :]
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
@@ -205,7 +225,7 @@ def train_agent(
     run = Run(steps, agent, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
     for step in run:
         b = train.sample(rng, batch_size, instruction_drop)
-        loss = agent.loss(agent(b.text, b.text_mask, b.frames, b.valid, b.drop), b.actions, b.valid)
+        loss = agent.loss(agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector), b.actions, b.valid)
         norm = optimizer_step(loss, optimizer, schedule, step)
         validate = (
             functools.partial(validation, agent, held_out)
