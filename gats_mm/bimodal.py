@@ -30,20 +30,23 @@ from gats_mm.vit import IMAGE, TEXT, ViT, vit_gats
 
 def bimodal_gats(text_width: int, image_width: int, depth: int = 2, width: int = 128, heads: int = 8, **kwargs):
     """The bimodal GATS: both streams steered; by default twice the ViT's GATS width and heads
-    (the paper's tables go from 512 wide, 8 heads to 2048, 16 for the bimodal model)."""
+    (the paper's tables go from 512 wide, 8 heads to 2048, 16 for the bimodal model).
+    ``image_grid`` (in ``kwargs``): see :func:`gats_mm.vit.vit_gats`."""
     return vit_gats(text_width, image_width, depth=depth, width=width, heads=heads, steer_text=True, **kwargs)
 
 
 def swap(vit: ViT, lm: Transformer | None = None, lm_path: str | Path | None = None, **gats_kwargs) -> Bimodal:
     """Section 5.3: keep the ViT's LM and vision model (both frozen), discard its GATS and build a
-    new one from scratch (:func:`bimodal_gats` arguments). ``lm`` (loaded from ``lm_path``)
+    new one from scratch (:func:`bimodal_gats` arguments), its image recency embedding started at
+    the vision model's patch grid. ``lm`` (loaded from ``lm_path``)
     replaces the ViT's language model: a ViT that read its captions with MiniLM, which cannot
     write one, hands on only its vision model, and the bimodal model needs our causal LM."""
     if lm is None:
         if vit.language != "lm":
             raise ValueError(f"this ViT read its captions with {vit.language}, which cannot caption; give the LM")
         lm, lm_path = vit.lm, vit.lm_path
-    gats = bimodal_gats(lm.width, vit.vision.width, image_tokens=vit.image_tokens, **gats_kwargs)
+    grid = vit.vision.config["patch_grid"]
+    gats = bimodal_gats(lm.width, vit.vision.width, image_tokens=vit.image_tokens, image_grid=grid, **gats_kwargs)
     return Bimodal(lm, vit.vision, gats, lm_path=lm_path)
 
 

@@ -41,6 +41,7 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from gats_mm.streams import StreamLayout
+from gats_mm.transformer import patch_positions
 
 _BIG = torch.iinfo(torch.long).max
 _IDENTITY_GATE_BIAS = -6.0
@@ -53,7 +54,9 @@ class Modality:
     name: the stream's key. width: D_m, its component's width. context: N_m, how many of its
     latest tokens each query gathers. steered: whether GATS writes updates back into it (an
     unsteered modality only supplies keys and values). identity: p_m (and r_m, if steered) are
-    identities; requires width == the GATS width.
+    identities; requires width == the GATS width. grid: set (a side G) when every step of the
+    stream is a G x G frame of patches in raster order (an image, a camera frame); its recency
+    embedding then starts at the patches' 2-D positions (:func:`recency_init`).
     """
 
     name: str
@@ -61,10 +64,37 @@ class Modality:
     context: int
     steered: bool = True
     identity: bool = False
+    grid: int | None = None
 
     def __post_init__(self):
         if self.width < 1 or self.context < 1:
             raise ValueError(f"modality {self.name!r}: width and context must be >= 1")
+        if self.grid is not None and self.grid < 1:
+            raise ValueError(f"modality {self.name!r}: grid must be None or a side >= 1, got {self.grid}")
+
+
+RECENCY_GRID_RMS = 0.5
+
+
+def recency_init(modality: Modality, width: int) -> Tensor:
+    """The starting (modality, recency) embedding of ``modality``: [N_m, width].
+
+    N(0, 0.02) in general. For a stream of G x G frames (``modality.grid``) the slots of a
+    window that ends at a frame's last patch hold that frame in reverse raster order, so slot j
+    starts at the fixed 2-D sine-cosine position (:func:`gats_mm.transformer.patch_positions`)
+    of patch (G² - 1 - j) mod G², at RMS ``RECENCY_GRID_RMS`` per channel. The table is still
+    learned. From a random table a query can tell where a gathered patch lies only from the
+    component's own activations: a GATS layer reading the effector's position off a pretrained
+    vision model's frame features plateaued for 300 steps and reached a held-out loss of 1.0
+    after 1200; from the grid it fell to 0.4 in 500 (``docs/decisions.md``).
+    """
+    if modality.grid is None:
+        return torch.randn(modality.context, width) * 0.02
+    if width % 4:
+        raise ValueError(f"modality {modality.name!r}: grid positions need a GATS width divisible by 4, got {width}")
+    patches = modality.grid**2
+    rank = torch.arange(modality.context)
+    return patch_positions(modality.grid, width, RECENCY_GRID_RMS)[(patches - 1 - rank) % patches]
 
 
 @dataclass(frozen=True)
@@ -164,7 +194,7 @@ class GATSLayer(nn.Module):
                     f"modality {m.name!r}: identity projections need width {m.width} == GATS width {width}"
                 )
             self.proj[m.name] = nn.Identity() if m.identity else nn.Linear(m.width, width)
-            self.recency[m.name] = nn.Parameter(torch.randn(m.context, width) * 0.02)
+            self.recency[m.name] = nn.Parameter(recency_init(m, width))
             if m.steered:
                 if m.identity:
                     self.readout[m.name] = nn.Identity()

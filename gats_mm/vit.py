@@ -67,13 +67,17 @@ def vit_gats(
     image_tokens: int = 256,
     steer_text: bool = False,
     mlp_width: int | None = None,
+    image_grid: int | None = None,
 ) -> GATS:
     """A GATS over (text, image). Every image query gathers the whole image and the last
-    ``text_context`` caption tokens; the image is steered, the text only when ``steer_text``."""
+    ``text_context`` caption tokens; the image is steered, the text only when ``steer_text``.
+    ``image_grid`` (the image's side in patches) starts the image's recency embedding at the
+    patches' positions (:func:`gats_mm.gats.recency_init`); None keeps the N(0, 0.02) start
+    the shipped ViT was trained from."""
     return GATS(
         [
             Modality(TEXT, width=text_width, context=text_context, steered=steer_text),
-            Modality(IMAGE, width=image_width, context=image_tokens, steered=True),
+            Modality(IMAGE, width=image_width, context=image_tokens, steered=True, grid=image_grid),
         ],
         depth=depth,
         width=width,

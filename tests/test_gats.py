@@ -3,8 +3,9 @@ import torch
 from helpers import randomize_scatter
 
 from gats_mm import GATSLayer, Modality
-from gats_mm.gats import query_units
+from gats_mm.gats import RECENCY_GRID_RMS, query_units, recency_init
 from gats_mm.reference import dense_gats_layer
+from gats_mm.transformer import patch_positions
 
 # Figure 2 (bottom) of the paper, in our terms: three modalities, every N_m = 2, arrivals
 # interleaved over steps 0..7 (a at 0, b at 1, a at 2, c at 3, b at 4, a at 5, a and b at 6, c at 7).
@@ -146,3 +147,26 @@ def test_query_units_group_same_step_queries_and_stay_small():
     assert unit_steps[0].tolist() == [0, 1, 2, 3, 4, 5, 6, 6, 6, 6]
     # Every (unit, place) pair is used once: no two queries collide.
     assert len(set(zip(unit[0].tolist(), place[0].tolist(), strict=True))) == 18
+
+
+def test_a_grid_stream_starts_each_recency_slot_at_the_position_of_the_patch_it_gathers():
+    """Modality(grid=G): a query after a frame gathers its patches most recent first, and slot
+    j's starting embedding is the 2-D position of the patch found there, for every frame."""
+    grid, frames = 3, 2
+    image = Modality("image", width=8, context=grid * grid, grid=grid)
+    layer = GATSLayer([image, Modality("text", width=8, context=4)], 16, 2, 32)
+    steps = torch.arange(frames).repeat_interleave(grid * grid)
+    gathered = layer.gathered({"image": steps, "text": torch.arange(frames)})["text"]["image"][0]
+    table = patch_positions(grid, 16, RECENCY_GRID_RMS)
+    for t in range(frames):
+        patches = gathered[t] - t * grid * grid  # the gathered patches' raster indices in frame t
+        assert patches.tolist() == list(range(grid * grid - 1, -1, -1))
+        assert torch.equal(layer.recency["image"], table[patches])
+    assert layer.recency["image"].pow(2).mean().sqrt().item() == pytest.approx(RECENCY_GRID_RMS, rel=1e-5)
+    assert layer.recency["text"].std().item() == pytest.approx(0.02, rel=0.5)  # no grid: N(0, 0.02)
+    wider = Modality("image", width=8, context=2 * grid * grid, grid=grid)  # two frames' worth of slots
+    assert torch.equal(recency_init(wider, 16), table[list(range(grid * grid - 1, -1, -1)) * 2])
+    with pytest.raises(ValueError, match="divisible by 4"):
+        recency_init(image, 6)
+    with pytest.raises(ValueError, match="grid"):
+        Modality("image", width=8, context=4, grid=0)

@@ -61,15 +61,21 @@ def agent_gats(
     width: int = 64,
     heads: int = 4,
     mlp_width: int | None = None,
+    frame_grid: int | None = None,
 ) -> GATS:
     """A GATS over the instruction, each camera and the action tokens. Every query gathers the
     instruction (its last ``text_context`` tokens), each camera's latest frame and the latest
     step's action tokens. The text is never steered; the cameras only when ``steer_vision``
-    (the paper's Table 1 ablation turns it off)."""
+    (the paper's Table 1 ablation turns it off). ``frame_grid`` (a frame's side in patches)
+    starts the cameras' recency embeddings at the patches' positions
+    (:func:`gats_mm.gats.recency_init`)."""
     return GATS(
         [
             Modality(TEXT, width=text_width, context=text_context, steered=False),
-            *(Modality(c, width=vision_width, context=frame_tokens, steered=steer_vision) for c in cameras),
+            *(
+                Modality(c, width=vision_width, context=frame_tokens, steered=steer_vision, grid=frame_grid)
+                for c in cameras
+            ),
             Modality(ACTION, width=action_width, context=tokens_per_step, steered=True),
         ],
         depth=depth,

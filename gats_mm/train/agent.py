@@ -135,7 +135,8 @@ def build_agent(
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
     arguments ``actor``, reading the effector's position with ``proprioception``) and a GATS
-    (:func:`agent_gats` arguments ``gats``) from scratch."""
+    (:func:`agent_gats` arguments ``gats``; the cameras' recency embeddings start at the vision
+    model's patch grid unless ``gats`` says ``frame_grid=None``) from scratch."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -151,7 +152,7 @@ def build_agent(
             frame_tokens=pretrained.image_tokens,
             tokens_per_step=tokens_per_step,
             steer_vision=steer_vision,
-            **(gats or {}),
+            **({"frame_grid": pretrained.vision.config["patch_grid"]} | (gats or {})),
         ),
         tokens_per_step=tokens_per_step,
         vit_path=vit,
