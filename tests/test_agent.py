@@ -164,6 +164,7 @@ def test_the_checkpoint_round_trip_is_exact(demos, trained):
             agent(*batch[:2], batch.frames, batch.valid, effector=batch.effector),
         )
     assert loaded.proprioception is not None
+    assert loaded.gats.modalities["top"].grid == loaded.vision.config["patch_grid"]  # the cameras' recency grid
     assert not any(p.requires_grad for p in loaded.vision.parameters())
 
 

@@ -42,6 +42,7 @@ def test_the_swap_keeps_both_models_frozen_and_builds_a_new_gats():
     assert not any(p.requires_grad for p in [*model.lm.parameters(), *model.vision.parameters()])
     assert all(m.steered for m in model.gats.modalities.values())
     assert model.gats.config["width"] == 32 != vit.gats.config["width"]
+    assert model.gats.modalities["image"].grid == vit.vision.config["patch_grid"]  # recency starts at the patches
 
 
 def test_both_passes_move_the_same_gats_parameters():
