@@ -84,9 +84,10 @@ def recency_init(modality: Modality, width: int) -> Tensor:
     starts at the fixed 2-D sine-cosine position (:func:`gats_mm.transformer.patch_positions`)
     of patch (G² - 1 - j) mod G², at RMS ``RECENCY_GRID_RMS`` per channel. The table is still
     learned. From a random table a query can tell where a gathered patch lies only from the
-    component's own activations: a GATS layer reading the effector's position off a pretrained
-    vision model's frame features plateaued for 300 steps and reached a held-out loss of 1.0
-    after 1200; from the grid it fell to 0.4 in 500 (``docs/decisions.md``).
+    component's own activations: one GATS layer reading the effector's position off a
+    pretrained vision model's frame features stayed at the bins' entropy for 300 steps and
+    reached a held-out loss of 1.06 after 1000; from the grid, 0.81 after 300 and 0.37 after 500
+    (``benchmarks/recency_probe.py``, ``docs/decisions.md``).
     """
     if modality.grid is None:
         return torch.randn(modality.context, width) * 0.02
