@@ -22,7 +22,6 @@ from torch import nn
 
 from gats_mm.agent.demos import Demos
 from gats_mm.gats import GATSLayer, Modality
-from gats_mm.streams import StreamLayout
 from gats_mm.transformer import Transformer, run_alone
 from gats_mm.vit import ViT
 
@@ -62,7 +61,12 @@ def main() -> None:
     parser.add_argument("--vit", default="checkpoints/tiny/vit")
     parser.add_argument("--frames", type=int, default=3000)
     parser.add_argument("--train", type=int, default=2500)
-    parser.add_argument("--block", type=int, default=2, help="vision blocks before the features (the agent's first GATS layer: 2)")
+    parser.add_argument(
+        "--block",
+        type=int,
+        default=2,
+        help="vision blocks before the features (default 2: the agent's first GATS layer)",
+    )
     parser.add_argument("--steps", type=int, default=1200)
     args = parser.parse_args()
     torch.manual_seed(0)
@@ -74,7 +78,8 @@ def main() -> None:
     features = frame_features(vision, torch.from_numpy(demos.codes[rows][:, 0].astype(np.int64)), args.block)
     bins = torch.from_numpy(np.clip(np.floor((demos.effector[rows] + 1) / 2 * 9), 0, 8).astype(np.int64))
     held = slice(args.train, None)
-    print(f"held-out loss (nats, both axes) after each 100 steps; {args.train} training frames, {args.frames - args.train} held out")
+    held_out = args.frames - args.train
+    print(f"held-out loss (nats, both axes) after each 100 steps; {args.train} training frames, {held_out} held out")
     for name, grid in (("N(0, 0.02)", None), ("patch grid", vision.config["patch_grid"])):
         torch.manual_seed(0)
         probe = Probe(vision.width, grid)
