@@ -22,20 +22,27 @@ from torch import nn
 
 from gats_mm.agent.demos import Demos
 from gats_mm.gats import GATSLayer, Modality
-from gats_mm.transformer import Transformer, run_alone
+from gats_mm.streams import StreamLayout
+from gats_mm.transformer import Transformer
 from gats_mm.vit import ViT
 
 QUERIES = 8
 
 
 def frame_features(vision: Transformer, codes: torch.Tensor, block: int) -> torch.Tensor:
-    """codes [N, 256] -> the vision model's activations after ``block`` blocks [N, 256, D]."""
-    truncated = Transformer(**{**vision.config, "depth": block})
-    truncated.load_state_dict(vision.state_dict(), strict=False)
-    truncated.norm = nn.Identity()  # the raw residual stream, as GATS gathers it
-    steps = torch.zeros(codes.shape[1], dtype=torch.long)
+    """codes [N, 256] -> the vision model's residual stream after ``block`` blocks [N, 256, D],
+    as the GATS layer placed there gathers it (no final norm)."""
+    out = []
     with torch.no_grad():
-        return torch.cat([run_alone(truncated, c, steps, None) for c in codes.split(100)])
+        for chunk in codes.split(100):
+            layout = StreamLayout.build(
+                chunk.shape[0], chunk.shape[1], torch.zeros(chunk.shape[1], dtype=torch.long), None
+            )
+            x, ctx = vision.embed(chunk, layout), vision.attention_context(layout, layout)
+            for b in vision.blocks[:block]:
+                x, _ = b(x, ctx)
+            out.append(x)
+    return torch.cat(out)
 
 
 class Probe(nn.Module):
