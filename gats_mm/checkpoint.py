@@ -8,6 +8,7 @@ the file or tensor, never a partial load. No pickle is ever read.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
@@ -40,9 +41,13 @@ def save_checkpoint(model: nn.Module, config: dict, directory: str | Path) -> Pa
 
 def write_atomically(directory: str | Path, write: Callable[[Path], None]) -> Path:
     """Make the folder ``directory`` with ``write(folder)`` so that it appears whole or not at
-    all: written under a temporary name beside it, every file fsynced, then renamed over it."""
+    all: written under a temporary name beside it, every file fsynced, then renamed over it.
+    Temporaries that a killed writer of the same name left behind are removed first (one writer
+    per target: under torchrun only rank 0 writes)."""
     directory = Path(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
+    for stale in directory.parent.glob(f".{glob.escape(directory.name)}.*"):
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
     try:
         write(tmp)

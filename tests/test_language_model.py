@@ -13,7 +13,9 @@ from gats_mm.train.lm import train_lm
 def test_transformer_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
     model = Transformer(vocab_size=30, width=16, depth=2, heads=2, context=3)
+    (tmp_path / ".m.k1ll3d").mkdir()  # what a save killed mid-write leaves under its temporary name
     model.save_pretrained(tmp_path / "m")
+    assert [p.name for p in tmp_path.iterdir()] == ["m"]
     ids = torch.randint(0, 30, (2, 6))
     assert torch.equal(Transformer.from_pretrained(tmp_path / "m")(ids), model(ids))
     config = json.loads((tmp_path / "m" / "config.json").read_text())

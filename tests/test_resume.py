@@ -136,11 +136,22 @@ def test_an_interrupted_bimodal_run_resumes_to_the_same_weights(tmp_path, monkey
     assert len(logs[0]) == 8 and logs[0] == logs[1]
 
 
+def test_a_save_removes_what_a_killed_save_left_half_written(tmp_path):
+    half = tmp_path / ".state-00000002.x1y2z3"  # the temporary name write_atomically uses
+    half.mkdir()
+    (half / "model.safetensors").write_bytes(b"trunc")
+    run = tiny_run()
+    save_state(tmp_path, 1, *run)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["state-00000001"]
+    assert load_latest(tmp_path, *tiny_run()) == (1, {})
+
+
 def test_a_fresh_run_never_resumes_an_earlier_runs_states(tmp_path):
     from gats_mm.train.run import Run
 
     run = tiny_run()
     save_state(tmp_path / "log.jsonl.states", 99, *run)
+    (tmp_path / "log.jsonl.states" / ".state-00000100.abc").mkdir()
     Run(10, *run, log=tmp_path / "log.jsonl", save=lambda: None, progress=False)
     assert not any((tmp_path / "log.jsonl.states").iterdir())
     assert Run(10, *tiny_run(), log=tmp_path / "log.jsonl", save=lambda: None, resume=True).done == 0

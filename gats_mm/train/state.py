@@ -75,7 +75,7 @@ def save_state(
         (folder / STATE).write_text(json.dumps(record) + "\n")
 
     target = write_atomically(directory / f"state-{step:08d}", write)
-    for old in _folders(directory)[:-keep]:
+    for old in _folders(directory)[:-keep] + _temporaries(directory):
         shutil.rmtree(old, ignore_errors=True)
     return target
 
@@ -113,8 +113,9 @@ def load_latest(
 
 
 def clear_states(directory: str | Path) -> None:
-    """Remove every state folder in ``directory`` (a fresh run starts over)."""
-    for folder in _folders(Path(directory)):
+    """Remove every state folder in ``directory``, and any half-written one (a fresh run starts
+    over)."""
+    for folder in _folders(Path(directory)) + _temporaries(Path(directory)):
         shutil.rmtree(folder, ignore_errors=True)
 
 
@@ -123,6 +124,11 @@ def _folders(directory: Path) -> list[Path]:
     if not directory.is_dir():
         return []
     return sorted(p for p in directory.iterdir() if p.is_dir() and _NAME.fullmatch(p.name))
+
+
+def _temporaries(directory: Path) -> list[Path]:
+    """Half-written state folders that a killed save left under their temporary names."""
+    return sorted(directory.glob(".state-*")) if directory.is_dir() else []
 
 
 def _verified(folder: Path) -> dict:
