@@ -20,14 +20,21 @@ LM_RUN = """
 import sys
 from gats_mm.train.lm import train_lm
 out, log, resume = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
-train_lm(out, steps=40, texts=300, batch_size=8, width=32, depth=1, heads=2, held_out=20,
+train_lm(out, steps=80, texts=300, batch_size=8, width=32, depth=1, heads=2, held_out=20,
          log_every=4, save_every=6, log=log, resume=resume, progress=False)
 """
 
 
+# MKL's results depend on how the process's buffers happen to be aligned unless its conditional
+# numerical reproducibility is on: without it 2 of 12 uninterrupted runs of LM_RUN here ended
+# with other weights than the rest (at 40 steps); with it 30 of 30 agreed (README.md, "Interrupted training").
+REPRODUCIBLE = {**os.environ, "MKL_CBWR": "AVX2"}
+
+
 def lm_run(tmp_path, name, resume=False):
     return subprocess.Popen(
-        [sys.executable, "-c", LM_RUN, str(tmp_path / name), str(tmp_path / f"{name}.jsonl"), "1" if resume else "0"]
+        [sys.executable, "-c", LM_RUN, str(tmp_path / name), str(tmp_path / f"{name}.jsonl"), "1" if resume else "0"],
+        env=REPRODUCIBLE,
     )
 
 
@@ -155,3 +162,14 @@ def test_a_fresh_run_never_resumes_an_earlier_runs_states(tmp_path):
     Run(10, *run, log=tmp_path / "log.jsonl", save=lambda: None, progress=False)
     assert not any((tmp_path / "log.jsonl.states").iterdir())
     assert Run(10, *tiny_run(), log=tmp_path / "log.jsonl", save=lambda: None, resume=True).done == 0
+
+
+def test_a_log_line_cut_by_the_kill_is_dropped_on_resume(tmp_path):
+    from gats_mm.train.run import Run
+
+    run = tiny_run()
+    save_state(tmp_path / "log.jsonl.states", 2, *run)
+    lines = [json.dumps({"step": s, "loss": 1.0}) + "\n" for s in (1, 2, 3)]
+    (tmp_path / "log.jsonl").write_text("".join(lines) + '{"step": 4, "lo')
+    assert Run(10, *tiny_run(), log=tmp_path / "log.jsonl", save=lambda: None, resume=True, progress=False).done == 2
+    assert (tmp_path / "log.jsonl").read_text() == "".join(lines[:2])

@@ -137,7 +137,9 @@ class Run:
             save_state(self.states, step, self.model, self.optimizer, self.schedule, self.rng, extra, self.keep)
 
     def _logged(self) -> list[str]:
+        """The log's whole lines; a last line without its newline is one a kill cut short."""
         try:
-            return [line for line in self.log.read_text().splitlines(keepends=True) if line.strip()]
+            lines = self.log.read_text().splitlines(keepends=True)
         except FileNotFoundError:
             return []
+        return [line for line in lines if line.endswith("\n") and line.strip()]
