@@ -25,7 +25,7 @@ train_lm(out, steps=80, texts=300, batch_size=8, width=32, depth=1, heads=2, hel
 """
 
 
-# MKL's results depend on how the process's buffers happen to be aligned unless its conditional
+# MKL's float32 results can differ from one process to the next unless its conditional
 # numerical reproducibility is on: without it 2 of 12 uninterrupted runs of LM_RUN here ended
 # with other weights than the rest (at 40 steps); with it 30 of 30 agreed (README.md, "Interrupted training").
 REPRODUCIBLE = {**os.environ, "MKL_CBWR": "AVX2"}
