@@ -36,7 +36,7 @@ PROMPT = "An image of a red cube in the top left corner."
 def token_by_token(model: ViT, text: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Greedy raster-order decoding of one image per caption: text, mask [B, L] -> codes [B, N]."""
     b, length = text.shape
-    session = model.model.session(b)
+    session = model.model.session(b, outputs=(IMAGE,))
     session.step({TEXT: text}, steps={TEXT: torch.arange(length, device=text.device)}, mask={TEXT: mask})
     codes = torch.full((b, model.image_tokens), MASK_CODE, device=text.device)
     for i in range(model.image_tokens):

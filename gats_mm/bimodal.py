@@ -68,13 +68,7 @@ class Bimodal(ViT):
     def caption_logits(self, image: Tensor, text: Tensor, text_mask: Tensor) -> Tensor:
         """Pass (b), image then caption: image [B, N] codes (unmasked), text and text_mask [B, L]
         ([BOS] caption [EOS]). Returns next-token logits [B, L, vocab] at every caption position."""
-        length = text.shape[1]
-        steps = {
-            IMAGE: torch.zeros(image.shape[1], dtype=torch.long, device=image.device),
-            TEXT: torch.arange(1, length + 1, device=text.device),
-        }
-        hidden = self.model({TEXT: text, IMAGE: image}, steps=steps, mask={TEXT: text_mask})
-        return tied_logits(self.lm, hidden[TEXT])
+        return tied_logits(self.lm, self._caption_hidden(image, text, text_mask))
 
     @torch.inference_mode()
     def caption(
@@ -99,7 +93,7 @@ class Bimodal(ViT):
         b, device = image.shape[0], image.device
         ids = torch.tensor(prompt, device=device).repeat(b, 1)
         if cache:
-            session = self.model.session(b)
+            session = self.model.session(b, outputs=(TEXT,))
             session.step({IMAGE: image}, step=0)
             hidden = session.step({TEXT: ids}, steps={TEXT: torch.arange(1, ids.shape[1] + 1, device=device)})[TEXT]
         new, log_probs = [], []
@@ -124,12 +118,15 @@ class Bimodal(ViT):
             out.append(Caption(row[:end], row_scores[:end]))
         return out
 
-    def _caption_hidden(self, image: Tensor, ids: Tensor) -> Tensor:
+    def _caption_hidden(self, image: Tensor, ids: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Final caption hidden states [B, L, D] of image [B, N] (step 0), then ids [B, L]
+        (steps 1..L); the vision model stops at the last GATS layer that reads it."""
         steps = {
             IMAGE: torch.zeros(image.shape[1], dtype=torch.long, device=image.device),
             TEXT: torch.arange(1, ids.shape[1] + 1, device=ids.device),
         }
-        return self.model({TEXT: ids, IMAGE: image}, steps=steps)[TEXT]
+        mask = {TEXT: mask} if mask is not None else None
+        return self.model({TEXT: ids, IMAGE: image}, steps=steps, mask=mask, outputs=(TEXT,))[TEXT]
 
 
 def load_model(directory: str | Path) -> ViT:

@@ -326,30 +326,21 @@ class GATSLayer(nn.Module):
         """[d]: the constant part of every value, W_v beta + b_v."""
         return (self.key_value.weight @ self.ln1.bias + self.key_value.bias)[self.width :]
 
-    @staticmethod
-    def _gather(src: Memory, idx: Tensor) -> Tensor:
-        """Keys and values [B, U, n, 2d] of a source's window slots idx [B, U, n]."""
-        b, n = idx.shape[0], idx.shape[-1]
-        token = idx + src.steps.shape[1] * torch.arange(b, device=idx.device)[:, None, None]  # into B * S
-        gathered = src.kv.flatten(0, 1).index_select(0, token.flatten()).view(*idx.shape, -1)
-        slot = token * n + torch.arange(n, device=idx.device)  # into B * S * n
-        scale = src.inv_std.flatten().index_select(0, slot.flatten()).view(*idx.shape, 1)
-        return scale * (gathered + src.slot)
+    def _attend(self, q: Tensor, windows: list[Window]) -> Tensor:
+        """Queries q [B, U, L, d] of each unit attend to every source's window (:class:`Window`).
+        Returns [B, U, L, d].
 
-    def _attend(self, q: Tensor, blocks: list[tuple[Tensor, Tensor]]) -> Tensor:
-        """Queries q [B, U, L, d] of each unit attend to the keys and values of every source's
-        block ([B, U, n, 2d] or [B, 1, n, 2d] when shared by all units). Returns [B, U, L, d].
-
-        Without shared blocks the sources are concatenated for one fused attention call. With
-        them, scores and weighted values are taken per source; a shared block meets all units'
-        queries in one [U * L, n] matmul, so a window every unit gathers (the image, for each
-        caption token) is never copied once per unit."""
+        When every window is built per unit, the sources are concatenated for one fused attention
+        call. Otherwise scores and weighted values are taken per source: a window shared by all
+        units meets all units' queries in one [U * L, n] matmul, and a factored one is never
+        built at all."""
         b, u = q.shape[:2]
-        ok = torch.cat([o.expand(b, u, -1) for _, o in blocks], dim=2)  # [B, U, N]
+        ok = torch.cat([w.ok.expand(b, u, -1) for w in windows], dim=2)  # [B, U, N]
         ok = ok | ~ok.any(-1, keepdim=True)  # a unit with no keys holds only padding: keep it finite
-        heads = "b u n (two h c) -> two b u h n c"
-        if all(kv.shape[1] == u for kv, _ in blocks):
-            k, v = rearrange(torch.cat([kv for kv, _ in blocks], dim=2), heads, two=2, h=self.heads)
+        if all(w.kv is not None and w.kv.shape[1] == u for w in windows):
+            k, v = rearrange(
+                torch.cat([w.kv for w in windows], dim=2), "b u n (two h c) -> two b u h n c", two=2, h=self.heads
+            )
             out = F.scaled_dot_product_attention(
                 rearrange(q, "b u l (h c) -> (b u) h l c", h=self.heads),
                 k.flatten(0, 1),
@@ -358,19 +349,10 @@ class GATSLayer(nn.Module):
             )
             return rearrange(out, "(b u) h l c -> b u l (h c)", b=b)
         q = rearrange(q, "b u l (h c) -> b h u l c", h=self.heads) * (self.width // self.heads) ** -0.5
-        scores, values = [], []
-        for kv, _ in blocks:
-            k, v = rearrange(kv, "b u n (two h c) -> two b h u n c", two=2, h=self.heads)
-            if kv.shape[1] == 1:  # shared: the units' queries are one [U * L] matrix, never copied
-                scores.append((q.flatten(2, 3) @ k[:, :, 0].transpose(-1, -2)).unflatten(2, q.shape[2:4]))
-            else:
-                scores.append(q @ k.transpose(-1, -2))
-            values.append(v)
-        mask = rearrange(ok, "b u n -> b 1 u 1 n")
-        weights = torch.cat(scores, dim=-1).masked_fill(~mask, float("-inf")).softmax(-1)  # [B, H, U, L, N]
-        out = 0
-        for w, v in zip(weights.split([v.shape[-2] for v in values], dim=-1), values, strict=True):
-            out = out + ((w.flatten(2, 3) @ v[:, :, 0]).unflatten(2, w.shape[2:4]) if v.shape[2] == 1 else w @ v)
+        scores = torch.cat([w.scores(q) for w in windows], dim=-1)
+        weights = scores.masked_fill(~rearrange(ok, "b u n -> b 1 u 1 n"), float("-inf")).softmax(-1)
+        parts = weights.split([w.ok.shape[-1] for w in windows], dim=-1)  # [B, H, U, L, n] each
+        out = sum(w.values(part) for w, part in zip(windows, parts, strict=True))
         return rearrange(out, "b h u l c -> b u l (h c)")
 
     def _steer(
@@ -392,15 +374,15 @@ class GATSLayer(nn.Module):
         """
         b = x.shape[0]
         unit, place, unit_steps, length = query_units(query.steps)
-        blocks = []  # per source: keys and values [B, U or 1, n, 2d], and which slots hold a token
+        windows = []
         for m, src in sources.items():
             idx, ok = gather_windows(src.steps, src.valid, unit_steps, self.modalities[m].context)  # [B, U, n]
             if not bool(ok.any()):
                 continue  # no query of this call can see the source (e.g. text before the image)
             if idx.shape[1] > 1 and bool((idx == idx[:, :1]).all() and (ok == ok[:, :1]).all()):
                 idx, ok = idx[:, :1], ok[:, :1]  # every unit gathers the same window: build it once
-            blocks.append((self._gather(src, idx), ok))
-        if not blocks:
+            windows.append(Window.of(src, idx, ok, self.heads))
+        if not windows:
             return x  # nothing gatherable: every query is padding
 
         # Is each query inside its own window, and at which recency rank?
@@ -414,13 +396,85 @@ class GATSLayer(nn.Module):
         rows = torch.arange(b, device=x.device)[:, None].expand_as(unit)
         q = self.query(self.ln1(h))
         q = q.new_zeros(b, unit_steps.shape[1], length, q.shape[-1]).index_put((rows, unit, place), q)
-        attended = self._attend(q, blocks)[rows, unit, place] + self._value_bias()
+        attended = self._attend(q, windows)[rows, unit, place] + self._value_bias()
         # Only selected queries are updated: finish the block and scatter for those alone.
         picked = selected.nonzero(as_tuple=True)
         a = h[picked] + self.out(attended[picked])  # [M, d]
         z = a + self.mlp(self.ln2(a))
         update = torch.sigmoid(self.gate[name](self.gate_norm[name](z))) * self.readout[name](z)
         return x.index_put(picked, x[picked] + update)
+
+
+@dataclass(frozen=True)
+class Window:
+    """One source's window slots for every unit of queries, as attention reads them.
+
+    A slot's key and value are scale * (kv[token] + slot[j]) (:meth:`GATSLayer._factors`), with
+    scale = inv_std[token, j]. Built (``kv`` [B, U or 1, n, 2d], U = 1 when every unit gathers
+    the same window) they cost n x 2d per unit. A source of no more tokens than a window (a
+    caption under its 64-token context) is kept *factored* instead, never built: a query's score
+    of slot j is scale * (q . k[token] + q . k_slot[j]), from q against the source's S tokens and
+    the n slots, and its weighted value sum_j w_j scale (v[token] + v_slot[j]) likewise; that is
+    O(L (S + n)) per unit and head, against n x 2d: for the bimodal model's caption, 8 heads x
+    (40 + 64) against 64 x 256.
+
+    ok: [B, U or 1, n], which slots hold a token.
+    """
+
+    ok: Tensor
+    heads: int
+    kv: Tensor | None = None  # built: [B, U or 1, n, 2d]
+    src: Memory | None = None  # factored: the source, its slots' tokens idx and scales [B, U, n]
+    idx: Tensor | None = None
+    scale: Tensor | None = None
+
+    @classmethod
+    def of(cls, src: Memory, idx: Tensor, ok: Tensor, heads: int) -> Window:
+        """The window slots idx [B, U, n] (with ``ok``) of source ``src``: factored when the
+        source has no more tokens than a window and the units do not share one, else built."""
+        b, n = idx.shape[0], idx.shape[-1]
+        token = idx + src.steps.shape[1] * torch.arange(b, device=idx.device)[:, None, None]  # into B * S
+        slot = token * n + torch.arange(n, device=idx.device)  # into B * S * n
+        scale = src.inv_std.flatten().index_select(0, slot.flatten()).view(*idx.shape)
+        if idx.shape[1] > 1 and src.steps.shape[1] <= n:
+            return cls(ok, heads, src=src, idx=idx, scale=scale)
+        kv = src.kv.flatten(0, 1).index_select(0, token.flatten()).view(*idx.shape, -1)
+        return cls(ok, heads, kv=scale[..., None] * (kv + src.slot))
+
+    def scores(self, q: Tensor) -> Tensor:
+        """q [B, H, U, L, c] (scaled) -> scores [B, H, U, L, n]."""
+        if self.kv is not None:
+            k = rearrange(self.kv, "b u n (two h c) -> two b h u n c", two=2, h=self.heads)[0]
+            if k.shape[2] == 1:  # shared: the units' queries are one [U * L] matrix, never copied
+                return (q.flatten(2, 3) @ k[:, :, 0].transpose(-1, -2)).unflatten(2, q.shape[2:4])
+            return q @ k.transpose(-1, -2)
+        k, k_slot = self._split(0)
+        dense = (q.flatten(2, 3) @ k.transpose(-1, -2)).unflatten(2, q.shape[2:4])  # [B, H, U, L, S]
+        return self._scale() * (dense.gather(-1, self._at(q.shape)) + q @ k_slot.transpose(-1, -2))
+
+    def values(self, w: Tensor) -> Tensor:
+        """Attention weights w [B, H, U, L, n] -> weighted values [B, H, U, L, c]."""
+        if self.kv is not None:
+            v = rearrange(self.kv, "b u n (two h c) -> two b h u n c", two=2, h=self.heads)[1]
+            return (w.flatten(2, 3) @ v[:, :, 0]).unflatten(2, w.shape[2:4]) if v.shape[2] == 1 else w @ v
+        v, v_slot = self._split(1)
+        w = w * self._scale()
+        s = self.src.kv.shape[1]
+        dense = w.new_zeros(*w.shape[:-1], s).scatter_add(-1, self._at(w.shape), w)  # a window holds a token once
+        return (dense.flatten(2, 3) @ v).unflatten(2, w.shape[2:4]) + w @ v_slot
+
+    def _split(self, which: int) -> tuple[Tensor, Tensor]:
+        """Keys (0) or values (1) of the source's tokens [B, H, S, c] and of the slots [H, 1, n, c]."""
+        tokens = rearrange(self.src.kv, "b s (two h c) -> two b h s c", two=2, h=self.heads)[which]
+        slots = rearrange(self.src.slot, "n (two h c) -> two h n c", two=2, h=self.heads)[which]
+        return tokens, slots[:, None]
+
+    def _scale(self) -> Tensor:
+        return rearrange(self.scale, "b u n -> b 1 u 1 n")
+
+    def _at(self, shape: torch.Size) -> Tensor:
+        """The slots' tokens as an index into the last axis of [B, H, U, L, S]."""
+        return rearrange(self.idx, "b u n -> b 1 u 1 n").expand(*shape[:-1], self.idx.shape[-1])
 
 
 def query_units(steps: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:

@@ -148,6 +148,7 @@ class ViT(ReadsText, nn.Module):
             steps=steps,
             mask={TEXT: text_mask},
             drop={TEXT: drop} if drop is not None else None,
+            outputs=(IMAGE,),
         )
         return self.image_logits(hidden[IMAGE])
 
@@ -177,7 +178,7 @@ class ViT(ReadsText, nn.Module):
         drop = torch.zeros(rows, dtype=torch.bool, device=text.device)
         drop[b:] = guided
         drop[:] |= unconditional
-        session = self.model.session(rows, drop={TEXT: drop})
+        session = self.model.session(rows, drop={TEXT: drop}, outputs=(IMAGE,))
         repeat = 2 if guided else 1
         session.step(
             {TEXT: text.repeat(repeat, 1)},

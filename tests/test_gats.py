@@ -83,9 +83,16 @@ def test_gather_never_sees_later_steps():
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_gather_matches_dense_reference(seed):
+@pytest.mark.parametrize("contexts", [(3, 5, 2), (9, 20, 6), (3, 14, 2)], ids=["built", "factored", "mixed"])
+def test_gather_matches_dense_reference(seed, contexts):
+    """Windows shorter than their streams are built; streams no longer than a window are
+    attended factored (:class:`gats_mm.gats.Window`)."""
     g = torch.Generator().manual_seed(seed)
-    mods = [Modality("a", 8, 3, steered=False), Modality("b", 12, 5), Modality("c", 16, 2)]
+    mods = [
+        Modality("a", 8, contexts[0], steered=False),
+        Modality("b", 12, contexts[1]),
+        Modality("c", 16, contexts[2]),
+    ]
     layer = GATSLayer(mods, 16, 4, 32)
     randomize_scatter(layer)
     lengths = {"a": 9, "b": 14, "c": 6}
@@ -100,12 +107,14 @@ def test_gather_matches_dense_reference(seed):
 
 
 @pytest.mark.parametrize("image_first", [True, False])
-def test_shared_and_unseen_windows_match_dense_reference(image_first):
+@pytest.mark.parametrize("text_context", [4, 8])
+def test_shared_and_unseen_windows_match_dense_reference(image_first, text_context):
     """The two passes of the bimodal model: an image at one step and a caption one token a step.
     Image first: every caption token gathers the same image window (built once, shared by the
-    units); caption first: no caption token can see the image (the source is left out)."""
+    units); caption first: no caption token can see the image (the source is left out). A
+    caption no longer than its context is attended factored."""
     g = torch.Generator().manual_seed(0)
-    layer = GATSLayer([Modality("text", 12, 4), Modality("image", 8, 6)], 16, 4, 32)
+    layer = GATSLayer([Modality("text", 12, text_context), Modality("image", 8, 6)], 16, 4, 32)
     randomize_scatter(layer)
     length = 5
     text_steps = torch.arange(1, length + 1) if image_first else torch.arange(length)
