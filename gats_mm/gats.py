@@ -25,7 +25,9 @@ steps and gathered, O(T * sum N_m * d). Keys and values of a gathered token depe
 rank through the layer norm, LN(p(x) + e_j); we expand that layer norm exactly (mean, variance and
 the cross term p(x) . e_j) so the key/value projection runs once per token, not once per
 (query, slot) pair. Queries of one step share one gathered set (a whole image, a whole frame):
-its keys and values are built once and the step's queries attend to them together. Only queries
+its keys and values are built once and the step's queries attend to them together. A source no
+longer than its window (a caption) is not built per query at all: scores against its tokens and
+against the recency slots are taken apart and combined per slot (:class:`Window`). Only queries
 inside their own window finish the block. :mod:`gats_mm.reference` computes the same layer the
 direct, quadratic way.
 """
