@@ -12,14 +12,9 @@ from pathlib import Path
 
 from gats_mm.agent import commands as agent_commands
 from gats_mm.languages import LANGUAGES
+from gats_mm.paths import APP, DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train.optim import SCHEDULES
 
-# gats_mm.vq.DEFAULT_PATH, named here so that `--help` does not import torch.
-DEFAULT_VQ = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"
-DEFAULT_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
-DEFAULT_VIT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "vit"
-DEFAULT_BIMODAL = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "bimodal"
-APP = Path(__file__).resolve().parents[1] / "app" / "demo.py"
 DEFAULT_GUIDANCE = 1.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 
 

@@ -22,11 +22,12 @@ from pathlib import Path
 import torch
 from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
 
+from gats_mm.paths import DEFAULT_TEXT_TOKENIZER
 from gats_mm.world import language
 
 SPECIAL_TOKENS = ("[PAD]", "[BOS]", "[EOS]", "[MASK]", "[UNK]")
 PAD_ID, BOS_ID, EOS_ID, MASK_ID, UNK_ID = range(len(SPECIAL_TOKENS))
-DEFAULT_PATH = Path(__file__).resolve().parents[1] / "tokenizers" / "text" / "tokenizer.json"
+DEFAULT_PATH = DEFAULT_TEXT_TOKENIZER
 # Texts in the shipped tokenizer's corpus. The vocabulary is closed (the grammar's word list is
 # added anyway), so the corpus only orders the merges; 5k texts see every word hundreds of times
 # and keep the rebuild fast enough for the test that checks it reproduces the shipped file.

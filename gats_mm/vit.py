@@ -39,12 +39,13 @@ from gats_mm.compose import Composite
 from gats_mm.gats import GATS, Modality
 from gats_mm.languages import LANGUAGES, ReadsText, check, minilm_component
 from gats_mm.maskgit import decode, guided_logits
+from gats_mm.paths import DEFAULT_LM
 from gats_mm.transformer import Transformer
 
 CODEBOOK = 512  # VQ codes 0..511 (gats_mm.vq's codebook); the vision model's [MASK] id follows them
 MASK_CODE = CODEBOOK
 TEXT, IMAGE = "text", "image"
-SHIPPED_LM = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "lm"
+SHIPPED_LM = DEFAULT_LM
 
 
 def vision_model(

@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from vector_quantize_pytorch import VectorQuantize
 
 from gats_mm.checkpoint import load_weights, read_config, save_checkpoint
+from gats_mm.paths import DEFAULT_VQ
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class VQConfig:
         return self.image_size // 2**self.downsample
 
 
-DEFAULT_PATH = Path(__file__).resolve().parents[1] / "tokenizers" / "vq"  # the shipped tokenizer
+DEFAULT_PATH = DEFAULT_VQ  # the shipped tokenizer
 
 GRIDS = {  # codes per side of a 64 x 64 image -> configuration
     8: VQConfig(downsample=3, channels=(32, 64, 128)),

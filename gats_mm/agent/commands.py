@@ -9,11 +9,8 @@ import argparse
 from pathlib import Path
 
 from gats_mm.languages import LANGUAGES
+from gats_mm.paths import DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_AGENT = ROOT / "checkpoints" / "tiny" / "agent"
-DEFAULT_VIT = ROOT / "checkpoints" / "tiny" / "vit"
-DEFAULT_VQ = ROOT / "tokenizers" / "vq"
 DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Table results)
 CAMERA_CHOICES = ("top", "side")  # gats_mm.world.scene.CAMERAS
 

@@ -40,12 +40,13 @@ from gats_mm.compose import Composite
 from gats_mm.gats import GATS, Modality
 from gats_mm.languages import ReadsText, check, minilm_component
 from gats_mm.maskgit import guided_logits
+from gats_mm.paths import DEFAULT_VIT
 from gats_mm.transformer import Transformer
 from gats_mm.vit import ViT
 
 TEXT, ACTION = "text", "action"
 CAMERAS = ("top",)  # the top-down camera; a second camera (the paper's YCB case) is another name
-SHIPPED_VIT = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny" / "vit"
+SHIPPED_VIT = DEFAULT_VIT
 
 
 def agent_gats(
