@@ -173,3 +173,17 @@ def test_a_log_line_cut_by_the_kill_is_dropped_on_resume(tmp_path):
     (tmp_path / "log.jsonl").write_text("".join(lines) + '{"step": 4, "lo')
     assert Run(10, *tiny_run(), log=tmp_path / "log.jsonl", save=lambda: None, resume=True, progress=False).done == 2
     assert (tmp_path / "log.jsonl").read_text() == "".join(lines[:2])
+
+
+def test_resuming_to_another_length_says_the_schedule_changes(tmp_path, capsys):
+    from gats_mm.train.run import Run
+
+    run = Run(10, *tiny_run(), log=tmp_path / "log.jsonl", save=lambda: None, save_every=2, progress=False)
+    for step in run:
+        run.end_of(step, {"seen": step})
+        if step == 4:
+            break
+    same = Run(10, *tiny_run(), log=tmp_path / "log.jsonl", save=lambda: None, resume=True, progress=False)
+    assert (same.done, same.extra) == (4, {"seen": 4}) and "planned" not in capsys.readouterr().err
+    Run(20, *tiny_run(), log=tmp_path / "log.jsonl", save=lambda: None, resume=True, progress=False)
+    assert "planned for 10 steps and now runs to 20" in capsys.readouterr().err

@@ -34,6 +34,8 @@ from tqdm import tqdm
 from gats_mm.train import distributed
 from gats_mm.train.state import clear_states, load_latest, save_state
 
+_PLANNED = "run_steps"  # saved beside the recipe's counters: the steps the run was started for
+
 
 class Run:
     """One run of ``steps`` optimiser steps.
@@ -71,9 +73,17 @@ class Run:
         self.done, self.extra = 0, {}  # steps already run (restored), the recipe's saved counters
         restored = load_latest(self.states, model, optimizer, schedule, rng) if resume else None
         if restored is not None:
-            self.done, self.extra = restored
+            self.done, self.extra = restored[0], dict(restored[1])
+            planned = self.extra.pop(_PLANNED, steps)
             if self.done >= steps:
                 raise ValueError(f"{self.states}: the run already reached step {self.done} of {steps}")
+            if planned != steps and distributed.is_main():
+                print(
+                    f"resume: this run was planned for {planned} steps and now runs to {steps}; its learning-rate "
+                    f"schedule is spread over {steps} from step {self.done + 1}, unlike an uninterrupted run of "
+                    f"either length",
+                    file=sys.stderr,
+                )
         elif distributed.is_main():
             if resume:
                 print(f"resume: no saved state in {self.states}; starting from step 0", file=sys.stderr)
@@ -134,6 +144,7 @@ class Run:
         recipe needs back on resume (e.g. running counters)."""
         if distributed.is_main() and (step % self.save_every == 0 or step == self.steps):
             self.save()
+            extra = {**(extra or {}), _PLANNED: self.steps}
             save_state(self.states, step, self.model, self.optimizer, self.schedule, self.rng, extra, self.keep)
 
     def _logged(self) -> list[str]:
