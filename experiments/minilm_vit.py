@@ -22,9 +22,10 @@ from gats_mm import Composite
 from gats_mm.evaluate.t2i import word_sensitivity
 from gats_mm.hf import minilm, wrap
 from gats_mm.maskgit import mask_tokens, maskgit_loss
+from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.text_image import image_codes
 from gats_mm.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, vision_model, vit_gats
-from gats_mm.vq import DEFAULT_PATH, VQTokenizer
+from gats_mm.vq import VQTokenizer
 from gats_mm.world.language import caption
 
 
@@ -33,7 +34,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--log", required=True, help="JSON lines of the sensitivity every 100 steps")
     parser.add_argument("--data", default="/work/data/train20k", help="a `gats-mm data build` training folder")
-    parser.add_argument("--vq", default=str(DEFAULT_PATH))
+    parser.add_argument("--vq", default=str(DEFAULT_VQ))
     args = parser.parse_args()
 
     torch.manual_seed(0)

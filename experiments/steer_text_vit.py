@@ -26,10 +26,11 @@ import torch
 from gats_mm.evaluate.t2i import placement, sensitivity
 from gats_mm.languages import tokenizer
 from gats_mm.maskgit import maskgit_loss
+from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.train.vit import steering_text
 from gats_mm.vit import ViT
-from gats_mm.vq import DEFAULT_PATH, VQTokenizer
+from gats_mm.vq import VQTokenizer
 
 
 def main() -> None:
@@ -43,7 +44,7 @@ def main() -> None:
     parser.add_argument("--init", type=Path, required=True, help="the ViT to continue (the first stage)")
     args = parser.parse_args()
 
-    data, val, rng = prepare(args.data, args.val_data, DEFAULT_PATH, 256, 0, True, tokenizer("lm"))
+    data, val, rng = prepare(args.data, args.val_data, DEFAULT_VQ, 256, 0, True, tokenizer("lm"))
     start = ViT.from_pretrained(args.init)
     vit = ViT(start.lm, start.vision, steering_text(start.gats, True), lm_path=start.lm_path)
     vq = VQTokenizer.from_pretrained().eval()

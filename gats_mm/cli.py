@@ -12,7 +12,7 @@ from pathlib import Path
 
 from gats_mm.agent import commands as agent_commands
 from gats_mm.languages import LANGUAGES
-from gats_mm.paths import APP, DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_VIT, DEFAULT_VQ
+from gats_mm.paths import APP, DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_TEXT_TOKENIZER, DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train.optim import SCHEDULES
 
 DEFAULT_GUIDANCE = 1.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
@@ -294,7 +294,9 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "tokenizer":
         from gats_mm import text
 
-        out = text.build_default_tokenizer(args.out or text.DEFAULT_PATH, args.n or text.DEFAULT_CORPUS_SIZE, args.seed)
+        out = text.build_default_tokenizer(
+            args.out or DEFAULT_TEXT_TOKENIZER, args.n or text.DEFAULT_CORPUS_SIZE, args.seed
+        )
         print(f"tokenizer saved at {out}")
     elif args.command == "train" and args.action == "lm":
         from gats_mm.train.lm import train_lm

@@ -27,7 +27,6 @@ from gats_mm.world import language
 
 SPECIAL_TOKENS = ("[PAD]", "[BOS]", "[EOS]", "[MASK]", "[UNK]")
 PAD_ID, BOS_ID, EOS_ID, MASK_ID, UNK_ID = range(len(SPECIAL_TOKENS))
-DEFAULT_PATH = DEFAULT_TEXT_TOKENIZER
 # Texts in the shipped tokenizer's corpus. The vocabulary is closed (the grammar's word list is
 # added anyway), so the corpus only orders the merges; 5k texts see every word hundreds of times
 # and keep the rebuild fast enough for the test that checks it reproduces the shipped file.
@@ -68,7 +67,7 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int = 512) -> Tokenizer:
 
 def load_tokenizer(path: str | Path | None = None) -> Tokenizer:
     """The tokenizer saved at ``path`` (default: the shipped ``tokenizers/text/tokenizer.json``)."""
-    path = Path(DEFAULT_PATH if path is None else path)
+    path = Path(DEFAULT_TEXT_TOKENIZER if path is None else path)
     if not path.is_file():
         raise FileNotFoundError(f"no text tokenizer at {path} (build it with `gats-mm train tokenizer`)")
     try:
@@ -102,7 +101,9 @@ def decode(tokenizer: Tokenizer, ids: Iterable[int]) -> str:
     return tokenizer.decode(list(ids), skip_special_tokens=True)
 
 
-def build_default_tokenizer(out: str | Path = DEFAULT_PATH, n: int = DEFAULT_CORPUS_SIZE, seed: int = 0) -> Path:
+def build_default_tokenizer(
+    out: str | Path = DEFAULT_TEXT_TOKENIZER, n: int = DEFAULT_CORPUS_SIZE, seed: int = 0
+) -> Path:
     """The recipe of the shipped tokenizer: train on ``language.corpus(n, seed)`` plus the grammar's
     full word list (so words the 1..4-block corpus never writes, such as "eight", are single
     tokens too) and save it at ``out``. Building twice writes the identical file."""

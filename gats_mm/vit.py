@@ -45,7 +45,6 @@ from gats_mm.transformer import Transformer
 CODEBOOK = 512  # VQ codes 0..511 (gats_mm.vq's codebook); the vision model's [MASK] id follows them
 MASK_CODE = CODEBOOK
 TEXT, IMAGE = "text", "image"
-SHIPPED_LM = DEFAULT_LM
 
 
 def vision_model(
@@ -248,7 +247,7 @@ class ViT(ReadsText, nn.Module):
                         f"{lm_path}: not the language model {directory} was trained with (hash differs)"
                     )
             else:
-                lm_path = find_referenced(directory, config["lm"], SHIPPED_LM, "language model")
+                lm_path = find_referenced(directory, config["lm"], DEFAULT_LM, "language model")
             text_model = Transformer.from_pretrained(lm_path)
         gats_config = dict(config["gats"])
         modalities = [Modality(**m) for m in gats_config.pop("modalities")]

@@ -52,8 +52,6 @@ class VQConfig:
         return self.image_size // 2**self.downsample
 
 
-DEFAULT_PATH = DEFAULT_VQ  # the shipped tokenizer
-
 GRIDS = {  # codes per side of a 64 x 64 image -> configuration
     8: VQConfig(downsample=3, channels=(32, 64, 128)),
     16: VQConfig(downsample=2, channels=(48, 96), local=True),
@@ -175,7 +173,7 @@ class VQTokenizer(nn.Module):
         return save_checkpoint(self, {"kind": "vq", **asdict(self.config)}, directory)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path = DEFAULT_PATH) -> VQTokenizer:
+    def from_pretrained(cls, directory: str | Path = DEFAULT_VQ) -> VQTokenizer:
         config = read_config(directory)
         config.pop("kind", None)
         config["channels"] = tuple(config["channels"])

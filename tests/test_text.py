@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from gats_mm import text
+from gats_mm.paths import DEFAULT_TEXT_TOKENIZER
 from gats_mm.world import language
 from gats_mm.world.description import MAX_BLOCKS, sample_scene
 from gats_mm.world.splits import ALL_COMBOS
@@ -71,8 +72,8 @@ def test_unseen_words_spell_out_instead_of_unk(shipped):
 
 
 def test_default_path_is_the_repos_data_folder():
-    root = text.DEFAULT_PATH.parents[2]
-    assert root / "tokenizers" / "text" / "tokenizer.json" == text.DEFAULT_PATH
+    root = DEFAULT_TEXT_TOKENIZER.parents[2]
+    assert root / "tokenizers" / "text" / "tokenizer.json" == DEFAULT_TEXT_TOKENIZER
     assert (root / "gats_mm" / "text.py").is_file()
     assert not (root / "tokenizers" / "__init__.py").exists()  # a data folder, not a package
 
@@ -105,4 +106,4 @@ def test_build_is_deterministic(tmp_path):
 
 def test_build_default_reproduces_the_shipped_file(tmp_path):
     rebuilt = text.build_default_tokenizer(tmp_path / "tokenizer.json")
-    assert rebuilt.read_bytes() == text.DEFAULT_PATH.read_bytes()
+    assert rebuilt.read_bytes() == DEFAULT_TEXT_TOKENIZER.read_bytes()

@@ -37,7 +37,7 @@ from tqdm import tqdm
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.env import MAX_STEPS, SUBSTEPS, TIMESTEP, TableEnv
 from gats_mm.checkpoint import weights_sha256
-from gats_mm.vq import DEFAULT_PATH
+from gats_mm.paths import DEFAULT_VQ
 from gats_mm.world.dataset import write_atomic
 
 MANIFEST = "demos.json"
@@ -56,7 +56,7 @@ def record(
     workers: int | None = None,
     shard_size: int = 50,
     progress: bool = True,
-    vq: str | Path = DEFAULT_PATH,
+    vq: str | Path = DEFAULT_VQ,
     cameras: tuple[str, ...] = ("top",),
     max_steps: int = MAX_STEPS,
 ) -> Path:

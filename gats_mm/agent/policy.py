@@ -46,7 +46,6 @@ from gats_mm.vit import ViT
 
 TEXT, ACTION = "text", "action"
 CAMERAS = ("top",)  # the top-down camera; a second camera (the paper's YCB case) is another name
-SHIPPED_VIT = DEFAULT_VIT
 
 
 def agent_gats(
@@ -245,7 +244,7 @@ class Agent(ReadsText, nn.Module):
         config = read_config(directory)
         if config.get("kind") != cls.kind:
             raise CheckpointError(f"{directory}: not an {cls.kind} checkpoint (kind {config.get('kind')!r})")
-        vit_path = find_referenced(directory, config["vit"], SHIPPED_VIT, "vision model")
+        vit_path = find_referenced(directory, config["vit"], DEFAULT_VIT, "vision model")
         vit = ViT.from_pretrained(vit_path)
         gats_config = dict(config["gats"])
         modalities = [Modality(**m) for m in gats_config.pop("modalities")]

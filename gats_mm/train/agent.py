@@ -28,8 +28,9 @@ import torch
 
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.demos import Demos
-from gats_mm.agent.policy import SHIPPED_VIT, Agent, action_model, agent_gats, with_context
+from gats_mm.agent.policy import Agent, action_model, agent_gats, with_context
 from gats_mm.languages import minilm_component
+from gats_mm.paths import DEFAULT_VIT
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
 from gats_mm.vit import ViT
@@ -122,7 +123,7 @@ def validation(agent: Agent, batches: list[Windows]) -> dict[str, float]:
 
 
 def build_agent(
-    vit: str | Path = SHIPPED_VIT,
+    vit: str | Path = DEFAULT_VIT,
     cameras: tuple[str, ...] = ("top",),
     steer_vision: bool = True,
     context: int = 4,
@@ -164,7 +165,7 @@ def build_agent(
 def train_agent(
     demos: str | Path,
     out: str | Path,
-    vit: str | Path = SHIPPED_VIT,
+    vit: str | Path = DEFAULT_VIT,
     steps: int = 1500,
     seed: int = 0,
     batch_size: int = 16,

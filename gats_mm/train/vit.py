@@ -22,11 +22,11 @@ from gats_mm.checkpoint import read_config
 from gats_mm.gats import GATS, Modality
 from gats_mm.languages import minilm_component, tokenizer
 from gats_mm.maskgit import maskgit_loss
+from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.transformer import Transformer
 from gats_mm.vit import TEXT, ViT, vision_model, vit_gats
-from gats_mm.vq import DEFAULT_PATH as DEFAULT_VQ
 
 
 def train_vit(
