@@ -8,7 +8,9 @@ import pytest
 
 from gats_mm.world.dataset import build, load
 
-BUILD = [sys.executable, "-m", "gats_mm.cli", "data", "build", "--images", "24", "--shard-size", "4", "--workers", "1"]
+# 100 shards of 4: a render takes about 2 ms here, so a kill at the first poll after the first
+# shard lands part way (with 6 shards, all were written before the poll once in CI).
+BUILD = [sys.executable, "-m", "gats_mm.cli", "data", "build", "--images", "400", "--shard-size", "4", "--workers", "1"]
 
 
 def test_build_writes_shards_that_load_back(tmp_path):
@@ -26,15 +28,15 @@ def test_build_resumes_after_being_killed(tmp_path):
     killed = subprocess.Popen([*BUILD, "--out", str(tmp_path / "a")], stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     while not (tmp_path / "a" / "images-00000.npy").exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
+        time.sleep(0.01)
     killed.send_signal(signal.SIGKILL)
     killed.wait()
     done = sorted(p.name for p in (tmp_path / "a").glob("images-*.npy"))
-    assert 1 <= len(done) < 6, done  # killed part way
+    assert 1 <= len(done) < 100, done  # killed part way
     with pytest.raises(ValueError, match="shards missing"):
         load(tmp_path / "a")
     subprocess.run([*BUILD, "--out", str(tmp_path / "a")], check=True, capture_output=True)
-    build(tmp_path / "b", images=24, seed=0, shard_size=4, workers=1, progress=False)
+    build(tmp_path / "b", images=400, seed=0, shard_size=4, workers=1, progress=False)
     (a, scenes_a), (b, scenes_b) = load(tmp_path / "a"), load(tmp_path / "b")
     assert np.array_equal(a, b) and scenes_a == scenes_b
     assert not list((tmp_path / "a").glob(".*tmp"))
