@@ -120,6 +120,21 @@ def test_a_few_bimodal_steps_lower_both_losses(tmp_path):
         load_model(DEFAULT_LM)
 
 
+def test_a_pass_weighted_zero_is_not_run(tmp_path):
+    build(tmp_path / "train", 8, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
+    tiny_vit().save_pretrained(tmp_path / "vit")
+    for name, weights in (("caption", {"maskgit_weight": 0.0}), ("maskgit", {"caption_weight": 0.0})):
+        log = tmp_path / f"{name}.jsonl"
+        train_bimodal(
+            tmp_path / "train", tmp_path / "val", tmp_path / name, tmp_path / "vit", steps=2, batch_size=4,
+            gats={"width": 32, "heads": 4}, val_images=8, log=log, progress=False, **weights,
+        )  # fmt: skip
+        rows = [json.loads(line) for line in log.read_text().splitlines()]
+        assert all({f"{name}_loss"} == {"maskgit_loss", "caption_loss"} & set(row) for row in rows)
+        assert all(row["loss"] == row[f"{name}_loss"] for row in rows)
+
+
 def test_caption_scoring():
     red = Block("red", "cube", -0.6, 0.6)
     scene = Scene((red,))

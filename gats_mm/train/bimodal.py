@@ -4,7 +4,7 @@ The pretrained ViT's LM and vision model are kept, both frozen; its GATS is disc
 larger one (:func:`gats_mm.bimodal.bimodal_gats`) is trained from scratch. Each batch runs twice
 through the same GATS: (a) caption then masked image, MaskGIT loss (caption dropped with
 probability ``caption_drop``, for guidance); (b) the unmasked image then the caption, next-token
-loss on the caption. loss = ``maskgit_weight`` * (a) + ``caption_weight`` * (b).
+loss on the caption. loss = ``maskgit_weight`` * (a) + ``caption_weight`` * (b); a pass weighted 0 is skipped.
 
 Validation: the same fixed masked images as the ViT run (so ``val_loss`` is on one scale with the
 ViT's, the swap comparison of Figure 9), and ``val_caption_loss``, the next-token loss of their
@@ -83,12 +83,17 @@ def train_bimodal(
         model = swap(ViT.from_pretrained(vision), Transformer.from_pretrained(lm), lm, **(gats or {}))
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
-        image = maskgit_loss(model(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked, reduction="sum")
-        text = next_token_loss(
-            model.caption_logits(b.targets, b.text, b.text_mask), b.text, b.text_mask, reduction="sum"
-        )
-        image, text = distributed.share(image, b.masked.sum()), distributed.share(text, token_pairs(b.text_mask).sum())
-        return {"loss": maskgit_weight * image + caption_weight * text, "maskgit_loss": image, "caption_loss": text}
+        parts = {}
+        if maskgit_weight:  # a pass weighted 0 is not run (an ablation costs only the other pass)
+            image = maskgit_loss(model(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked, reduction="sum")
+            parts["maskgit_loss"] = distributed.share(image, b.masked.sum())
+        if caption_weight:
+            text = next_token_loss(
+                model.caption_logits(b.targets, b.text, b.text_mask), b.text, b.text_mask, reduction="sum"
+            )
+            parts["caption_loss"] = distributed.share(text, token_pairs(b.text_mask).sum())
+        loss = maskgit_weight * parts.get("maskgit_loss", 0) + caption_weight * parts.get("caption_loss", 0)
+        return {"loss": loss, **parts}
 
     def validate() -> dict[str, float]:
         return {
