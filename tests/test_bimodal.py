@@ -11,7 +11,7 @@ from gats_mm.bimodal import Bimodal, load_model, swap
 from gats_mm.captioning import caption_images, lm_alone, prompt_ids
 from gats_mm.checkpoint import CheckpointError
 from gats_mm.cli import DEFAULT_LM, main
-from gats_mm.evaluate.caption import attribute_f1, exact_rate, read
+from gats_mm.evaluate.caption import attribute_f1, exact_rate, read, shape_word_at, teacher_forced_shape
 from gats_mm.language_model import next_token_loss
 from gats_mm.maskgit import mask_tokens, maskgit_loss
 from gats_mm.text import tokenize
@@ -20,6 +20,7 @@ from gats_mm.vit import CODEBOOK, MASK_CODE, ViT
 from gats_mm.vq import VQTokenizer
 from gats_mm.world.dataset import build
 from gats_mm.world.description import Block, Scene
+from gats_mm.world.splits import split_scene
 
 CAPTIONS = ["An image of a red cube in the center.", "An image of a blue moon at the top left and a green star."]
 
@@ -147,6 +148,31 @@ def test_caption_scoring():
     assert attribute_f1([scene], [None]) == {"color": 0.0, "shape": 0.0, "cell": 0.0}
 
 
+def test_teacher_forced_shape_reads_the_shape_word_position():
+    red, orange = Block("red", "cube", -0.6, 0.6), Block("orange", "star", 0.6, -0.6)
+    text = "An image of a red square in the top left corner and an orange star at the bottom right."
+    assert text[shape_word_at(text, red) :].startswith("square in")
+    assert text[shape_word_at(text, orange) :].startswith("star at")
+    with pytest.raises(ValueError, match="exactly once"):
+        shape_word_at(text, Block("red", "star", 0.0, 0.0))
+
+    class Scorer(Bimodal):  # next-token logits from the caption itself: an oracle, or always "star"
+        def __init__(self, oracle: bool):
+            torch.nn.Module.__init__(self)
+            self.language, self.oracle = "lm", oracle
+
+        def caption_logits(self, image, text, text_mask):
+            nxt = torch.cat([text[:, 1:], text[:, :1]], 1) if self.oracle else torch.full_like(text, star)
+            return torch.nn.functional.one_hot(nxt, 256).float() * 10
+
+    star = int(tokenize(["a star"])[0][0, 2])
+    scenes = [split_scene("test", 0, i, max_blocks=2) for i in range(40)]
+    codes = torch.zeros(40, 256, dtype=torch.long)
+    assert teacher_forced_shape(Scorer(oracle=True), codes, scenes, seed=0) == 1.0
+    no_star = [s for s in scenes if all(b.shape != "star" for b in s.blocks)]
+    assert no_star and teacher_forced_shape(Scorer(oracle=False), codes[: len(no_star)], no_star, seed=0) == 0.0
+
+
 def test_cli_captions_files_and_refuses_a_vit(tmp_path, capsys):
     tiny_bimodal().save_pretrained(tmp_path / "bimodal")
     tiny_vit().save_pretrained(tmp_path / "vit")
@@ -176,5 +202,6 @@ def test_caption_and_cycle_evaluations_report_their_keys(vq):
     keys = {"one_block_exact", "two_block_exact", "attribute_f1", "lm_alone_exact", "heldout_combo_exact", "n"}
     assert keys <= set(result) and result["n"] == 4
     assert 0.0 <= result["attribute_f1"] <= 1.0 and result["lm_alone_caption"].startswith("An image of")
+    assert 0.0 <= result["teacher_forced_shape"] <= 1.0
     cycle = evaluate_cycle(model, vq, n=2, iterations=2)
     assert 0.0 <= cycle["cycle_exact"] <= 1.0 and cycle["n"] == 2

@@ -17,10 +17,12 @@ trained, and the LM alone decodes from ``[BOS]`` too.
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from gats_mm.bimodal import Bimodal
 from gats_mm.captioning import caption_images, lm_alone
@@ -29,8 +31,8 @@ from gats_mm.evaluate.t2i import prompts
 from gats_mm.text import normalise
 from gats_mm.text_to_image import DEFAULT_GUIDANCE, generate_images
 from gats_mm.vq import VQTokenizer
-from gats_mm.world.description import Scene
-from gats_mm.world.language import ParseError, parse
+from gats_mm.world.description import Block, Scene
+from gats_mm.world.language import SHAPE_WORDS, ParseError, article, caption, parse
 from gats_mm.world.scene import render
 from gats_mm.world.splits import has_heldout, split_scene
 
@@ -66,6 +68,50 @@ def attribute_f1(scenes: list[Scene], stated: list[list | None]) -> dict[str, fl
     return scores
 
 
+def shape_word_at(text: str, block: Block) -> int:
+    """Where ``block``'s shape word starts in caption ``text``, which names each block once as
+    "a <colour> <shape word>"."""
+    starts = [
+        m.start(1)
+        for form in SHAPE_WORDS[block.shape]
+        for m in re.finditer(rf"\b{article(block.color)} {block.color} ({form})\b", text)
+    ]
+    if len(starts) != 1:
+        raise ValueError(f"{text!r} does not name the {block.color} {block.shape} exactly once")
+    return starts[0]
+
+
+@torch.inference_mode()
+def teacher_forced_shape(model: Bimodal, codes: torch.Tensor, scenes: list[Scene], seed: int) -> float:
+    """Teacher-forced shape accuracy (module docstring); codes [len(scenes), N]. Each shape word
+    must be one token of the model's tokenizer (ours: the grammar's words are in its vocabulary)."""
+    rng = np.random.default_rng([seed, 2])
+    references = [caption(scene, rng) for scene in scenes]
+
+    def lengths(texts: list[str]) -> list[int]:  # tokens with [BOS], without [EOS]
+        return [int(m.sum()) - 1 for m in model.tokenize(texts)[1]]
+
+    (bos,) = lengths([""])
+    tokens = {}  # shape -> its words' token ids
+    for shape, words in SHAPE_WORDS.items():
+        texts = [f"a {word}" for word in words]
+        if any(n != bos + 2 for n in lengths(texts)):
+            raise ValueError("teacher-forced shape accuracy needs every shape word to be one token")
+        tokens[shape] = model.tokenize(texts)[0][:, bos + 1].to(codes.device)
+    logp = []
+    for start in range(0, len(scenes), 100):
+        text, mask = (t.to(codes.device) for t in model.tokenize(references[start : start + 100]))
+        logp += model.caption_logits(codes[start : start + 100], text, mask).log_softmax(-1).unbind()
+    right = total = 0
+    for scene, text, scores in zip(scenes, references, logp, strict=True):
+        cuts = [text[: shape_word_at(text, block)] for block in scene.blocks]
+        for block, at in zip(scene.blocks, lengths(cuts), strict=True):  # logits at at - 1 predict the word
+            chance = {shape: torch.logsumexp(scores[at - 1, ids], 0) for shape, ids in tokens.items()}
+            right += max(chance, key=chance.get) == block.shape
+            total += 1
+    return right / total
+
+
 def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 0) -> dict:
     """Caption ``n`` held-out renders greedily and score them; see the module docstring."""
     if n < 1:
@@ -73,6 +119,8 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
     scenes = [split_scene("test", seed, i, max_blocks=2) for i in range(n)]
     images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
     stated = [read(c.text) for c in caption_images(model, vq, images)]
+    with torch.inference_mode():
+        codes = vq.encode(torch.from_numpy(images).to(next(model.parameters()).device)).flatten(1)
     alone = lm_alone(model)
     f1 = attribute_f1(scenes, stated)
 
@@ -85,6 +133,7 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
         "two_block_exact": subset(lambda s: len(s.blocks) == 2),
         "attribute_f1": sum(f1.values()) / len(f1),
         "per_attribute_f1": f1,
+        "teacher_forced_shape": teacher_forced_shape(model, codes, scenes, seed),
         "heldout_combo_exact": subset(has_heldout),
         "lm_alone_exact": exact_rate(scenes, [read(alone)] * n),
         "lm_alone_caption": alone,

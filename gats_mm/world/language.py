@@ -73,7 +73,8 @@ def _pick(rng: np.random.Generator, options: tuple[str, ...]) -> str:
     return options[int(rng.integers(len(options)))]
 
 
-def _article(color: str) -> str:
+def article(color: str) -> str:
+    """The indefinite article before a colour word: "an orange", "a red"."""
     return "an" if color[0] in "aeiou" else "a"
 
 
@@ -126,7 +127,7 @@ def caption(scene: Scene, rng: np.random.Generator, template: str | None = None)
     blocks = sorted(scene.blocks, key=_reading_order)
 
     def located(b: Block) -> str:
-        return f"{_article(b.color)} {b.color} {_pick(rng, SHAPE_WORDS[b.shape])}{_region(b.cell, style, rng)}"
+        return f"{article(b.color)} {b.color} {_pick(rng, SHAPE_WORDS[b.shape])}{_region(b.cell, style, rng)}"
 
     if structure == "relation":
         items = []
