@@ -395,16 +395,24 @@ class GATSLayer(nn.Module):
         selected = query.valid & (recency < n_self)
 
         h = u + self.recency[name][recency.clamp(0, n_self - 1)]
-        rows = torch.arange(b, device=x.device)[:, None].expand_as(unit)
         q = self.query(self.ln1(h))
-        q = q.new_zeros(b, unit_steps.shape[1], length, q.shape[-1]).index_put((rows, unit, place), q)
-        attended = self._attend(q, windows)[rows, unit, place] + self._value_bias()
+        units = unit_steps.shape[1]
+        order = torch.arange(x.shape[1], device=x.device)
+        if units * length == x.shape[1] and bool((unit * length + place == order).all()):
+            # the units tile the stream in order (one step of queries, or one query per step): a view
+            attended = self._attend(q.view(b, units, length, -1), windows).flatten(1, 2)
+        else:
+            rows = torch.arange(b, device=x.device)[:, None].expand_as(unit)
+            q = q.new_zeros(b, units, length, q.shape[-1]).index_put((rows, unit, place), q)
+            attended = self._attend(q, windows)[rows, unit, place]
+        attended = attended + self._value_bias()
         # Only selected queries are updated: finish the block and scatter for those alone.
-        picked = selected.nonzero(as_tuple=True)
-        a = h[picked] + self.out(attended[picked])  # [M, d]
+        every = bool(selected.all())
+        picked = (slice(None),) if every else selected.nonzero(as_tuple=True)
+        a = h[picked] + self.out(attended[picked])  # [M, d], or [B, T, d] when every query is selected
         z = a + self.mlp(self.ln2(a))
         update = torch.sigmoid(self.gate[name](self.gate_norm[name](z))) * self.readout[name](z)
-        return x.index_put(picked, x[picked] + update)
+        return x + update if every else x.index_put(picked, x[picked] + update)
 
 
 @dataclass(frozen=True)
