@@ -460,7 +460,8 @@ class Window:
             return q @ k.transpose(-1, -2)
         k, k_slot = self._split(0)
         dense = (q.flatten(2, 3) @ k.transpose(-1, -2)).unflatten(2, q.shape[2:4])  # [B, H, U, L, S]
-        return self._scale() * (dense.gather(-1, self._at(q.shape)) + q @ k_slot.transpose(-1, -2))
+        # einsum, not a broadcast matmul: that one's backward would sum a [B, U]-fold copy of k_slot's gradient
+        return self._scale() * (dense.gather(-1, self._at(q.shape)) + torch.einsum("bhulc,hnc->bhuln", q, k_slot))
 
     def values(self, w: Tensor) -> Tensor:
         """Attention weights w [B, H, U, L, n] -> weighted values [B, H, U, L, c]."""
@@ -471,13 +472,13 @@ class Window:
         w = w * self._scale()
         s = self.src.kv.shape[1]
         dense = w.new_zeros(*w.shape[:-1], s).scatter_add(-1, self._at(w.shape), w)  # a window holds a token once
-        return (dense.flatten(2, 3) @ v).unflatten(2, w.shape[2:4]) + w @ v_slot
+        return (dense.flatten(2, 3) @ v).unflatten(2, w.shape[2:4]) + torch.einsum("bhuln,hnc->bhulc", w, v_slot)
 
     def _split(self, which: int) -> tuple[Tensor, Tensor]:
-        """Keys (0) or values (1) of the source's tokens [B, H, S, c] and of the slots [H, 1, n, c]."""
+        """Keys (0) or values (1) of the source's tokens [B, H, S, c] and of the slots [H, n, c]."""
         tokens = rearrange(self.src.kv, "b s (two h c) -> two b h s c", two=2, h=self.heads)[which]
         slots = rearrange(self.src.slot, "n (two h c) -> two h n c", two=2, h=self.heads)[which]
-        return tokens, slots[:, None]
+        return tokens, slots
 
     def _scale(self) -> Tensor:
         return rearrange(self.scale, "b u n -> b 1 u 1 n")
