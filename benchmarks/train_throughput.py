@@ -5,9 +5,10 @@ Each stage takes the shipped (tiny) sizes and the batch its recipe uses, on rand
 recipe's shapes: ``lm`` (64 texts of 48 tokens), ``vq`` (32 images), ``vit`` (32 captions of 40
 tokens and 256 masked codes; the LM frozen), ``bimodal`` (the same batch through both passes).
 FLOPs of a step (forward, backward, Adam) are counted by ``torch.utils.flop_counter`` (matmuls
-and attention); the machine's peak is the best of a few float32 matmuls of the largest square
-size that fits the stage's widths (default 1024). Median of ``--repeats`` timed steps after a
-warm-up.
+and attention). The machine's rate is that of a float32 square matmul (side ``--matmul``,
+default 1024), timed right after each of the ``--repeats`` timed steps (after a warm-up), so that
+a shared machine's changing speed meets both alike: the share is the median over the repeats of
+(the step's FLOP/s / the matmul's just after it). The best matmul of the run is printed too.
 """
 
 from __future__ import annotations
@@ -75,36 +76,45 @@ def step_fn(model: torch.nn.Module, loss: Callable[[], torch.Tensor]) -> Callabl
     return step
 
 
-def matmul_flops(device: str, n: int, repeats: int) -> float:
+def matmul_flops(device: str, n: int) -> Callable[[], float]:
+    """A function timing one float32 n x n matmul, returning its FLOP/s."""
     a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
     a @ b
-    return max(2 * n**3 / (time_ms(lambda: a @ b, device) / 1000) for _ in range(repeats))
+    return lambda: 2 * n**3 / (time_ms(lambda: a @ b, device) / 1000)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--matmul", type=int, default=1024, help="side of the peak-measuring matmul")
+    parser.add_argument("--matmul", type=int, default=1024, help="side of the rate-measuring matmul")
     args = parser.parse_args()
     torch.manual_seed(0)
-    peak = matmul_flops(args.device, args.matmul, args.repeats)
-    rows = []
+    matmul = matmul_flops(args.device, args.matmul)
+    rows, rates = [], []
     for name, (model, loss) in stages(args.device).items():
         step = step_fn(model, loss)
         step()  # warm-up (Adam's state, allocator)
         with FlopCounterMode(display=False) as counter:
             step()
         flops = counter.get_total_flops()
-        ms = statistics.median(time_ms(step, args.device) for _ in range(args.repeats))
-        rows.append((name, flops, ms, flops / (ms / 1000)))
+        times, shares = [], []
+        for _ in range(args.repeats):
+            times.append(time_ms(step, args.device))
+            rates.append(matmul())
+            shares.append(flops / (times[-1] / 1000) / rates[-1])
+        ms = statistics.median(times)
+        rows.append((name, flops, ms, flops / (ms / 1000), statistics.median(shares)))
     print(f"Training throughput, device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}")
-    print(f"peak: float32 matmul {args.matmul}^3, best of {args.repeats}: {peak / 1e9:.1f} GFLOP/s")
+    print(
+        f"float32 matmul {args.matmul}^3 after each step: median {statistics.median(rates) / 1e9:.1f}, "
+        f"best {max(rates) / 1e9:.1f} GFLOP/s"
+    )
     print()
-    print("| stage | GFLOP a step | ms a step | achieved GFLOP/s | of the matmul peak |")
-    print("|---|---:|---:|---:|---:|")
-    for name, flops, ms, rate in rows:
-        print(f"| {name} | {flops / 1e9:.2f} | {ms:.0f} | {rate / 1e9:.1f} | {rate / peak:.0%} |")
+    print("| stage | GFLOP a step | ms a step | achieved GFLOP/s | of the matmul after each | of the best matmul |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, flops, ms, rate, share in rows:
+        print(f"| {name} | {flops / 1e9:.2f} | {ms:.0f} | {rate / 1e9:.1f} | {share:.0%} | {rate / max(rates):.0%} |")
 
 
 if __name__ == "__main__":

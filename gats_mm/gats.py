@@ -394,7 +394,7 @@ class GATSLayer(nn.Module):
         recency = window_ends(src.steps, src.valid, query.steps)[0] - 1 - rank
         selected = query.valid & (recency < n_self)
 
-        h = u + self.recency[name][recency.clamp(0, n_self - 1)]
+        h = u + F.embedding(recency.clamp(0, n_self - 1), self.recency[name])  # its backward: ~6x an index's
         q = self.query(self.ln1(h))
         units = unit_steps.shape[1]
         order = torch.arange(x.shape[1], device=x.device)

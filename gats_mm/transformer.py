@@ -31,12 +31,13 @@ KV = tuple[Tensor, Tensor]
 class AttentionContext:
     """Everything a block needs to attend: rotary phases of the queries and which keys they see.
 
-    cos, sin: [B, 1, T_q, head_width / 2]; allowed: [B, 1, T_q, T_k] bool.
+    cos, sin: [B, 1, T_q, head_width / 2]; allowed: [B, 1, T_q, T_k] bool, or None when every
+    query sees every key (attention then runs unmasked, which is faster).
     """
 
     cos: Tensor
     sin: Tensor
-    allowed: Tensor
+    allowed: Tensor | None
 
 
 def rotary(positions: Tensor, head_width: int, base: float = 10000.0) -> tuple[Tensor, Tensor]:
@@ -196,7 +197,8 @@ class Transformer(nn.Module):
     def attention_context(self, queries: StreamLayout, keys: StreamLayout) -> AttentionContext:
         """Rotary phases of ``queries`` and the block-causal mask from them to ``keys``."""
         cos, sin = rotary(queries.position, self.width // self.heads)
-        return AttentionContext(cos, sin, block_causal(queries, keys, self.context))
+        allowed = block_causal(queries, keys, self.context)
+        return AttentionContext(cos, sin, None if bool(allowed.all()) else allowed)
 
     def forward(self, inputs: Tensor, steps: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
         """The model alone: inputs [B, T] or [B, T, D], steps [T] or [B, T] (default: one per
