@@ -35,10 +35,20 @@ def prompt_ids(prompt: str = PROMPT) -> list[int]:
 
 
 @torch.inference_mode()
-def caption_images(
+def encode_images(vq: VQTokenizer, images: np.ndarray, device: torch.device, batch_size: int = 100) -> torch.Tensor:
+    """VQ codes [B, N] on ``device`` of uint8 images [B, H, W, 3] (the tokenizer's size)."""
+    return torch.cat(
+        [
+            vq.encode(torch.from_numpy(images[start : start + batch_size]).to(device)).flatten(1)
+            for start in range(0, len(images), batch_size)
+        ]
+    )
+
+
+@torch.inference_mode()
+def caption_codes(
     model: Bimodal,
-    vq: VQTokenizer,
-    images: np.ndarray,
+    codes: torch.Tensor,
     prompt: str = PROMPT,
     max_tokens: int = 64,
     temperature: float = 0.0,
@@ -46,17 +56,22 @@ def caption_images(
     seed: int = 0,
     batch_size: int = 100,
 ) -> list[CaptionResult]:
-    """Captions of uint8 images [B, H, W, 3] (the VQ tokenizer's size); greedy by default."""
-    device = next(model.parameters()).device
-    generator = torch.Generator(device=device).manual_seed(seed)
+    """Captions of images given as VQ codes [B, N] (on the model's device); greedy by default."""
+    generator = torch.Generator(device=codes.device).manual_seed(seed)
     tokenizer = load_tokenizer()
     results = []
-    for start in range(0, len(images), batch_size):
-        codes = vq.encode(torch.from_numpy(images[start : start + batch_size]).to(device)).flatten(1)
-        for c in model.caption(codes, prompt_ids(prompt), max_tokens, temperature, top_k, generator):
+    for start in range(0, len(codes), batch_size):
+        batch = codes[start : start + batch_size]
+        for c in model.caption(batch, prompt_ids(prompt), max_tokens, temperature, top_k, generator):
             words = [tokenizer.id_to_token(i) for i in c.ids]
             results.append(CaptionResult(f"{prompt} {decode(tokenizer, c.ids)}".strip(), words, c.log_probs))
     return results
+
+
+def caption_images(model: Bimodal, vq: VQTokenizer, images: np.ndarray, **options) -> list[CaptionResult]:
+    """Captions of uint8 images [B, H, W, 3] (the VQ tokenizer's size): :func:`caption_codes`
+    (whose keyword ``options`` it takes) of their codes."""
+    return caption_codes(model, encode_images(vq, images, next(model.parameters()).device), **options)
 
 
 @torch.inference_mode()

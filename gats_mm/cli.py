@@ -398,9 +398,8 @@ def _run(args: argparse.Namespace) -> dict | None:
             raise ValueError("--max-tokens must be >= 1")
         model, vq = _load(args, captions=True)
         images = np.stack([load_image(path, vq.config.image_size) for path in args.images])
-        results = caption_images(
-            model, vq, images, "An image of", args.max_tokens, args.temperature, args.top_k, args.seed
-        )
+        options = dict(max_tokens=args.max_tokens, temperature=args.temperature, top_k=args.top_k, seed=args.seed)
+        results = caption_images(model, vq, images, **options)
         for path, result in zip(args.images, results, strict=True):
             if args.json:
                 print(json.dumps({"image": str(path), **asdict(result)}))

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from gats_mm.bimodal import Bimodal
-from gats_mm.captioning import caption_images, lm_alone
+from gats_mm.captioning import caption_codes, caption_images, encode_images, lm_alone
 from gats_mm.data import load
 from gats_mm.evaluate.t2i import prompts
 from gats_mm.text import normalise
@@ -94,10 +94,10 @@ def teacher_forced_shape(model: Bimodal, codes: torch.Tensor, scenes: list[Scene
     (bos,) = lengths([""])
     tokens = {}  # shape -> its words' token ids
     for shape, words in SHAPE_WORDS.items():
-        texts = [f"a {word}" for word in words]
-        if any(n != bos + 2 for n in lengths(texts)):
+        ids, mask = model.tokenize([f"a {word}" for word in words])
+        if bool((mask.sum(1) != bos + 3).any()):  # [BOS] "a" word [EOS]
             raise ValueError("teacher-forced shape accuracy needs every shape word to be one token")
-        tokens[shape] = model.tokenize(texts)[0][:, bos + 1].to(codes.device)
+        tokens[shape] = ids[:, bos + 1].to(codes.device)
     logp = []
     for start in range(0, len(scenes), 100):
         text, mask = (t.to(codes.device) for t in model.tokenize(references[start : start + 100]))
@@ -118,9 +118,8 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
         raise ValueError("--n must be >= 1")
     scenes = [split_scene("test", seed, i, max_blocks=2) for i in range(n)]
     images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
-    stated = [read(c.text) for c in caption_images(model, vq, images)]
-    with torch.inference_mode():
-        codes = vq.encode(torch.from_numpy(images).to(next(model.parameters()).device)).flatten(1)
+    codes = encode_images(vq, images, next(model.parameters()).device)
+    stated = [read(c.text) for c in caption_codes(model, codes)]
     alone = lm_alone(model)
     f1 = attribute_f1(scenes, stated)
 
