@@ -160,6 +160,21 @@ def test_reset_options():
     env.close()
 
 
+def test_episode_is_what_reset_starts():
+    env = TableEnv(split="val")
+    for seed, options in ((5, None), (5, {"family": "block2block"}), (2, {"instruction": "push the blue moon left"})):
+        instr, scene, family, start = env.episode(seed, options)
+        _, info = env.reset(seed=seed, options=options)
+        assert (instr.text, instr.goal, scene, family) == (
+            info["instruction"],
+            info["goal"],
+            info["start_scene"],
+            info["family"],
+        )
+        assert np.allclose(start, info["effector"], atol=1e-6)
+    env.close()
+
+
 @pytest.mark.parametrize("family", FAMILIES)
 def test_expert_solves_seeded_episodes(family):
     env = TableEnv(split="val")

@@ -112,6 +112,26 @@ class TableEnv:
         ``options={"instruction": text}`` gives the episode a user's instruction instead (see the
         module docstring); its family is the one the grammar reads."""
         seed = int(self._seeds.integers(2**31)) if seed is None else int(seed)
+        instr, scene, family, start = self.episode(seed, options)
+        self.world.set_scene(scene)
+        self.world.place_effector(*start)
+        self.target = start
+        self._info = {
+            "instruction": instr.text,
+            "goal": instr.goal,
+            "family": family,
+            "scene": scene,
+            "start_scene": scene,
+            "effector": self.world.effector(),
+            "success": False,
+            "seed": seed,
+            "step": 0,
+        }
+        return self._observe(), dict(self._info)
+
+    def episode(self, seed: int, options: dict | None = None) -> tuple[Instruction, Scene, str, np.ndarray]:
+        """What :meth:`reset` with ``seed`` and ``options`` starts, without touching the
+        simulator: the instruction, the start scene, the family and the effector's start (x, y)."""
         options = options or {}
         rng = episode_rng(self.split, seed)
         if "instruction" in options:
@@ -129,22 +149,7 @@ class TableEnv:
         while True:
             start = rng.uniform(EFFECTOR_RADIUS - 1, 1 - EFFECTOR_RADIUS, size=2)  # wholly in view
             if np.linalg.norm(centres - start, axis=1).min() >= START_CLEARANCE:
-                break
-        self.world.set_scene(scene)
-        self.world.place_effector(*start)
-        self.target = start
-        self._info = {
-            "instruction": instr.text,
-            "goal": instr.goal,
-            "family": family,
-            "scene": scene,
-            "start_scene": scene,
-            "effector": self.world.effector(),
-            "success": False,
-            "seed": seed,
-            "step": 0,
-        }
-        return self._observe(), dict(self._info)
+                return instr, scene, family, start
 
     @property
     def _combos(self) -> list[tuple[str, str]]:
