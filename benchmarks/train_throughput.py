@@ -18,7 +18,7 @@ import statistics
 from collections.abc import Callable
 
 import torch
-from timing import time_ms
+from timing import processor, time_ms
 from torch.utils.flop_counter import FlopCounterMode
 
 from gats_mm.bimodal import swap
@@ -105,7 +105,10 @@ def main() -> None:
             shares.append(flops / (times[-1] / 1000) / rates[-1])
         ms = statistics.median(times)
         rows.append((name, flops, ms, flops / (ms / 1000), statistics.median(shares)))
-    print(f"Training throughput, device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(
+        f"Training throughput, device {args.device} ({processor(args.device)}), torch {torch.__version__}, "
+        f"threads {torch.get_num_threads()}"
+    )
     print(
         f"float32 matmul {args.matmul}^3 after each step: median {statistics.median(rates) / 1e9:.1f}, "
         f"best {max(rates) / 1e9:.1f} GFLOP/s"
