@@ -9,10 +9,13 @@ from PIL import Image
 
 from gats_mm.agent.actions import BINS
 from gats_mm.agent.demos import Demos, record
+from gats_mm.agent.evaluate import evaluate_agent
 from gats_mm.agent.policy import Agent, action_model, agent_gats
 from gats_mm.cli import main
+from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.agent import Episodes, build_agent, train_agent, validation
 from gats_mm.transformer import Transformer
+from gats_mm.vq import VQTokenizer
 from gats_mm.world.language import FAMILIES
 
 
@@ -166,6 +169,30 @@ def test_the_checkpoint_round_trip_is_exact(demos, trained):
     assert loaded.proprioception is not None
     assert loaded.gats.modalities["top"].grid == loaded.vision.config["patch_grid"]  # the cameras' recency grid
     assert not any(p.requires_grad for p in loaded.vision.parameters())
+
+
+def test_init_continues_from_a_checkpoint_with_its_configuration(demos, trained, tmp_path):
+    agent, out, _ = trained
+    # no model flags given: the checkpoint's small sizes, not the defaults, are what continues
+    continued = train_agent(demos, tmp_path / "next", steps=1, batch_size=2, window=2, lr=1e-9, warmup=1,
+                            val_episodes=1, log=tmp_path / "log.jsonl", progress=False, init=out)  # fmt: skip
+    assert continued.actor.width == SMALL["actor"]["width"] and continued.gats.config == agent.gats.config
+    for (name, before), after in zip(agent.named_parameters(), continued.parameters(), strict=True):
+        assert torch.allclose(before, after, atol=1e-6), name
+    old = tmp_path / "old"
+    shutil.copytree(demos, old)
+    for f in old.glob("effector-*.npy"):
+        f.unlink()
+    with pytest.raises(ValueError, match="reads the effector's position"):
+        train_agent(old, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", progress=False, init=out)
+
+
+def test_evaluation_on_scenes_of_fewer_blocks(trained):
+    agent, _, _ = trained
+    vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    family = ("block2absolutelocation",)
+    result = evaluate_agent(agent, vq, episodes_per_family=1, batch_size=1, families=family, progress=False, blocks=2)
+    assert result["blocks"] == 2 and result["expert_mean_success"] == 1.0
 
 
 def test_cli_evaluates_and_rolls_out_a_trained_agent(trained, tmp_path):

@@ -48,6 +48,13 @@ def add_train_parser(train) -> None:
         default="lm",
         help="frozen instruction encoder: the ViT's LM, or MiniLM from its wheel (needs gats-mm[hf]; default lm)",
     )
+    stage.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="start from this agent checkpoint's trained weights (a curriculum's earlier stage; "
+        "its configuration replaces the model flags)",
+    )
     stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
     log = Path("runs/agent/log.jsonl")
     stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
@@ -78,6 +85,7 @@ def add_agent_parser(commands) -> None:
     evaluate.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5; 0: none)")
     evaluate.add_argument("--seed", type=int, default=0, help="seed of the held-out episodes (default 0)")
     evaluate.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
+    evaluate.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
     evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
     evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     evaluate.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
@@ -119,6 +127,7 @@ def run(args: argparse.Namespace) -> dict | None:
             log=args.log,
             resume=args.resume,
             language=args.language,
+            init=args.init,
         )
         print(f"agent saved in {args.out}; log in {args.log}")
         return None
@@ -136,7 +145,14 @@ def run(args: argparse.Namespace) -> dict | None:
         from gats_mm.agent.evaluate import evaluate_agent
 
         return evaluate_agent(
-            agent, vq, args.episodes_per_family, args.guidance, args.seed, args.batch_size, expert=not args.no_expert
+            agent,
+            vq,
+            args.episodes_per_family,
+            args.guidance,
+            args.seed,
+            args.batch_size,
+            expert=not args.no_expert,
+            blocks=args.blocks,
         )
     from gats_mm.agent.rollout import save_rollout
 

@@ -87,17 +87,19 @@ def evaluate_agent(
     expert: bool = True,
     families: Sequence[str] | None = None,
     progress: bool = True,
+    blocks: int = 4,
 ) -> dict:
     """Success per family and its mean for ``agent`` (and the expert on the same episodes).
 
     Returns the issue's keys: ``mean_success``, ``per_family``, ``episodes``,
     ``expert_mean_success`` (None without ``expert``), with ``guidance``, ``seed``, ``split``,
-    ``mean_steps`` and ``expert_per_family``.
+    ``mean_steps``, ``blocks`` (per scene) and ``expert_per_family``.
     """
     if episodes_per_family < 1 or batch_size < 1:
         raise ValueError("--episodes-per-family and --batch-size must be >= 1")
     agent.eval()
-    envs = [TableEnv(cameras=agent.cameras, split=EVAL_SPLIT) for _ in range(min(batch_size, episodes_per_family))]
+    count = min(batch_size, episodes_per_family)
+    envs = [TableEnv(blocks=blocks, cameras=agent.cameras, split=EVAL_SPLIT) for _ in range(count)]
     families = tuple(families or envs[0].families)
     per_family, expert_per_family, steps = {}, {}, []
     bar = tqdm(total=len(families) * episodes_per_family, unit="episode", disable=not progress)
@@ -128,6 +130,7 @@ def evaluate_agent(
         "guidance": guidance,
         "seed": seed,
         "split": EVAL_SPLIT,
+        "blocks": blocks,
         "mean_steps": float(np.mean(steps)),
     }
 

@@ -186,12 +186,16 @@ def train_agent(
     progress: bool = True,
     language: str = "lm",
     proprioception: bool = True,
+    init: str | Path | None = None,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
     action models see (the paper's 4); ``language``: the frozen instruction encoder, the ViT's
     LM or MiniLM (:data:`gats_mm.languages.LANGUAGES`); ``proprioception``: the action model reads
-    the effector's position (which the demonstrations must hold)."""
+    the effector's position (which the demonstrations must hold); ``init``: an agent checkpoint to
+    start from (a curriculum's earlier stage, e.g. trained on scenes of fewer blocks), whose
+    configuration then replaces ``vit``, ``steer_vision``, ``context``, ``actor``, ``gats``,
+    ``language`` and ``proprioception``."""
     if steps < 1 or batch_size < 1 or window < 1:
         raise ValueError("--steps, --batch-size and --window must be >= 1")
     if not 0 <= instruction_drop <= 1:
@@ -206,7 +210,7 @@ def train_agent(
     unknown = set(cameras) - set(recorded.cameras)
     if unknown:
         raise ValueError(f"{demos} holds no frames of cameras {sorted(unknown)}; it has {list(recorded.cameras)}")
-    if proprioception and recorded.effector is None:
+    if init is None and proprioception and recorded.effector is None:
         raise ValueError(f"{demos} holds no effector positions (recorded by an older version); record it again "
                          "or train without proprioception")  # fmt: skip
     good = [e for e in recorded.episodes if e["success"]]
@@ -214,8 +218,15 @@ def train_agent(
         raise ValueError(f"{demos}: {len(good)} successful episodes, need more than --val-episodes {val_episodes}")
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
-                        proprioception=proprioception)  # fmt: skip
+    if init is None:
+        agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
+                            proprioception=proprioception)  # fmt: skip
+    else:
+        agent = Agent.from_pretrained(init).train()
+        if agent.cameras != cameras:
+            raise ValueError(f"{init} reads cameras {list(agent.cameras)}; training on {list(cameras)}")
+        if agent.proprioception is not None and recorded.effector is None:
+            raise ValueError(f"{init} reads the effector's position, which {demos} does not hold")
     train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window, agent.tokenize)
     held = good[len(good) - val_episodes :]
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
