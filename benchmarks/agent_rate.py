@@ -1,9 +1,10 @@
 """The agent in real time (paper section 4.2): control steps per second through a session, and
 latency early vs late in an episode.
 
-The agent is the shipped one's shape (``gats_mm.train.agent.build_agent`` on the shipped ViT:
-the tiny LM and vision model, an action model of width 64 and depth 4, a 2-layer GATS of width
-64), freshly initialised: cost does not depend on the trained weights. Per control step a
+The agent is the shipped one's widths and depths (``gats_mm.train.agent.build_agent`` on the
+shipped ViT: the tiny LM and vision model, an action model of width 64 and depth 4, a 2-layer
+GATS of width 64) with a frame context of ``--context`` (the paper's 4 by default; the shipped
+agent's is 1), freshly initialised: cost does not depend on the trained weights. Per control step a
 rollout feeds one frame (256 VQ codes) per camera, the effector's position and 8 action tokens,
 with the instruction cached; classifier-free guidance (λ = 0.5) doubles the batch. Rendering is excluded; the VQ
 encoding of the frame is timed separately (a camera frame must be encoded every step).
@@ -31,14 +32,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=220)
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--guidance", type=float, nargs="+", default=[0.5, 0.0])
+    parser.add_argument("--context", type=int, default=4, help="frames the vision and action models see")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
     if args.steps < 210:
         parser.error("--steps must be >= 210 (the step-200 window)")
     torch.manual_seed(0)
-    agent = build_agent().to(args.device).eval()
+    agent = build_agent(context=args.context).to(args.device).eval()
     vq = VQTokenizer.from_pretrained().to(args.device)
-    print(f"device {args.device}, torch threads {torch.get_num_threads()}")
+    print(f"device {args.device}, torch threads {torch.get_num_threads()}, context {args.context}")
     print("| batch | λ | steps/s | ms @ step 5 | ms @ step 200 | ratio | VQ encode ms | cache (keys) |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for batch in args.batch:
