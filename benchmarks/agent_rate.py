@@ -21,7 +21,7 @@ import functools
 import statistics
 
 import torch
-from timing import time_ms
+from timing import processor, time_ms
 
 from gats_mm.train.agent import build_agent
 from gats_mm.vq import VQTokenizer
@@ -40,7 +40,8 @@ def main() -> None:
     torch.manual_seed(0)
     agent = build_agent(context=args.context).to(args.device).eval()
     vq = VQTokenizer.from_pretrained().to(args.device)
-    print(f"device {args.device}, torch threads {torch.get_num_threads()}, context {args.context}")
+    threads = torch.get_num_threads()
+    print(f"device {args.device} ({processor(args.device)}), torch threads {threads}, context {args.context}")
     print("| batch | λ | steps/s | ms @ step 5 | ms @ step 200 | ratio | VQ encode ms | cache (keys) |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for batch in args.batch:
