@@ -10,6 +10,7 @@ one) and, per GATS layer and modality, the last N_m gatherable activations.
 from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
+from dataclasses import fields, replace
 
 import torch
 from torch import Tensor, nn
@@ -98,12 +99,17 @@ class Composite(nn.Module):
         return self.interleave(inputs, layouts, contexts, drop, outputs=outputs)[0]
 
     def session(
-        self, batch_size: int, drop: Mapping[str, Tensor] | None = None, outputs: Collection[str] | None = None
+        self,
+        batch_size: int,
+        drop: Mapping[str, Tensor] | None = None,
+        outputs: Collection[str] | None = None,
+        copies: int = 1,
     ) -> Session:
         """A streaming session for ``batch_size`` samples; ``drop`` ({name: [B] bool}) and
         ``outputs`` (the streams whose final hidden states are wanted) hold for the whole session
-        (e.g. the unconditional half of a classifier-free-guidance batch)."""
-        return Session(self, batch_size, drop, outputs)
+        (e.g. the unconditional half of a classifier-free-guidance batch); ``copies``: see
+        :class:`Session`."""
+        return Session(self, batch_size, drop, outputs, copies)
 
     def interleave(
         self,
@@ -114,6 +120,7 @@ class Composite(nn.Module):
         past: Mapping[str, list[KV]] | None = None,
         memory: Sequence[Mapping[str, Memory]] | None = None,
         outputs: Collection[str] | None = None,
+        copies: int = 1,
     ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory] | None]]:
         """Run new tokens of the given streams through components and GATS, block by block.
 
@@ -121,12 +128,18 @@ class Composite(nn.Module):
         layer's gatherable tokens; both None for a parallel forward. A stream left out of
         ``outputs`` (default: every stream is in) stops after the block its last GATS layer
         reads: the blocks above would feed nothing (an agent's vision model only informs GATS).
+        ``copies`` > 1 says the batch is that many copies of its first B / copies samples, which
+        only GATS can tell apart (by ``drop``): the blocks below each stream's first GATS layer
+        then run on the first copy alone, and their keys and values, cached and returned, are the
+        first copy's.
+
         Returns the final hidden states of the ``outputs`` streams, the keys and values to cache,
         and the GATS memory to keep (None per layer for a parallel forward).
         """
-        xs = {m: self.components[m].embed(x, layouts[m]) for m, x in inputs.items()}
-        done = dict.fromkeys(xs, 0)
-        kv: dict[str, list[KV]] = {m: [] for m in xs}
+        xs, kv, done = {}, {}, {}
+        for m, x in inputs.items():
+            xs[m], kv[m] = self._below_gats(m, x, layouts[m], contexts[m], past.get(m) if past else None, copies)
+            done[m] = self.positions[m][0]
 
         def advance(m: str, upto: int) -> None:
             for block in range(done[m], upto):
@@ -150,6 +163,21 @@ class Composite(nn.Module):
                 final[m] = self.components[m].norm(xs[m]).masked_fill(~layouts[m].valid[..., None], 0.0)
         return final, kv, next_memory
 
+    def _below_gats(
+        self, m: str, x: Tensor, layout: StreamLayout, context: AttentionContext, past: list[KV] | None, copies: int
+    ) -> tuple[Tensor, list[KV]]:
+        """Stream m's new tokens x through its embedding and the blocks below its first GATS
+        layer, on the first of ``copies`` equal copies of the batch (see :meth:`interleave`).
+        Returns the activations [B, T_m, D_m] and those blocks' keys and values [B / copies, ...]."""
+        n = x.shape[0] // copies
+        component = self.components[m]
+        h = component.embed(x[:n], _first(layout, n))
+        context, kv = _first(context, n), []
+        for block in range(self.positions[m][0]):
+            h, kv_block = component.blocks[block](h, context, None if past is None else past[block])
+            kv.append(kv_block)
+        return (h if copies == 1 else h.repeat(copies, 1, 1)), kv
+
 
 class Session:
     """Streaming inference over a :class:`Composite`: feed steps as they arrive.
@@ -162,6 +190,12 @@ class Session:
     context of C steps keeps only its last C steps, and GATS keeps N_m tokens per modality, so
     per-step cost does not grow with the episode when every component has a context.
     Run it under ``torch.inference_mode()`` unless you need gradients.
+
+    ``copies`` > 1 declares the batch to be that many copies of its first B / copies samples,
+    told apart only by ``drop`` (classifier-free guidance: the same inputs with the condition
+    kept and dropped). Every call must then feed equal copies (checked); the blocks below each
+    stream's first GATS layer run once per copy group, not per row (see
+    :meth:`Composite.interleave`), and the results are those of running every row.
     """
 
     def __init__(
@@ -170,10 +204,13 @@ class Session:
         batch_size: int,
         drop: Mapping[str, Tensor] | None = None,
         outputs: Collection[str] | None = None,
+        copies: int = 1,
     ):
+        if copies < 1 or batch_size % copies:
+            raise ValueError(f"copies must be >= 1 and divide the batch size {batch_size}, got {copies}")
         self.model = model
         self.outputs = outputs
-        self.batch_size = batch_size
+        self.batch_size, self.copies = batch_size, copies
         self.device = next(model.parameters()).device
         self.drop = {m: torch.as_tensor(d, device=self.device).bool() for m, d in (drop or {}).items()}
         unknown = set(self.drop) - set(model.components)
@@ -209,6 +246,7 @@ class Session:
             s = torch.full((x.shape[1],), step, dtype=torch.long) if step is not None else steps.get(m)
             if s is None:
                 raise ValueError(f"{m}: no steps given")
+            self._check_copies(m, x, s, mask.get(m))
             lay = StreamLayout.build(
                 self.batch_size, x.shape[1], s, mask.get(m), after=self.tails[m], device=self.device, name=m
             )
@@ -219,7 +257,7 @@ class Session:
             keys[m] = self.keys[m].cat(lay) if m in self.keys else lay
             contexts[m] = self.model.components[m].attention_context(lay, keys[m])
         out, kv, memory = self.model.interleave(
-            inputs, layouts, contexts, self.drop, self.kv, self.memory, self.outputs
+            inputs, layouts, contexts, self.drop, self.kv, self.memory, self.outputs, self.copies
         )
         if commit:
             for m, lay in layouts.items():
@@ -232,6 +270,20 @@ class Session:
             if fed.numel():
                 self.last_step = int(fed.max())
         return out
+
+    def _check_copies(self, m: str, x: Tensor, steps: Tensor, mask: Tensor | None) -> None:
+        """Raise unless stream m's inputs, steps ([T] or [B, T]) and mask are equal copies."""
+        if self.copies == 1:
+            return
+        for name, t in (("inputs", x), ("steps", steps), ("mask", mask)):
+            if (
+                t is not None
+                and t.dim() >= 2
+                and not bool((t.unflatten(0, (self.copies, -1)) == t[: len(t) // self.copies]).all())
+            ):
+                raise ValueError(
+                    f"{m}: this session holds {self.copies} equal copies of a batch, but the {name} differ"
+                )
 
     def _still_visible(self, m: str, keys: StreamLayout) -> Tensor:
         """[S] bool: cached key columns a future query of stream m may still attend to."""
@@ -253,6 +305,15 @@ def _positions(spec: str | Mapping[str, Sequence[int]], name: str, k: int, depth
     if len(positions) != k or any(not 0 <= p <= depth for p in positions) or positions != sorted(positions):
         raise ValueError(f"{name}: placement {positions} must be {k} non-decreasing block indices in [0, {depth}]")
     return positions
+
+
+def _first(rows: StreamLayout | AttentionContext, n: int) -> StreamLayout | AttentionContext:
+    """The first n samples of a layout or attention context (every field is batch-first)."""
+    if all(f is None or f.shape[0] == n for f in (getattr(rows, k.name) for k in fields(rows))):
+        return rows
+    return replace(
+        rows, **{k.name: getattr(rows, k.name)[:n] for k in fields(rows) if getattr(rows, k.name) is not None}
+    )
 
 
 def _batch_size(inputs: Mapping[str, Tensor], components: Mapping[str, nn.Module]) -> int:

@@ -129,6 +129,8 @@ class Memory:
         when it holds no more than ``n`` tokens at all."""
         if self.valid.shape[1] <= n:
             return self
+        if bool(self.valid[:, -n:].all()):  # the newest n columns are all valid: they are the last n
+            return Memory(*(field[:, -n:] for field in self.tokens()), self.slot)
         b = self.valid.shape[0]
         from_end = torch.flip(torch.cumsum(torch.flip(self.valid.long(), [1]), dim=1), [1])  # 1 = newest
         rows, cols = (self.valid & (from_end <= n)).nonzero(as_tuple=True)

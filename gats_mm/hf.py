@@ -25,6 +25,7 @@ freezes it, and :meth:`HFComponent.train` never switches dropout on.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -41,12 +42,12 @@ except ImportError as error:  # pragma: no cover - the message is the point
     raise ImportError('gats_mm.hf needs HuggingFace transformers: pip install "gats-mm[hf]"') from error
 
 
+@dataclass(frozen=True)
 class _Context:
     """What a wrapped block needs to attend: allowed [B, 1, T_q, T_k] bool (no rotary phases,
     the models carry absolute positions in their embeddings)."""
 
-    def __init__(self, allowed: Tensor):
-        self.allowed = allowed
+    allowed: Tensor
 
 
 def _attend(q: Tensor, k: Tensor, v: Tensor, ctx: _Context, past: KV | None, heads: int) -> tuple[Tensor, KV]:

@@ -178,8 +178,8 @@ class ViT(ReadsText, nn.Module):
         drop = torch.zeros(rows, dtype=torch.bool, device=text.device)
         drop[b:] = guided
         drop[:] |= unconditional
-        session = self.model.session(rows, drop={TEXT: drop}, outputs=(IMAGE,))
         repeat = 2 if guided else 1
+        session = self.model.session(rows, drop={TEXT: drop}, outputs=(IMAGE,), copies=repeat)
         session.step(
             {TEXT: text.repeat(repeat, 1)},
             steps={TEXT: self.text_steps(length, text.device)},

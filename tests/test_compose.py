@@ -289,6 +289,36 @@ def test_per_sample_drop_equals_running_without_that_modality():
     assert (streamed["image"] - out["image"][:, :4]).abs().max() <= 1e-5
 
 
+def test_a_session_of_copies_equals_running_every_row():
+    """Classifier-free guidance's batch: two copies, the second with the text dropped. With
+    ``copies=2`` the blocks below GATS run on one copy, cached keys included (image context 2)."""
+    model, _ = three_streams(steered=(True, True, True))
+    inputs, steps = agent_episode(batch=2, env_steps=4)
+    inputs = {n: x.repeat(2, *[1] * (x.dim() - 1)) for n, x in inputs.items()}
+    drop = {"text": torch.tensor([False, False, True, True])}
+    embedded = []
+    model.components["image"].embed = lambda x, layout, embed=model.components["image"].embed: (
+        embedded.append(x.shape[0]) or embed(x, layout)
+    )
+    outputs = []
+    for copies in (1, 2):
+        session = model.session(batch_size=4, drop=drop, copies=copies)
+        text = session.step({"text": inputs["text"]}, steps={"text": steps["text"]})["text"]
+        pieces = {"text": [text], "image": [], "action": []}
+        for t in range(5, 9):
+            for n, o in session.step({n: inputs[n][:, steps[n] == t] for n in ("image", "action")}, step=t).items():
+                pieces[n].append(o)
+        outputs.append({n: torch.cat(p, dim=1) for n, p in pieces.items()})
+        assert not torch.equal(outputs[-1]["image"][:2], outputs[-1]["image"][2:])  # the drop tells them apart
+    for n in inputs:
+        assert (outputs[0][n] - outputs[1][n]).abs().max() <= 1e-5, n
+    assert embedded == [4] * 4 + [2] * 4  # one frame per step: every row, then one copy
+    with pytest.raises(ValueError, match="the inputs differ"):
+        session.step({"image": torch.arange(4)[:, None] % 40}, step=9)
+    with pytest.raises(ValueError, match="divide the batch size"):
+        model.session(batch_size=3, copies=2)
+
+
 def test_composite_input_errors():
     model, _ = three_streams()
     inputs, _ = agent_episode(batch=2, env_steps=2)

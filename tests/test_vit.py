@@ -74,7 +74,7 @@ def test_the_prompt_runs_through_the_lm_once_per_generation(vq):
     vit.vision.embed = lambda x, layout, embed=vit.vision.embed: vision_calls.append(x.shape) or embed(x, layout)
     generate_images(vit, vq, PROMPTS, iterations=6, guidance=2.0)
     assert len(calls) == 1 and len(vision_calls) == 6
-    assert calls[0][0] == 4  # conditional and unconditional halves, in one batch
+    assert calls[0][0] == 2  # the guided batch's halves are copies below GATS: embedded once, not 4 rows
 
 
 def test_generation_is_seeded_and_fills_the_image(vq):

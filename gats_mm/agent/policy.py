@@ -281,7 +281,9 @@ class Rollout:
         self.repeat = 2 if guidance != 0 else 1
         drop = torch.zeros(self.repeat * self.batch, dtype=torch.bool, device=text.device)
         drop[self.batch :] = True
-        self.session = agent.model.session(self.repeat * self.batch, drop={TEXT: drop}, outputs=(ACTION,))
+        self.session = agent.model.session(
+            self.repeat * self.batch, drop={TEXT: drop}, outputs=(ACTION,), copies=self.repeat
+        )
         with torch.inference_mode():
             self.session.step(
                 {TEXT: text.repeat(self.repeat, 1)},
