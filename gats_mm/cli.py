@@ -106,11 +106,17 @@ def _parser() -> argparse.ArgumentParser:
         "bimodal", help="the GATS swap: a new GATS over the frozen LM and vision model, two passes"
     )
     _text_image_training_arguments(bimodal, "bimodal", DEFAULT_BIMODAL, 400)
-    bimodal.add_argument("--vision", type=Path, default=DEFAULT_VIT, help=f"the pretrained ViT (default {DEFAULT_VIT})")
+    bimodal.add_argument("--vision", type=Path, default=None, help=f"the pretrained ViT (default {DEFAULT_VIT})")
     bimodal.add_argument("--lm", type=Path, default=None, help="the frozen LM (default: the one the ViT names)")
     bimodal.add_argument("--maskgit-weight", type=float, default=1.0, help="weight of the text->image loss (default 1)")
     bimodal.add_argument("--caption-weight", type=float, default=1.0, help="weight of the image->text loss (default 1)")
     bimodal.add_argument("--gats-heads", type=int, default=None, help="GATS attention heads (default: the preset's)")
+    bimodal.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="go on training this bimodal checkpoint: its LM, vision model and GATS (default: the swap, a new GATS)",
+    )
     agent_commands.add_train_parser(train)
 
     generate = commands.add_parser("generate", help="text to image: MaskGIT decoding through GATS, saved as a PNG")
@@ -420,6 +426,10 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "bimodal":
         from gats_mm.train.bimodal import train_bimodal
 
+        sizes = (args.gats_width, args.gats_depth, args.gats_heads)
+        if args.init is not None and (any(v is not None for v in sizes) or args.preset != "tiny"):
+            raise ValueError("--init takes the GATS's sizes from its checkpoint; give no sizes or --preset")
+        sized = _sized(args.preset, "bimodal_gats", width=args.gats_width, depth=args.gats_depth, heads=args.gats_heads)
         train_bimodal(
             args.data,
             args.val_data,
@@ -434,12 +444,11 @@ def _run(args: argparse.Namespace) -> dict | None:
             caption_drop=args.caption_drop,
             maskgit_weight=args.maskgit_weight,
             caption_weight=args.caption_weight,
-            gats=_sized(
-                args.preset, "bimodal_gats", width=args.gats_width, depth=args.gats_depth, heads=args.gats_heads
-            ),
+            gats=None if args.init is not None else sized,
             log=args.log,
             resume=args.resume,
             schedule=args.schedule,
+            init=args.init,
             **({} if args.warmup is None else {"warmup": args.warmup}),
         )
         print(f"bimodal model saved in {args.out}; log in {args.log}")

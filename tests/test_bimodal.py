@@ -121,6 +121,23 @@ def test_a_few_bimodal_steps_lower_both_losses(tmp_path):
         load_model(DEFAULT_LM)
 
 
+def test_init_goes_on_from_a_bimodal_checkpoint(tmp_path):
+    build(tmp_path / "train", 8, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
+    start = tiny_bimodal()  # GATS width 32, the preset's is 128
+    start.save_pretrained(tmp_path / "start")
+    run = dict(steps=2, batch_size=4, warmup=1, val_images=8, log=tmp_path / "log.jsonl", progress=False)
+    with pytest.raises(ValueError, match="--init takes"):
+        train_bimodal(
+            tmp_path / "train", tmp_path / "val", tmp_path / "out", gats={"width": 64}, init=tmp_path / "start"
+        )
+    model = train_bimodal(
+        tmp_path / "train", tmp_path / "val", tmp_path / "out", lr=0.0, init=tmp_path / "start", **run
+    )
+    assert model.gats.config == start.gats.config
+    assert all(torch.equal(a, b) for a, b in zip(model.gats.parameters(), start.gats.parameters(), strict=True))
+
+
 def test_a_pass_weighted_zero_is_not_run(tmp_path):
     build(tmp_path / "train", 8, seed=0, workers=1, progress=False)
     build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)

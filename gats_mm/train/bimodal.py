@@ -22,7 +22,7 @@ from gats_mm.checkpoint import read_config
 from gats_mm.language_model import next_token_loss, token_pairs
 from gats_mm.languages import tokenizer
 from gats_mm.maskgit import maskgit_loss
-from gats_mm.paths import DEFAULT_VQ
+from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.transformer import Transformer
@@ -48,7 +48,7 @@ def train_bimodal(
     data: str | Path,
     val_data: str | Path,
     out: str | Path,
-    vision: str | Path,
+    vision: str | Path | None = None,
     lm: str | Path | None = None,
     vq: str | Path = DEFAULT_VQ,
     steps: int = 400,
@@ -67,15 +67,23 @@ def train_bimodal(
     resume: bool = False,
     progress: bool = True,
     schedule: str = "cosine",
+    init: str | Path | None = None,
 ) -> Bimodal:
-    """Swap the GATS of the ViT at ``vision`` (its LM from ``lm``, default the one it names; a ViT
-    that read with MiniLM keeps only its vision model and needs ``lm``) for
-    a new one (``gats``: :func:`bimodal_gats` arguments), train it in two passes per batch, and
-    save the bimodal model in ``out``."""
+    """Swap the GATS of the ViT at ``vision`` (default the shipped ViT; its LM from ``lm``,
+    default the one it names; a ViT that read with MiniLM keeps only its vision model and needs
+    ``lm``) for a new one (``gats``: :func:`bimodal_gats` arguments), train it in two passes per
+    batch, and save the bimodal model in ``out``. ``init``: a bimodal checkpoint to go on
+    training instead (its LM, vision model and GATS, sizes and weights; a new optimiser and
+    schedule)."""
     if maskgit_weight < 0 or caption_weight < 0 or maskgit_weight + caption_weight == 0:
         raise ValueError("the loss weights must be >= 0 and not both 0")
+    if init is not None and (vision is not None or lm is not None or gats):
+        raise ValueError("--init takes the LM, the vision model and the GATS from its checkpoint; give none of them")
     train_data, val, rng = prepare(data, val_data, vq, val_images, seed, progress, tokenizer("lm"))
-    if read_config(vision).get("language", "lm") == "lm":
+    vision = DEFAULT_VIT if vision is None else vision
+    if init is not None:
+        model = Bimodal.from_pretrained(init).train()
+    elif read_config(vision).get("language", "lm") == "lm":
         model = swap(ViT.from_pretrained(vision, lm=lm), **(gats or {}))
     elif lm is None:
         raise ValueError(f"{vision} read its captions with MiniLM, which cannot caption; name our LM with --lm")
