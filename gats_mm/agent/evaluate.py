@@ -43,7 +43,8 @@ def proprioception(effector: Sequence[tuple[float, float]], device: torch.device
 def run_agent(
     agent: Agent, vq: VQTokenizer, envs: Sequence[TableEnv], seeds: Sequence[int], family: str, guidance: float
 ) -> list[dict]:
-    """One batch of episodes, env i from seed ``seeds[i]``: [{success, steps, seed}] per episode."""
+    """One batch of episodes, env i from seed ``seeds[i]``: [{success, steps, seed, goal,
+    start_scene, scene}] per episode (``scene``: the blocks at its end)."""
     device = next(agent.parameters()).device
     starts = [env.reset(seed=s, options={"family": family}) for env, s in zip(envs, seeds, strict=True)]
     observations = [obs for obs, _ in starts]
@@ -60,11 +61,12 @@ def run_agent(
                 effector[i] = info["effector"]
                 if terminated or truncated:
                     done[i] = {"success": bool(info["success"]), "steps": info["step"], "seed": info["seed"]}
+                    done[i] |= {key: info[key] for key in ("goal", "start_scene", "scene")}
     return done
 
 
 def run_expert(envs: Sequence[TableEnv], seeds: Sequence[int], family: str) -> list[dict]:
-    """The scripted expert on the same episodes."""
+    """The scripted expert on the same episodes (outcomes as :func:`run_agent`'s)."""
     results = []
     for env, s in zip(envs, seeds, strict=True):
         _, info = env.reset(seed=s, options={"family": family})
@@ -73,6 +75,7 @@ def run_expert(envs: Sequence[TableEnv], seeds: Sequence[int], family: str) -> l
             _, _, terminated, truncated, info = env.step_bins(bins)
             if terminated or truncated:
                 results.append({"success": bool(info["success"]), "steps": info["step"], "seed": s})
+                results[-1] |= {key: info[key] for key in ("goal", "start_scene", "scene")}
                 break
     return results
 
