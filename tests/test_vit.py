@@ -10,8 +10,10 @@ from gats_mm.checkpoint import CheckpointError
 from gats_mm.cli import DEFAULT_GUIDANCE as CLI_GUIDANCE
 from gats_mm.cli import DEFAULT_LM, main
 from gats_mm.evaluate.t2i import color_cell_match, placement, prompts, score, sensitivity, shape_hits
+from gats_mm.paths import DEFAULT_VQ
 from gats_mm.text import tokenize
 from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images, tile
+from gats_mm.train.text_image import prepare
 from gats_mm.train.vit import steering_text, train_vit
 from gats_mm.transformer import Transformer
 from gats_mm.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, ViT, vision_model, vit_gats
@@ -152,6 +154,15 @@ def test_a_few_vit_steps_lower_the_maskgit_loss(tmp_path):
     assert records[-1]["val_loss"] < records[0]["val_loss"]
     loaded = ViT.from_pretrained(tmp_path / "vit")
     assert all(torch.equal(a, b) for a, b in zip(vit.vision.parameters(), loaded.vision.parameters(), strict=True))
+
+
+def test_validation_is_the_same_whatever_the_runs_seed(tmp_path):
+    """Runs of other seeds (a staged recipe's later stages) are validated on the same maskings."""
+    build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
+    runs = [prepare(tmp_path / "val", tmp_path / "val", DEFAULT_VQ, 8, seed, False, tokenize) for seed in (0, 3)]
+    (_, first, rng0), (_, second, rng3) = runs
+    assert all(torch.equal(a, b) for x, y in zip(first, second, strict=True) for a, b in zip(x, y, strict=True))
+    assert rng0.integers(1 << 30) != rng3.integers(1 << 30)  # the training batches still follow the seed
 
 
 def test_a_vit_reading_with_minilm_trains_round_trips_and_generates(tmp_path, vq):

@@ -95,6 +95,10 @@ def validation_loss(vit: ViT, batches: list[Batch], drop: bool) -> float:
     return total / count
 
 
+VALIDATION_SEED = 0  # the validation maskings of every run: with the run's seed, the shipped ViT's loss
+# ranged over 0.862-0.904 across seeds 0-3 (a masking's share of masked codes is random)
+
+
 def validation_batches(
     data: str | Path, vq: str | Path, n: int, seed: int, tokenize: Tokenize, batch_size: int = 64, progress: bool = True
 ) -> list[Batch]:
@@ -125,13 +129,14 @@ def prepare(
     tokenize: Tokenize,
 ) -> tuple[tuple[np.ndarray, list], list[Batch], np.random.Generator]:
     """What a recipe needs before it builds its model: the process group under torchrun, the
-    training codes and scenes, the fixed validation batches (on the rank's device), and its random
-    streams seeded (torch's global one, and the returned numpy generator that draws the
-    batches)."""
+    training codes and scenes, the fixed validation batches (on the rank's device; their captions
+    and maskings drawn from :data:`VALIDATION_SEED` whatever the run's ``seed``, so that every
+    run's validation losses are on one scale), and its random streams seeded (torch's global
+    one, and the returned numpy generator that draws the batches)."""
     device = distributed.init()
     with distributed.main_first():  # rank 0 writes the codes' caches, the others read them
         codes, scenes = image_codes(data, vq, progress=progress)
-        val = validation_batches(val_data, vq, val_images, seed, tokenize, progress=progress)
+        val = validation_batches(val_data, vq, val_images, VALIDATION_SEED, tokenize, progress=progress)
     val = [Batch(*(t.to(device) for t in b)) for b in val]
     torch.manual_seed(seed)
     return (codes, scenes), val, np.random.default_rng(seed)
