@@ -2,8 +2,8 @@
 
 Runs the agent on the evaluation's held-out episodes (``gats_mm.agent.evaluate``: split ``val``,
 the same seeds per family) and, per episode, compares the blocks' positions at its end with
-their start: which block moved farthest, and how far the named block (the one the instruction
-tells it to move) moved. Also splits success by whether the named block's colour is unique in
+their start: which block moved farthest, and whether the named block (the one the instruction
+tells it to move) moved by more than ``MOVED``. Also splits success by whether the named block's colour is unique in
 the scene: if the agent told blocks apart by colour alone, it would fail where another block
 shares the colour. Prints one row per family and one for all.
 """
@@ -29,7 +29,7 @@ MOVED = 0.1  # table units: a block pushed at all (a block's radius is at most 0
 
 def describe(outcome: dict) -> dict:
     """One episode's outcome (``run_agent``) -> success, whether the farthest-moved block is the
-    named one, how far the named one moved, whether its colour is shared."""
+    named one, whether the named one moved (by more than ``MOVED``), whether its colour is shared."""
     named = tuple(outcome["goal"].blocks[0])
     start, end = outcome["start_scene"].blocks, outcome["scene"].blocks
     moved = {(a.color, a.shape): float(np.hypot(b.x - a.x, b.y - a.y)) for a, b in zip(start, end, strict=True)}
