@@ -426,10 +426,12 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "bimodal":
         from gats_mm.train.bimodal import train_bimodal
 
-        sizes = (args.gats_width, args.gats_depth, args.gats_heads)
-        if args.init is not None and (any(v is not None for v in sizes) or args.preset != "tiny"):
-            raise ValueError("--init takes the GATS's sizes from its checkpoint; give no sizes or --preset")
-        sized = _sized(args.preset, "bimodal_gats", width=args.gats_width, depth=args.gats_depth, heads=args.gats_heads)
+        sized = any(v is not None for v in (args.gats_width, args.gats_depth, args.gats_heads))
+        gats = None  # with --init, the checkpoint's; sizes given anyway reach train_bimodal, which refuses them
+        if args.init is None or sized or args.preset != "tiny":
+            gats = _sized(
+                args.preset, "bimodal_gats", width=args.gats_width, depth=args.gats_depth, heads=args.gats_heads
+            )
         train_bimodal(
             args.data,
             args.val_data,
@@ -444,7 +446,7 @@ def _run(args: argparse.Namespace) -> dict | None:
             caption_drop=args.caption_drop,
             maskgit_weight=args.maskgit_weight,
             caption_weight=args.caption_weight,
-            gats=None if args.init is not None else sized,
+            gats=gats,
             log=args.log,
             resume=args.resume,
             schedule=args.schedule,
