@@ -126,6 +126,22 @@ def test_two_cameras_and_the_effector_in_view():
     env.close()
 
 
+def test_an_episode_without_cameras_has_the_same_physics():
+    actions = np.random.default_rng(1).integers(0, BINS, size=(6, 2))
+    runs = []
+    for cameras in (("top",), ()):
+        env = TableEnv(split="val", cameras=cameras)
+        obs, info = env.reset(seed=3)
+        assert set(obs) == set(cameras)
+        for a in actions:
+            obs, _, _, _, info = env.step_bins(a)
+        runs.append((info["scene"], info["effector"]))
+        env.close()
+    assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]  # bit for bit
+    with pytest.raises(ValueError, match="distinct names"):
+        TableEnv(cameras=("top", "top"))
+
+
 def test_episodes_are_deterministic_for_a_seed():
     actions = np.random.default_rng(0).integers(0, BINS, size=(8, 2))
     runs = []

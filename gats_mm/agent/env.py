@@ -20,7 +20,8 @@ episode, success judged from simulator state.
   expert succeeds as often (well inside MuJoCo's contact time constant of 20 ms, and the
   effector's actuators, 45 rad/s, are stable at 0.18 rad per step).
 - **Observation**: ``{camera: uint8 [size, size, 3]}`` for each of ``cameras`` ("top", the
-  orthographic top-down view, and/or "side", an oblique perspective one), taken after the step.
+  orthographic top-down view, and/or "side", an oblique perspective one), taken after the step;
+  ``cameras=()`` renders nothing (``{}``: state-only episodes, for the expert's statistics).
 - **Reward** 1.0 on success, else 0.0; ``terminated`` on success (``gats_mm.agent.tasks``);
   ``truncated`` after ``max_steps`` steps without it.
 - **info**: "instruction" (text), "goal" (a ``language.Goal``), "family", "scene" (the blocks
@@ -95,7 +96,7 @@ class TableEnv:
     ):
         if not 1 <= blocks <= MAX_BLOCKS:
             raise ValueError(f"blocks must be from 1 to {MAX_BLOCKS}, got {blocks}")
-        if not cameras or any(c not in CAMERAS for c in cameras) or len(set(cameras)) != len(cameras):
+        if any(c not in CAMERAS for c in cameras) or len(set(cameras)) != len(cameras):
             raise ValueError(f"cameras must be distinct names among {', '.join(CAMERAS)}, got {cameras}")
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
