@@ -5,9 +5,9 @@ are. Here an MLP is given them instead, with what the instruction says: the effe
 the named block's position now and at the start, the reference block's (zeros when there is
 none), the other blocks' (nearest the named one first), the family (one-hot) and the goal's
 target point (a cell's centre, the relative target, the point beside the reference block; zeros
-for block2block and separate_blocks). Trained by behaviour cloning on the expert's episodes
-exactly as ``train agent`` samples them (the demonstrations' seeds and families, successful
-episodes only, the last tenth held out), then run closed loop on the evaluation's held-out
+for block2block and separate_blocks). Trained by behaviour cloning on the expert's episodes as
+``gats-mm agent demos`` records them (its seeds and families; successful episodes only, the
+last tenth held out; frames drawn uniformly), then run closed loop on the evaluation's held-out
 episodes (``gats_mm.agent.evaluate``'s seeds, every family on the same scenes). Nothing is
 rendered (``TableEnv(cameras=())``).
 

@@ -126,7 +126,7 @@ def test_two_cameras_and_the_effector_in_view():
     env.close()
 
 
-def test_an_episode_without_cameras_has_the_same_physics():
+def test_an_episode_without_cameras_has_the_same_physics(tmp_path):
     actions = np.random.default_rng(1).integers(0, BINS, size=(6, 2))
     runs = []
     for cameras in (("top",), ()):
@@ -140,6 +140,8 @@ def test_an_episode_without_cameras_has_the_same_physics():
     assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]  # bit for bit
     with pytest.raises(ValueError, match="distinct names"):
         TableEnv(cameras=("top", "top"))
+    with pytest.raises(ValueError, match="at least one camera"):
+        record(tmp_path, episodes=1, cameras=())
 
 
 def test_episodes_are_deterministic_for_a_seed():

@@ -64,6 +64,8 @@ def record(
     one per core; 1 records in this process), resuming a recording of the same request."""
     if episodes < 1 or shard_size < 1 or seed < 0:
         raise ValueError("episodes and the shard size must be >= 1, the seed >= 0")
+    if not cameras:
+        raise ValueError("demonstrations record frames: name at least one camera")
     TableEnv(blocks=blocks, max_steps=max_steps, cameras=cameras).close()  # validates them
     out = Path(out)
     request = {
