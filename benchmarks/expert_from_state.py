@@ -29,7 +29,7 @@ from torch import nn
 from gats_mm.agent.actions import BINS
 from gats_mm.agent.demos import episode_seed
 from gats_mm.agent.env import TableEnv
-from gats_mm.agent.evaluate import EVAL_SPLIT, held_out_seed
+from gats_mm.agent.evaluate import EVAL_SPLIT, held_out_seed, run_state_policy
 from gats_mm.agent.expert import act
 from gats_mm.agent.tasks import cell_centre, position, relative_target, side_point
 from gats_mm.world.language import FAMILIES
@@ -94,20 +94,14 @@ def closed_loop(
 ) -> dict[str, float]:
     """Success per family on the evaluation's held-out episodes, acting on the argmax bins."""
     env = TableEnv(blocks=blocks, split=EVAL_SPLIT, cameras=())
-    rates = {}
-    for family in FAMILIES:
-        solved = 0
-        for i in range(per_family):
-            _, info = env.reset(seed=held_out_seed(seed, i), options={"family": family})
-            while True:
-                with torch.no_grad():
-                    logits = policy(torch.from_numpy(state(info, blocks, without))[None]).view(2, BINS)
-                _, _, terminated, truncated, info = env.step_bins(logits.argmax(-1).numpy())
-                if terminated or truncated:
-                    break
-            solved += terminated
-        rates[family] = solved / per_family
-    return rates
+    seeds = [held_out_seed(seed, i) for i in range(per_family)]
+
+    @torch.no_grad()
+    def act(info: dict) -> np.ndarray:
+        return policy(torch.from_numpy(state(info, blocks, without))[None]).view(2, BINS).argmax(-1).numpy()
+
+    outcomes = {f: run_state_policy([env] * per_family, seeds, f, act) for f in FAMILIES}
+    return {f: float(np.mean([o["success"] for o in rows])) for f, rows in outcomes.items()}
 
 
 def main() -> None:

@@ -10,7 +10,7 @@ a finished episode leaves the batch's actions unused.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -65,19 +65,31 @@ def run_agent(
     return done
 
 
-def run_expert(envs: Sequence[TableEnv], seeds: Sequence[int], family: str) -> list[dict]:
-    """The scripted expert on the same episodes (outcomes as :func:`run_agent`'s)."""
+def run_state_policy(
+    envs: Sequence[TableEnv], seeds: Sequence[int], family: str, act: Callable[[dict], np.ndarray]
+) -> list[dict]:
+    """A policy of the simulator's state, ``act(info) -> bins int [2]``, on the same episodes as
+    :func:`run_agent` (outcomes as its); the environments are stepped one after the other."""
     results = []
     for env, s in zip(envs, seeds, strict=True):
         _, info = env.reset(seed=s, options={"family": family})
         while True:
-            bins = scripted.act(info["goal"], info["start_scene"], info["scene"], info["effector"])
-            _, _, terminated, truncated, info = env.step_bins(bins)
+            _, _, terminated, truncated, info = env.step_bins(act(info))
             if terminated or truncated:
                 results.append({"success": bool(info["success"]), "steps": info["step"], "seed": s})
                 results[-1] |= {key: info[key] for key in ("goal", "start_scene", "scene")}
                 break
     return results
+
+
+def run_expert(envs: Sequence[TableEnv], seeds: Sequence[int], family: str) -> list[dict]:
+    """The scripted expert on the same episodes (outcomes as :func:`run_agent`'s)."""
+    return run_state_policy(envs, seeds, family, expert_bins)
+
+
+def expert_bins(info: dict) -> np.ndarray:
+    """The scripted expert's next action for an environment's ``info``: bins int [2]."""
+    return scripted.act(info["goal"], info["start_scene"], info["scene"], info["effector"])
 
 
 def evaluate_agent(
