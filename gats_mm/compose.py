@@ -19,6 +19,8 @@ from gats_mm.gats import GATS, Memory, layouts_for
 from gats_mm.streams import StreamLayout, StreamTail, as_batch
 from gats_mm.transformer import KV, AttentionContext
 
+GATHERED = ":gathered"  # key suffix of a stream's activations as the last GATS layer gathers them
+
 
 def placement(K: int, L: int, mode: str = "paper") -> list[int]:
     """After which block of an L-block component each of K GATS layers runs (1-based; 0 = on
@@ -84,6 +86,7 @@ class Composite(nn.Module):
         mask: Mapping[str, Tensor] | None = None,
         drop: Mapping[str, Tensor] | None = None,
         outputs: Collection[str] | None = None,
+        gathered: Collection[str] = (),
     ) -> dict[str, Tensor]:
         """Parallel forward (training).
 
@@ -91,12 +94,14 @@ class Composite(nn.Module):
         steps: {name: [T_m] or [B, T_m]} (default one step per token); mask: {name: [B, T_m]},
         True for real tokens; drop: {name: [B] bool}, remove the modality from a sample's gathers;
         outputs: the streams whose final hidden states are wanted (default all; see
-        :meth:`interleave`). Returns {name: final hidden states [B, T_m, D_m]}, zero at padding.
+        :meth:`interleave`); gathered: streams whose activations as the last GATS layer gathers
+        them are wanted too. Returns {name: final hidden states [B, T_m, D_m]}, zero at padding,
+        and {name + GATHERED: those activations [B, T_m, D_m]} for the ``gathered`` streams.
         """
         _batch_size(inputs, self.components)  # one batch size, known streams
         layouts = layouts_for(inputs, steps, mask)
         contexts = {m: self.components[m].attention_context(lay, lay) for m, lay in layouts.items()}
-        return self.interleave(inputs, layouts, contexts, drop, outputs=outputs)[0]
+        return self.interleave(inputs, layouts, contexts, drop, outputs=outputs, gathered=gathered)[0]
 
     def session(
         self,
@@ -121,6 +126,7 @@ class Composite(nn.Module):
         memory: Sequence[Mapping[str, Memory]] | None = None,
         outputs: Collection[str] | None = None,
         copies: int = 1,
+        gathered: Collection[str] = (),
     ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory] | None]]:
         """Run new tokens of the given streams through components and GATS, block by block.
 
@@ -133,8 +139,9 @@ class Composite(nn.Module):
         then run on the first copy alone, and their keys and values, cached and returned, are the
         first copy's.
 
-        Returns the final hidden states of the ``outputs`` streams, the keys and values to cache,
-        and the GATS memory to keep (None per layer for a parallel forward).
+        Returns the final hidden states of the ``outputs`` streams (and, under name + GATHERED,
+        the ``gathered`` streams' activations as the last GATS layer gathers them), the keys and
+        values to cache, and the GATS memory to keep (None per layer for a parallel forward).
         """
         xs, kv, done = {}, {}, {}
         for m, x in inputs.items():
@@ -148,15 +155,16 @@ class Composite(nn.Module):
                 kv[m].append(kv_block)
             done[m] = upto
 
-        next_memory = []
+        next_memory, final = [], {}
         for k, layer in enumerate(self.gats.layers):
             for m in xs:
                 advance(m, self.positions[m][k])
             last = k == len(self.gats.layers) - 1
+            if last:
+                final |= {m + GATHERED: xs[m] for m in gathered}
             unused = () if outputs is None or not last else set(xs) - set(outputs)  # nothing reads them
             xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory is not None else None, unused)
             next_memory.append(layer_memory)
-        final = {}
         for m in xs:
             if outputs is None or m in outputs:
                 advance(m, self.components[m].depth)

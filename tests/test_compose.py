@@ -5,6 +5,7 @@ import torch
 from helpers import agent_episode, randomize_scatter, three_streams
 
 from gats_mm import GATS, Composite, Modality, Transformer, placement
+from gats_mm.compose import GATHERED
 from gats_mm.streams import StreamLayout
 
 
@@ -331,3 +332,16 @@ def test_composite_input_errors():
     session = model.session(batch_size=2)
     with pytest.raises(ValueError, match="exactly one"):
         session.step({"text": inputs["text"]})
+
+
+def test_gathered_activations_are_what_the_last_gats_layer_reads():
+    model, inputs, steps = _random_episode(0)
+    out = model(inputs, steps, outputs=("action",), gathered=("image",))
+    assert set(out) == {"action", "image" + GATHERED}
+    assert torch.equal(out["action"], model(inputs, steps, outputs=("action",))["action"])
+    image = out["image" + GATHERED]
+    assert image.shape == (*inputs["image"].shape, 24)
+    image.square().sum().backward()
+    first, last = model.gats.layers  # the first layer's steering is in them, the last layer's not
+    assert first.readout["image"].weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in last.parameters())

@@ -55,6 +55,12 @@ def add_train_parser(train) -> None:
         help="start from this agent checkpoint's trained weights (a curriculum's earlier stage; "
         "its configuration replaces the model flags)",
     )
+    stage.add_argument(
+        "--find-weight",
+        type=float,
+        default=0.0,
+        help="weight of the loss of finding the named block in the frame (gats_mm.agent.find; default 0: off)",
+    )
     stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
     log = Path("runs/agent/log.jsonl")
     stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
@@ -78,6 +84,12 @@ def add_agent_parser(commands) -> None:
     demos.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=["top"], help="default: top")
     demos.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     demos.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+
+    named = actions.add_parser(
+        "add-named", help="add the named block's positions to demonstrations recorded without them (a replay)"
+    )
+    named.add_argument("folder", type=Path, help="demonstrations folder")
+    named.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
 
     evaluate = actions.add_parser("eval", help="success per task family on held-out episodes, with the expert's")
     evaluate.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
@@ -128,6 +140,7 @@ def run(args: argparse.Namespace) -> dict | None:
             resume=args.resume,
             language=args.language,
             init=args.init,
+            find_weight=args.find_weight,
         )
         print(f"agent saved in {args.out}; log in {args.log}")
         return None
@@ -136,6 +149,12 @@ def run(args: argparse.Namespace) -> dict | None:
 
         record(args.out, args.episodes, args.seed, args.blocks, args.workers, vq=args.vq, cameras=tuple(args.cameras))
         print(f"{args.episodes} demonstrations in {args.out}")
+        return None
+    if args.action == "add-named":
+        from gats_mm.agent.demos import add_named
+
+        add_named(args.folder, args.workers)
+        print(f"named-block positions added to {args.folder}")
         return None
     from gats_mm.agent.policy import Agent
     from gats_mm.vq import VQTokenizer

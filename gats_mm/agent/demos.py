@@ -10,6 +10,10 @@ per shard k of ``shard_size`` episodes:
 - ``actions-k.npy``: int64 [F, 2], the expert's action bins (``gats_mm.agent.actions``).
 - ``effector-k.npy``: float32 [F, 2], the effector's (x, y) in table units at each frame: the
   proprioception the agent's action model reads (folders recorded before it lack this file).
+- ``named-k.npy``: float32 [F, 2], the (x, y) of the block the instruction names first (the one
+  it moves) at each frame, from the simulator: what the agent must find in its frame, for
+  training's perception target (``gats-mm train agent --find-weight``). Folders recorded before it get
+  it from :func:`add_named`, which replays their episodes without cameras.
 - ``episodes-k.json``: one {"seed", "family", "instruction", "start", "length", "success"} per
   episode; its frames are rows start .. start + length - 1 of the shard's arrays. An episode
   ends on success or at the step limit; failures are kept as they happened, flagged
@@ -108,8 +112,8 @@ def record(
 class Demos:
     """A complete demonstrations folder: ``episodes`` (dicts as in ``episodes-k.json``, with
     "start" indexing the arrays below), ``codes`` (uint16 [F, C, 256], all shards),
-    ``actions`` (int64 [F, 2]), ``effector`` (float32 [F, 2], or None for a folder recorded
-    without it), ``cameras`` and ``request`` (the manifest)."""
+    ``actions`` (int64 [F, 2]), ``effector`` and ``named`` (float32 [F, 2], or None for a folder
+    recorded without them), ``cameras`` and ``request`` (the manifest)."""
 
     def __init__(self, directory: str | Path):
         directory = Path(directory)
@@ -124,8 +128,8 @@ class Demos:
         codes = [np.load(directory / f"codes-{k:05d}.npy", mmap_mode="r") for k in range(n_shards)]
         self.codes = codes[0] if n_shards == 1 else np.concatenate(codes)
         self.actions = np.concatenate([np.load(directory / f"actions-{k:05d}.npy") for k in range(n_shards)])
-        effector = [directory / f"effector-{k:05d}.npy" for k in range(n_shards)]
-        self.effector = np.concatenate([np.load(f) for f in effector]) if all(f.is_file() for f in effector) else None
+        self.effector = _optional(directory, "effector", n_shards)
+        self.named = _optional(directory, "named", n_shards)
         self.episodes, offset = [], 0
         for k, shard in enumerate(codes):
             for episode in json.loads((directory / f"episodes-{k:05d}.json").read_text()):
@@ -134,6 +138,62 @@ class Demos:
 
     def __len__(self) -> int:
         return len(self.episodes)
+
+
+def add_named(directory: str | Path, workers: int | None = None, progress: bool = True) -> Path:
+    """Write the ``named-k.npy`` files of a folder recorded without them: each episode replayed
+    from its seed with its recorded actions, physics only (no cameras). The replay must give the
+    recorded effector positions again, or the folder was recorded by another version (refused).
+    Shards that already have the file are skipped, so an interrupted call resumes."""
+    directory = Path(directory)
+    demos = Demos(directory)
+    if demos.effector is None:
+        raise ValueError(f"{directory} holds no effector positions to check a replay against; record it again")
+    size = demos.request["shard_size"]
+    jobs = []
+    for k in range(-(-len(demos) // size)):
+        if not (directory / f"named-{k:05d}.npy").is_file():
+            episodes = demos.episodes[k * size : (k + 1) * size]
+            rows = slice(episodes[0]["start"], episodes[-1]["start"] + episodes[-1]["length"])
+            jobs.append((directory, k, demos.request, episodes, demos.actions[rows], demos.effector[rows]))
+    with tqdm(total=len(jobs), unit="shard", disable=not progress) as bar:
+        if workers == 1 or len(jobs) <= 1:
+            for job in jobs:
+                bar.update(_replay_shard(job))
+        else:
+            with multiprocessing.get_context("spawn").Pool(min(workers or os.cpu_count(), len(jobs))) as pool:
+                for count in pool.imap_unordered(_replay_shard, jobs):
+                    bar.update(count)
+    return directory
+
+
+def _named_position(info: dict) -> tuple[float, float]:
+    """The (x, y) of the block ``info``'s instruction names first, in the current scene."""
+    named = info["goal"].blocks[0]
+    return next((b.x, b.y) for b in info["scene"].blocks if (b.color, b.shape) == named)
+
+
+def _replay_shard(job: tuple) -> int:
+    directory, k, request, episodes, actions, effector = job
+    env = TableEnv(blocks=request["blocks"], max_steps=request["max_steps"], cameras=(), split=request["split"])
+    named, row = [], 0
+    for e in episodes:
+        _, info = env.reset(seed=e["seed"], options={"family": e["family"]})
+        for t in range(e["length"]):
+            if not np.allclose(info["effector"], effector[row + t], atol=1e-5):
+                raise ValueError(f"{directory}: episode seed {e['seed']} does not replay; recorded by another version")
+            named.append(_named_position(info))
+            _, _, _, _, info = env.step_bins(actions[row + t])
+        row += e["length"]
+    env.close()
+    write_atomic(directory / f"named-{k:05d}.npy", _npy(np.asarray(named, dtype=np.float32)))
+    return 1
+
+
+def _optional(directory: Path, name: str, n_shards: int) -> np.ndarray | None:
+    """The shards' ``name-k.npy`` arrays concatenated, or None unless every shard has one."""
+    files = [directory / f"{name}-{k:05d}.npy" for k in range(n_shards)]
+    return np.concatenate([np.load(f) for f in files]) if all(f.is_file() for f in files) else None
 
 
 def _one_thread() -> None:
@@ -152,7 +212,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     tokenizer = VQTokenizer.from_pretrained(vq_path)
     env = TableEnv(blocks=request["blocks"], size=tokenizer.config.image_size, max_steps=request["max_steps"],
                    cameras=tuple(request["cameras"]), split=request["split"])  # fmt: skip
-    codes, actions, effector, episodes = [], [], [], []
+    codes, actions, effector, named, episodes = [], [], [], [], []
     for i in range(start, stop):
         family = env.families[i % len(env.families)]
         obs, info = env.reset(seed=episode_seed(request["seed"], i), options={"family": family})
@@ -162,6 +222,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
             frames.append(np.stack([obs[c] for c in env.cameras]))
             actions.append(bins)
             effector.append(info["effector"])
+            named.append(_named_position(info))
             obs, _, terminated, truncated, info = env.step_bins(bins)
             if terminated or truncated:
                 break
@@ -181,6 +242,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     write_atomic(out / f"episodes-{k:05d}.json", json.dumps(episodes).encode())
     write_atomic(out / f"actions-{k:05d}.npy", _npy(np.stack(actions).astype(np.int64)))
     write_atomic(out / f"effector-{k:05d}.npy", _npy(np.asarray(effector, dtype=np.float32)))
+    write_atomic(out / f"named-{k:05d}.npy", _npy(np.asarray(named, dtype=np.float32)))
     write_atomic(out / f"codes-{k:05d}.npy", _npy(np.concatenate(codes)))  # last: marks the shard done
     return stop - start
 

@@ -35,8 +35,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gats_mm.agent.actions import BINS
+from gats_mm.agent.find import Finder
 from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
-from gats_mm.compose import Composite
+from gats_mm.compose import GATHERED, Composite
 from gats_mm.gats import GATS, Modality
 from gats_mm.languages import ReadsText, check, minilm_component
 from gats_mm.maskgit import guided_logits
@@ -46,6 +47,7 @@ from gats_mm.vit import ViT
 
 TEXT, ACTION = "text", "action"
 CAMERAS = ("top",)  # the top-down camera; a second camera (the paper's YCB case) is another name
+FIND_CAMERA = "top"  # the orthographic camera whose patches gats_mm.agent.find maps to the table
 
 
 def agent_gats(
@@ -106,6 +108,9 @@ class Agent(ReadsText, nn.Module):
         actor: the action :class:`Transformer` (embeddings in). gats: see :func:`agent_gats`.
         tokens_per_step: learned action-input tokens fed at every step. bins: bins per axis.
         proprioception: add a linear map of the effector's (x, y) to the step's input tokens.
+        find: read where the named block is, from the top camera's activations as the last GATS
+            layer gathers them and from the action stream (:class:`gats_mm.agent.find.Finder`,
+            a training aid; acting never runs it).
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
         language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
             causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
@@ -126,6 +131,7 @@ class Agent(ReadsText, nn.Module):
         vit_path: str | Path | None = None,
         language: str = "lm",
         proprioception: bool = False,
+        find: bool = False,
     ):
         super().__init__()
         self.language = check(language)
@@ -139,6 +145,9 @@ class Agent(ReadsText, nn.Module):
         self.inputs = nn.Parameter(torch.randn(tokens_per_step, actor.width) * 0.02)
         self.proprioception = nn.Linear(2, actor.width) if proprioception else None
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
+        if find and FIND_CAMERA not in self.cameras:
+            raise ValueError(f"finding the named block reads the {FIND_CAMERA!r} camera; the agent has {list(self.cameras)}")
+        self.finder = Finder(vision.width, actor.width, bins) if find else None
         self.vit_path = Path(vit_path) if vit_path is not None else None
 
     @property
@@ -168,10 +177,13 @@ class Agent(ReadsText, nn.Module):
             inputs = inputs + self.proprioception(effector.to(inputs.dtype))[:, :, None]
         return inputs.flatten(1, 2)
 
+    def step_states(self, hidden: Tensor) -> Tensor:
+        """Final action hidden states [B, W * tokens_per_step, D] -> their mean per step [B, W, D]."""
+        return hidden.unflatten(1, (-1, self.tokens_per_step)).mean(dim=2)
+
     def action_logits(self, hidden: Tensor) -> Tensor:
         """Final action hidden states [B, W * tokens_per_step, D] -> logits [B, W, 2, bins]."""
-        steps = hidden.unflatten(1, (-1, self.tokens_per_step)).mean(dim=2)
-        return self.head(steps).unflatten(-1, (2, self.bins))
+        return self.head(self.step_states(hidden)).unflatten(-1, (2, self.bins))
 
     def forward(
         self,
@@ -181,14 +193,19 @@ class Agent(ReadsText, nn.Module):
         valid: Tensor,
         drop: Tensor | None = None,
         effector: Tensor | None = None,
-    ) -> Tensor:
+        find: bool = False,
+    ) -> Tensor | tuple[Tensor, Tensor, Tensor]:
         """Parallel pass over windows of W environment steps (training).
 
         text, text_mask: [B, L] instruction ids and bool; frames: {camera: [B, W, frame_tokens]}
         VQ codes; valid: [B, W] bool, False for padded steps; drop: [B] bool, instruction
         removed from GATS; effector: [B, W, 2] its (x, y) per step (agents with
-        proprioception). Returns action logits [B, W, 2, bins] (garbage at padded steps).
+        proprioception). Returns action logits [B, W, 2, bins] (garbage at padded steps); with
+        ``find`` (an agent built with ``find=True``) also the finder's patch logits
+        [B, W, frame_tokens] and position logits [B, W, 2, bins].
         """
+        if find and self.finder is None:
+            raise ValueError("this agent has no finder (build it with find=True)")
         b, length = text.shape
         w = valid.shape[1]
         device = text.device
@@ -204,8 +221,14 @@ class Agent(ReadsText, nn.Module):
             steps[camera] = env_steps.repeat_interleave(self.frame_tokens)
             mask[camera] = valid.repeat_interleave(self.frame_tokens, dim=1)
         drop = {TEXT: drop} if drop is not None else None
-        hidden = self.model(inputs, steps=steps, mask=mask, drop=drop, outputs=(ACTION,))
-        return self.action_logits(hidden[ACTION])
+        gathered = (FIND_CAMERA,) if find else ()
+        hidden = self.model(inputs, steps=steps, mask=mask, drop=drop, outputs=(ACTION,), gathered=gathered)
+        logits = self.action_logits(hidden[ACTION])
+        if not find:
+            return logits
+        patches = hidden[FIND_CAMERA + GATHERED].unflatten(1, (w, self.frame_tokens))
+        located = self.finder.locate(self.step_states(hidden[ACTION])).unflatten(-1, (2, self.bins))
+        return logits, self.finder.patches(patches).squeeze(-1), located
 
     def loss(self, logits: Tensor, actions: Tensor, valid: Tensor) -> Tensor:
         """Cross-entropy of both axes' bins, mean over valid steps: logits [B, W, 2, bins],
@@ -234,6 +257,7 @@ class Agent(ReadsText, nn.Module):
             "vit": reference(self.vit_path, directory),
             "language": self.language,
             "proprioception": self.proprioception is not None,
+            "find": self.finder is not None,
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -260,6 +284,7 @@ class Agent(ReadsText, nn.Module):
             vit_path,
             language,
             config.get("proprioception", False),
+            config.get("find", False),
         )
         load_weights(_Trained(agent), directory)
         return agent.eval()
@@ -326,4 +351,4 @@ class _Trained(nn.Module):
     def __init__(self, agent: Agent):
         super().__init__()
         self.actor, self.gats, self.head = agent.actor, agent.gats, agent.head
-        self.inputs, self.proprioception = agent.inputs, agent.proprioception
+        self.inputs, self.proprioception, self.finder = agent.inputs, agent.proprioception, agent.finder

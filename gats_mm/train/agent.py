@@ -10,6 +10,12 @@ trained as often as any); shorter windows are padded. The instruction is dropped
 probability ``instruction_drop`` (the paper's p = 0.02) to train the unconditional policy of
 classifier-free guidance.
 
+With ``find_weight`` > 0 the loss adds that weight times the finder's two cross-entropies
+(:mod:`gats_mm.agent.find`): where the block the instruction names lies in the top camera's
+frame (which patches, read from the frame's activations as the last GATS layer gathers them;
+which position bins, read from the action stream), on every valid step whose instruction was
+not dropped (the demonstrations must hold ``named`` positions).
+
 Validation: the last ``val_episodes`` successful demonstrations are held out (never trained on);
 every ``log_every`` steps their loss and the fraction of steps whose two action bins are both
 predicted exactly are logged. Every random draw comes from one seeded numpy generator, so a run
@@ -28,6 +34,7 @@ import torch
 
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.demos import Demos
+from gats_mm.agent.find import Finder, find_loss, find_target, locate_loss
 from gats_mm.agent.policy import Agent, action_model, agent_gats, with_context
 from gats_mm.languages import minilm_component
 from gats_mm.paths import DEFAULT_VIT
@@ -38,8 +45,8 @@ from gats_mm.vit import ViT
 
 class Windows(NamedTuple):
     """A batch of windows: text, text_mask [B, L]; frames {camera: [B, W, 256]}; actions
-    [B, W, 2]; valid [B, W]; drop [B]; effector [B, W, 2] (zeros where the demonstrations hold
-    none)."""
+    [B, W, 2]; valid [B, W]; drop [B]; effector and named [B, W, 2] (zeros where the
+    demonstrations hold none)."""
 
     text: torch.Tensor
     text_mask: torch.Tensor
@@ -48,6 +55,7 @@ class Windows(NamedTuple):
     valid: torch.Tensor
     drop: torch.Tensor
     effector: torch.Tensor
+    named: torch.Tensor
 
 
 class Episodes:
@@ -67,6 +75,7 @@ class Episodes:
         codes = np.zeros((b, w, len(self.cameras), self.demos.codes.shape[-1]), dtype=np.int64)
         actions = np.zeros((b, w, 2), dtype=np.int64)
         effector = np.zeros((b, w, 2), dtype=np.float32)
+        named = np.zeros((b, w, 2), dtype=np.float32)
         valid = np.zeros((b, w), dtype=bool)
         for i, (e, first) in enumerate(picks):
             episode = self.episodes[e]
@@ -76,6 +85,8 @@ class Episodes:
             actions[i, :n] = self.demos.actions[rows]
             if self.demos.effector is not None:
                 effector[i, :n] = self.demos.effector[rows]
+            if self.demos.named is not None:
+                named[i, :n] = self.demos.named[rows]
             valid[i, :n] = True
         text, text_mask = self.tokenize([self.episodes[e]["instruction"] for e, _ in picks])
         frames = {c: torch.from_numpy(codes[:, :, k]) for k, c in enumerate(self.cameras)}
@@ -87,6 +98,7 @@ class Episodes:
             torch.from_numpy(valid),
             torch.from_numpy(drop),
             torch.from_numpy(effector),
+            torch.from_numpy(named),
         )
 
     def sample(self, rng: np.random.Generator, batch_size: int, drop: float) -> Windows:
@@ -108,18 +120,28 @@ class Episodes:
 
 
 @torch.no_grad()
-def validation(agent: Agent, batches: list[Windows]) -> dict[str, float]:
-    """Mean loss per step and exact-action accuracy (both bins right) over held-out windows."""
+def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict[str, float]:
+    """Mean loss per step and exact-action accuracy (both bins right) over held-out windows;
+    with ``find``, also the finder's losses and how often its likeliest patch lies on the named
+    block (:func:`gats_mm.agent.find.find_target`)."""
     agent.eval()
-    loss, right, count = 0.0, 0, 0
+    totals = {"val_loss": 0.0, "val_action_accuracy": 0.0}
+    totals |= {"val_find_loss": 0.0, "val_find_hit": 0.0, "val_locate_loss": 0.0} if find else {}
+    count = 0
     for b in batches:
-        logits = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector)
+        out = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector, find=find)
+        logits, patches, located = out if find else (out, None, None)
         steps = int(b.valid.sum())
-        loss += agent.loss(logits, b.actions, b.valid).item() * steps
-        right += int((logits.argmax(-1) == b.actions).all(-1)[b.valid].sum())
+        totals["val_loss"] += agent.loss(logits, b.actions, b.valid).item() * steps
+        totals["val_action_accuracy"] += int((logits.argmax(-1) == b.actions).all(-1)[b.valid].sum())
+        if find:
+            totals["val_find_loss"] += find_loss(patches, b.named, b.valid).item() * steps
+            totals["val_locate_loss"] += locate_loss(located, b.named, b.valid).item() * steps
+            target = find_target(b.named[b.valid], round(patches.shape[-1] ** 0.5))
+            totals["val_find_hit"] += int((target.gather(1, patches[b.valid].argmax(-1, keepdim=True)) > 0).sum())
         count += steps
     agent.train()
-    return {"val_loss": loss / count, "val_action_accuracy": right / count}
+    return {k: v / count for k, v in totals.items()}
 
 
 def build_agent(
@@ -132,12 +154,14 @@ def build_agent(
     gats: dict | None = None,
     language: str = "lm",
     proprioception: bool = True,
+    find: bool = False,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
     arguments ``actor``, reading the effector's position with ``proprioception``) and a GATS
     (:func:`agent_gats` arguments ``gats``; the cameras' recency embeddings start at the vision
-    model's patch grid unless ``gats`` says ``frame_grid=None``) from scratch."""
+    model's patch grid unless ``gats`` says ``frame_grid=None``) from scratch; with ``find``, a
+    finder of the named block (:mod:`gats_mm.agent.find`)."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -159,6 +183,7 @@ def build_agent(
         vit_path=vit,
         language=language,
         proprioception=proprioception,
+        find=find,
     )
 
 
@@ -187,6 +212,7 @@ def train_agent(
     language: str = "lm",
     proprioception: bool = True,
     init: str | Path | None = None,
+    find_weight: float = 0.0,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
@@ -195,9 +221,12 @@ def train_agent(
     the effector's position (which the demonstrations must hold); ``init``: an agent checkpoint to
     start from (a curriculum's earlier stage, e.g. trained on scenes of fewer blocks), whose
     configuration then replaces ``vit``, ``steer_vision``, ``context``, ``actor``, ``gats``,
-    ``language`` and ``proprioception``."""
+    ``language`` and ``proprioception`` (an ``init`` without a finder gets a fresh one when
+    ``find_weight`` > 0); ``find_weight``: the weight of the finder's loss (module docstring)."""
     if steps < 1 or batch_size < 1 or window < 1:
         raise ValueError("--steps, --batch-size and --window must be >= 1")
+    if find_weight < 0:
+        raise ValueError(f"--find-weight must be >= 0, got {find_weight}")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
     recorded = Demos(demos)
@@ -213,6 +242,10 @@ def train_agent(
     if init is None and proprioception and recorded.effector is None:
         raise ValueError(f"{demos} holds no effector positions (recorded by an older version); record it again "
                          "or train without proprioception")  # fmt: skip
+    find = find_weight > 0
+    if find and recorded.named is None:
+        raise ValueError(f"{demos} holds no named-block positions (recorded by an older version); add them with "
+                         "gats-mm agent add-named DIR, or train without --find-weight")  # fmt: skip
     good = [e for e in recorded.episodes if e["success"]]
     if len(good) <= val_episodes:
         raise ValueError(f"{demos}: {len(good)} successful episodes, need more than --val-episodes {val_episodes}")
@@ -220,13 +253,15 @@ def train_agent(
     torch.manual_seed(seed)
     if init is None:
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
-                            proprioception=proprioception)  # fmt: skip
+                            proprioception=proprioception, find=find)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
             raise ValueError(f"{init} reads cameras {list(agent.cameras)}; training on {list(cameras)}")
         if agent.proprioception is not None and recorded.effector is None:
             raise ValueError(f"{init} reads the effector's position, which {demos} does not hold")
+        if find and agent.finder is None:
+            agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins)
     train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window, agent.tokenize)
     held = good[len(good) - val_episodes :]
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
@@ -238,13 +273,19 @@ def train_agent(
     run = Run(steps, agent, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
     for step in run:
         b = train.sample(rng, batch_size, instruction_drop)
-        loss = agent.loss(agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector), b.actions, b.valid)
-        norm = optimizer_step(loss, optimizer, schedule, step)
+        out = agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector, find=find)
+        logits, patches, located = out if find else (out, None, None)
+        losses = {"loss": agent.loss(logits, b.actions, b.valid)}
+        if find:
+            keep = b.valid & ~b.drop[:, None]
+            losses |= {"find_loss": find_loss(patches, b.named, keep), "locate_loss": locate_loss(located, b.named, keep)}
+        aids = losses["find_loss"] + losses["locate_loss"] if find else 0.0
+        norm = optimizer_step(losses["loss"] + find_weight * aids, optimizer, schedule, step)
         validate = (
-            functools.partial(validation, agent, held_out)
+            functools.partial(validation, agent, held_out, find)
             if held_out and (step % log_every == 0 or step == steps)
             else None
         )
-        run.record(step, {"loss": loss.item()}, norm, batch_size, validate)
+        run.record(step, {k: v.item() for k, v in losses.items()}, norm, batch_size, validate)
         run.end_of(step)
     return agent.eval()

@@ -1,0 +1,78 @@
+"""Finding the named block: a perception target for training the agent (section 4.2, issue 7).
+
+To act, the agent must find in its frame the block its instruction names (by colour and shape)
+and read where it is; behaviour cloning alone teaches that search slowly once four blocks share
+the table (``docs/agent.md``). This target supervises it directly and densely: from the camera
+stream's activations as the last GATS layer gathers them, one logit per patch, trained with
+cross-entropy against the patches the named block covers (its position from the simulator,
+``Demos.named``); and from the action stream's final states, the block's position bins. The
+last GATS layer's action queries then only need to find patches the layers below have marked, a
+fixed query like the one that reads the effector. A training aid, not the paper's recipe: its
+weight (``train agent --find-weight``) is 0 by default.
+
+Geometry: the top camera is orthographic over the table [-1, 1]^2 (``docs/world.md``); patch
+(r, c) of a G x G frame (row-major, row 0 at y = +1) is centred at x = (2c + 1) / G - 1,
+y = 1 - (2r + 1) / G.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+RADIUS = 0.2  # table units: every block fits in a circle of this radius (docs/world.md)
+
+
+def patch_centres(grid: int) -> Tensor:
+    """(x, y) of the centres of a ``grid`` x ``grid`` frame's patches, row-major: [grid^2, 2]."""
+    centre = (2 * torch.arange(grid, dtype=torch.float32) + 1) / grid
+    y, x = torch.meshgrid(1 - centre, centre - 1, indexing="ij")
+    return torch.stack([x, y], dim=-1).flatten(0, 1)
+
+
+def find_target(named: Tensor, grid: int, radius: float = RADIUS) -> Tensor:
+    """named [..., 2] block positions -> [..., grid^2]: uniform over the patches whose centre lies
+    within ``radius`` of the block's, and always on the nearest patch (a block at the edge)."""
+    distance = torch.cdist(named.reshape(-1, 2).float(), patch_centres(grid).to(named.device))  # [n, G^2]
+    covered = distance < radius
+    covered[torch.arange(len(distance)), distance.argmin(dim=1)] = True
+    target = covered.float()
+    return (target / target.sum(dim=1, keepdim=True)).view(*named.shape[:-1], grid * grid)
+
+
+def find_loss(logits: Tensor, named: Tensor, keep: Tensor) -> Tensor:
+    """Cross-entropy of the patch distribution softmax(logits) against :func:`find_target`,
+    mean over the frames ``keep`` selects. logits [B, W, N] (N = G^2 patches), named [B, W, 2],
+    keep [B, W] bool (valid steps whose instruction was not dropped)."""
+    grid = round(logits.shape[-1] ** 0.5)
+    target = find_target(named[keep], grid)
+    if not len(target):
+        return logits.sum() * 0.0  # nothing to find in this batch (every instruction dropped)
+    return -(target * F.log_softmax(logits[keep].float(), dim=-1)).sum(dim=-1).mean()
+
+
+def position_bins(named: Tensor, bins: int) -> Tensor:
+    """named [..., 2] table positions -> int64 [..., 2]: ``bins`` equal bins per axis over [-1, 1]."""
+    return ((named + 1) / 2 * (bins - 1)).round().clamp(0, bins - 1).long()
+
+
+def locate_loss(logits: Tensor, named: Tensor, keep: Tensor) -> Tensor:
+    """Cross-entropy of the locator's position bins, both axes, mean over the frames ``keep``
+    selects: logits [B, W, 2, bins], named [B, W, 2], keep [B, W] bool."""
+    if not keep.any():
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[keep].flatten(0, 1).float(), position_bins(named[keep], logits.shape[-1]).flatten())
+
+
+class Finder(nn.Module):
+    """The two read-outs of the named block: ``patches`` (vision width -> 1), a logit per patch
+    of the top camera's activations as the last GATS layer gathers them; ``locate`` (action
+    width -> 2 x bins), its position bins from the mean of the step's final action states, the
+    input of the action head: the action stream must hold where the block is, not only GATS's
+    vision side."""
+
+    def __init__(self, vision_width: int, action_width: int, bins: int):
+        super().__init__()
+        self.patches = nn.Linear(vision_width, 1)
+        self.locate = nn.Linear(action_width, 2 * bins)

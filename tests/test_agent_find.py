@@ -1,0 +1,84 @@
+"""Finding the named block (gats_mm.agent.find): the target's geometry, the replayed positions,
+and training with the finder's loss."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from gats_mm.agent.demos import Demos, add_named, record
+from gats_mm.agent.find import find_loss, find_target, patch_centres
+from gats_mm.agent.policy import Agent
+from gats_mm.train.agent import Episodes, train_agent, validation
+from gats_mm.world.description import Block, Scene
+from gats_mm.world.scene import render
+
+@pytest.mark.parametrize("shape", ["cube", "star", "moon", "pentagon", "triangle", "circle"])
+def test_the_target_covers_the_patches_the_block_is_drawn_on(shape):
+    x, y = 0.55, -0.3  # right of centre, below it: catches a flipped axis
+    image = torch.from_numpy(render(Scene((Block("red", shape, x, y),)), size=64).astype(int))
+    patches = image.unflatten(0, (16, 4)).unflatten(2, (16, 4))  # [16 rows, 4, 16 columns, 4, 3]
+    drawn = (patches != image[0, 0]).any(-1).float().sum(dim=(1, 3)).flatten()  # block pixels per patch
+    target = find_target(torch.tensor([x, y]), grid=16)
+    assert target.sum().item() == pytest.approx(1.0) and 4 <= (target > 0).sum() <= 12
+    assert drawn[target > 0].sum() >= 0.9 * drawn.sum() and target[drawn.argmax()] > 0
+
+
+def test_a_block_at_the_edge_still_has_its_nearest_patch():
+    target = find_target(torch.tensor([[1.3, -1.3], [0.0, 0.0]]), grid=16)
+    assert target[0].argmax() == 255 and target[0, 255] == 1.0  # bottom-right patch only
+    assert (target[1] > 0).sum() > 1 and patch_centres(16)[0].tolist() == [-15 / 16, 15 / 16]
+
+
+def test_the_finder_loss_is_lowest_on_the_named_block_and_skips_what_keep_drops():
+    named = torch.tensor([[[0.5, 0.5]]])
+    target = find_target(named, 16)
+    right, wrong = (target > 0).float() * 20, (find_target(-named, 16) > 0).float() * 20
+    best = np.log((target > 0).sum().item())  # the target's own entropy: the least cross-entropy
+    assert find_loss(right, named, torch.tensor([[True]])).item() == pytest.approx(best, abs=1e-3)
+    assert find_loss(wrong, named, torch.tensor([[True]])) > best + 10
+    assert find_loss(wrong, named, torch.tensor([[False]])) == 0
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return record(tmp_path_factory.mktemp("demos"), 4, seed=0, workers=1, shard_size=2, progress=False)
+
+
+def test_replaying_an_old_folder_adds_the_named_positions_it_would_have_recorded(demos, tmp_path):
+    old = tmp_path / "old"
+    shutil.copytree(demos, old)
+    for f in old.glob("named-*.npy"):  # as recorded before the finder
+        f.unlink()
+    assert Demos(old).named is None
+    with pytest.raises(ValueError, match="no named-block positions"):
+        train_agent(old, tmp_path / "a", steps=1, val_episodes=1, log=tmp_path / "log.jsonl", progress=False,
+                    find_weight=1.0)  # fmt: skip
+    add_named(old, workers=1, progress=False)
+    assert np.array_equal(Demos(old).named, Demos(demos).named)
+    episode = Demos(demos).episodes[0]
+    first = Demos(demos).named[episode["start"]]
+    assert np.abs(first).max() <= 1 and not np.array_equal(first, Demos(demos).effector[episode["start"]])
+
+
+def test_training_with_the_finder_lowers_its_loss_and_saves_it(demos, tmp_path):
+    small = {"actor": {"width": 32, "depth": 2, "heads": 2}, "gats": {"width": 32, "heads": 2}}
+    out = tmp_path / "agent"
+    agent = train_agent(demos, out, steps=40, batch_size=8, window=1, context=1, lr=1e-3, warmup=5,
+                        val_episodes=1, log=tmp_path / "log.jsonl", progress=False, find_weight=1.0, **small)  # fmt: skip
+    recorded = Demos(demos)
+    windows = Episodes(recorded, recorded.episodes, ("top",), 1, agent.tokenize).chunks(16)
+    torch.manual_seed(0)
+    fresh = Agent.from_pretrained(out)
+    torch.nn.init.zeros_(fresh.finder.weight)  # a finder that sees nothing: uniform over the patches
+    before, after = validation(fresh, windows, find=True), validation(agent, windows, find=True)
+    assert before["val_find_loss"] == pytest.approx(np.log(256), abs=1e-4)
+    assert after["val_find_loss"] < before["val_find_loss"] - 0.2, (before, after)
+    with torch.no_grad():
+        b = windows[0]
+        loaded = Agent.from_pretrained(out)(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
+        assert all(torch.equal(x, y) for x, y in zip(loaded, agent(*b[:2], b.frames, b.valid, effector=b.effector, find=True)))
+    fresh.finder = None
+    with pytest.raises(ValueError, match="no finder"):
+        fresh(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
