@@ -1,6 +1,7 @@
 """Finding the named block (gats_mm.agent.find): the target's geometry, the replayed positions,
 and training with the finder's loss."""
 
+import json
 import shutil
 
 import numpy as np
@@ -10,9 +11,11 @@ import torch
 from gats_mm.agent.demos import Demos, add_named, record
 from gats_mm.agent.find import find_loss, find_target, patch_centres
 from gats_mm.agent.policy import Agent
+from gats_mm.cli import main
 from gats_mm.train.agent import Episodes, train_agent, validation
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.scene import render
+
 
 @pytest.mark.parametrize("shape", ["cube", "star", "moon", "pentagon", "triangle", "circle"])
 def test_the_target_covers_the_patches_the_block_is_drawn_on(shape):
@@ -55,30 +58,45 @@ def test_replaying_an_old_folder_adds_the_named_positions_it_would_have_recorded
     with pytest.raises(ValueError, match="no named-block positions"):
         train_agent(old, tmp_path / "a", steps=1, val_episodes=1, log=tmp_path / "log.jsonl", progress=False,
                     find_weight=1.0)  # fmt: skip
-    add_named(old, workers=1, progress=False)
+    assert main(["agent", "add-named", str(old), "--workers", "1"]) == 0
     assert np.array_equal(Demos(old).named, Demos(demos).named)
+    add_named(old, workers=1, progress=False)  # every shard has its file: nothing to do
     episode = Demos(demos).episodes[0]
     first = Demos(demos).named[episode["start"]]
     assert np.abs(first).max() <= 1 and not np.array_equal(first, Demos(demos).effector[episode["start"]])
 
 
+def test_add_named_refuses_what_it_cannot_replay(demos, tmp_path, capsys):
+    assert main(["agent", "add-named", str(tmp_path)]) == 2 and "not a demonstrations folder" in capsys.readouterr().err
+    moved = tmp_path / "moved"
+    shutil.copytree(demos, moved)
+    (moved / "named-00000.npy").unlink()
+    actions = np.load(moved / "actions-00000.npy")
+    np.save(moved / "actions-00000.npy", (actions + 1) % 9)  # not the actions that made these frames
+    assert main(["agent", "add-named", str(moved), "--workers", "1"]) == 2
+    assert "does not replay" in capsys.readouterr().err
+    assert not (moved / "named-00000.npy").exists()
+
+
 def test_training_with_the_finder_lowers_its_loss_and_saves_it(demos, tmp_path):
     small = {"actor": {"width": 32, "depth": 2, "heads": 2}, "gats": {"width": 32, "heads": 2}}
     out = tmp_path / "agent"
-    agent = train_agent(demos, out, steps=40, batch_size=8, window=1, context=1, lr=1e-3, warmup=5,
-                        val_episodes=1, log=tmp_path / "log.jsonl", progress=False, find_weight=1.0, **small)  # fmt: skip
+    agent = train_agent(demos, out, steps=40, batch_size=8, window=1, context=1, lr=1e-3, warmup=5, val_episodes=1,
+                        log=tmp_path / "log.jsonl", progress=False, find_weight=1.0, **small)  # fmt: skip
     recorded = Demos(demos)
     windows = Episodes(recorded, recorded.episodes, ("top",), 1, agent.tokenize).chunks(16)
-    torch.manual_seed(0)
     fresh = Agent.from_pretrained(out)
-    torch.nn.init.zeros_(fresh.finder.weight)  # a finder that sees nothing: uniform over the patches
+    torch.nn.init.zeros_(fresh.finder.patches.weight)  # a finder that sees nothing: uniform over the patches
     before, after = validation(fresh, windows, find=True), validation(agent, windows, find=True)
     assert before["val_find_loss"] == pytest.approx(np.log(256), abs=1e-4)
     assert after["val_find_loss"] < before["val_find_loss"] - 0.2, (before, after)
+    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert {"loss", "find_loss", "locate_loss"} <= set(records[0]) and "val_locate_loss" in records[-1]
     with torch.no_grad():
         b = windows[0]
         loaded = Agent.from_pretrained(out)(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
-        assert all(torch.equal(x, y) for x, y in zip(loaded, agent(*b[:2], b.frames, b.valid, effector=b.effector, find=True)))
+        trained = agent(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
+        assert len(loaded) == 3 and all(torch.equal(x, y) for x, y in zip(loaded, trained, strict=True))
     fresh.finder = None
     with pytest.raises(ValueError, match="no finder"):
         fresh(*b[:2], b.frames, b.valid, effector=b.effector, find=True)

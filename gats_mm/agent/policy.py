@@ -146,7 +146,7 @@ class Agent(ReadsText, nn.Module):
         self.proprioception = nn.Linear(2, actor.width) if proprioception else None
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
         if find and FIND_CAMERA not in self.cameras:
-            raise ValueError(f"finding the named block reads the {FIND_CAMERA!r} camera; the agent has {list(self.cameras)}")
+            raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
         self.finder = Finder(vision.width, actor.width, bins) if find else None
         self.vit_path = Path(vit_path) if vit_path is not None else None
 

@@ -278,7 +278,8 @@ def train_agent(
         losses = {"loss": agent.loss(logits, b.actions, b.valid)}
         if find:
             keep = b.valid & ~b.drop[:, None]
-            losses |= {"find_loss": find_loss(patches, b.named, keep), "locate_loss": locate_loss(located, b.named, keep)}
+            losses["find_loss"] = find_loss(patches, b.named, keep)
+            losses["locate_loss"] = locate_loss(located, b.named, keep)
         aids = losses["find_loss"] + losses["locate_loss"] if find else 0.0
         norm = optimizer_step(losses["loss"] + find_weight * aids, optimizer, schedule, step)
         validate = (
