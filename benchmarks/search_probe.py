@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from gats_mm.agent.demos import Demos
-from gats_mm.agent.env import TableEnv
+from gats_mm.agent.find import position_bins
 from gats_mm.train.agent import build_agent
 
 TARGETS = ("named", "effector")
@@ -34,17 +34,12 @@ TARGETS = ("named", "effector")
 
 def positions(demos: Demos, episodes: list[dict], target: str) -> np.ndarray:
     """The target's (x, y) at each episode's first frame, float [E, 2]."""
+    starts = [e["start"] for e in episodes]
     if target == "effector":
-        return demos.effector[[e["start"] for e in episodes]]
-    env = TableEnv(blocks=demos.request["blocks"], split="train")
-    out = []
-    for e in episodes:
-        instr, scene, _, _ = env.episode(e["seed"], {"family": e["family"]})
-        if instr.text != e["instruction"]:
-            raise SystemExit(f"episode seed {e['seed']} does not replay: recorded by another version")
-        out.append(next((b.x, b.y) for b in scene.blocks if (b.color, b.shape) == instr.goal.blocks[0]))
-    env.close()
-    return np.array(out)
+        return demos.effector[starts]
+    if demos.named is None:
+        raise SystemExit("the demonstrations hold no named-block positions: run gats-mm agent add-named on them")
+    return demos.named[starts]
 
 
 def marginal_entropy(train: torch.Tensor, held: torch.Tensor) -> float:
@@ -104,8 +99,7 @@ def main() -> None:
     texts = [e["instruction"] for e in episodes]
     print(f"held-out loss (nats, both axes) every 100 steps; {train} training episodes, {args.held_out} held out")
     for target in args.targets:
-        bins = np.clip(np.round((positions(demos, episodes, target) + 1) / 2 * 8), 0, 8).astype(np.int64)
-        bins = torch.from_numpy(bins)
+        bins = position_bins(torch.from_numpy(positions(demos, episodes, target)), 9)
         torch.manual_seed(0)
         agent = build_agent(args.vit, context=1, proprioception=target == "named")
         start = time.perf_counter()

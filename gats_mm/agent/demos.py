@@ -98,14 +98,7 @@ def record(
     jobs = [(out, k, start, stop, request, str(vq)) for k, start, stop in shards if not _shard_done(out, k)]
     done = episodes - sum(stop - start for _, _, start, stop, _, _ in jobs)
     with tqdm(total=episodes, initial=done, unit="episode", disable=not progress) as bar:
-        if workers == 1 or len(jobs) <= 1:
-            for job in jobs:
-                bar.update(_record_shard(job))
-        else:
-            context = multiprocessing.get_context("spawn")  # EGL contexts do not survive fork
-            with context.Pool(min(workers or os.cpu_count(), len(jobs)), initializer=_one_thread) as pool:
-                for count in pool.imap_unordered(_record_shard, jobs):
-                    bar.update(count)
+        _run_shards(_record_shard, jobs, workers, bar)
     return out
 
 
@@ -157,14 +150,22 @@ def add_named(directory: str | Path, workers: int | None = None, progress: bool 
             rows = slice(episodes[0]["start"], episodes[-1]["start"] + episodes[-1]["length"])
             jobs.append((directory, k, demos.request, episodes, demos.actions[rows], demos.effector[rows]))
     with tqdm(total=len(jobs), unit="shard", disable=not progress) as bar:
-        if workers == 1 or len(jobs) <= 1:
-            for job in jobs:
-                bar.update(_replay_shard(job))
-        else:
-            with multiprocessing.get_context("spawn").Pool(min(workers or os.cpu_count(), len(jobs))) as pool:
-                for count in pool.imap_unordered(_replay_shard, jobs):
-                    bar.update(count)
+        _run_shards(_replay_shard, jobs, workers, bar)
     return directory
+
+
+def _run_shards(work, jobs: list, workers: int | None, bar: tqdm) -> None:
+    """``work(job)`` for every job, in this process (``workers`` 1, or one job) or in spawned
+    worker processes (EGL contexts do not survive fork) of one torch thread each; each call's
+    count advances ``bar``."""
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            bar.update(work(job))
+        return
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(min(workers or os.cpu_count(), len(jobs)), initializer=_one_thread) as pool:
+        for count in pool.imap_unordered(work, jobs):
+            bar.update(count)
 
 
 def _named_position(info: dict) -> tuple[float, float]:
