@@ -38,7 +38,7 @@ def positions(demos: Demos, episodes: list[dict], target: str) -> np.ndarray:
     if target == "effector":
         return demos.effector[starts]
     if demos.named is None:
-        raise SystemExit("the demonstrations hold no named-block positions: run gats-mm agent add-named on them")
+        raise SystemExit("the demonstrations hold no named-block positions: run gats-mm agent add-positions on them")
     return demos.named[starts]
 
 

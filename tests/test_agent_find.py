@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from gats_mm.agent.demos import Demos, add_named, record
+from gats_mm.agent.demos import Demos, add_positions, record
+from gats_mm.agent.env import TableEnv
 from gats_mm.agent.find import find_loss, find_target, patch_centres
 from gats_mm.agent.policy import Agent
+from gats_mm.agent.tasks import cell_centre, relative_target
 from gats_mm.cli import main
 from gats_mm.train.agent import Episodes, train_agent, validation
 from gats_mm.world.description import Block, Scene
@@ -49,31 +51,47 @@ def demos(tmp_path_factory):
     return record(tmp_path_factory.mktemp("demos"), 4, seed=0, workers=1, shard_size=2, progress=False)
 
 
-def test_replaying_an_old_folder_adds_the_named_positions_it_would_have_recorded(demos, tmp_path):
+def test_replaying_an_old_folder_adds_the_positions_it_would_have_recorded(demos, tmp_path):
     old = tmp_path / "old"
     shutil.copytree(demos, old)
-    for f in old.glob("named-*.npy"):  # as recorded before the finder
+    for f in [*old.glob("named-*.npy"), old / "goal-00001.npy"]:  # as recorded before the finder, or its goal
         f.unlink()
-    assert Demos(old).named is None
-    with pytest.raises(ValueError, match="no named-block positions"):
+    assert Demos(old).named is None and Demos(old).goal is None
+    with pytest.raises(ValueError, match="no named-block or goal positions"):
         train_agent(old, tmp_path / "a", steps=1, val_episodes=1, log=tmp_path / "log.jsonl", progress=False,
                     find_weight=1.0)  # fmt: skip
-    assert main(["agent", "add-named", str(old), "--workers", "1"]) == 0
-    assert np.array_equal(Demos(old).named, Demos(demos).named)
-    add_named(old, workers=1, progress=False)  # every shard has its file: nothing to do
+    assert main(["agent", "add-positions", str(old), "--workers", "1"]) == 0
+    assert np.array_equal(Demos(old).named, Demos(demos).named) and np.array_equal(Demos(old).goal, Demos(demos).goal)
+    add_positions(old, workers=1, progress=False)  # every shard has its files: nothing to do
     episode = Demos(demos).episodes[0]
     first = Demos(demos).named[episode["start"]]
     assert np.abs(first).max() <= 1 and not np.array_equal(first, Demos(demos).effector[episode["start"]])
 
 
-def test_add_named_refuses_what_it_cannot_replay(demos, tmp_path, capsys):
-    assert main(["agent", "add-named", str(tmp_path)]) == 2 and "not a demonstrations folder" in capsys.readouterr().err
+def test_the_goal_is_where_the_instruction_sends_the_named_block(demos):
+    recorded = Demos(demos)
+    env = TableEnv(blocks=recorded.request["blocks"], cameras=(), split=recorded.request["split"])
+    for e in recorded.episodes[1:3]:  # block2absolutelocation, block2relativelocation
+        _, info = env.reset(seed=e["seed"], options={"family": e["family"]})
+        rows = slice(e["start"], e["start"] + e["length"])
+        goal, named = recorded.goal[rows], recorded.named[rows]
+        start = named[0]
+        wanted = cell_centre(info["goal"].target) if e["family"] == "block2absolutelocation" else relative_target(
+            info["goal"].target, start)  # fmt: skip
+        assert np.linalg.norm(goal - wanted, axis=1).max() <= 0.12 * 1.01 + 1e-6  # moved for room at most
+        assert np.linalg.norm(goal[0] - start) > 0.3, e  # the block has somewhere to go
+    env.close()
+
+
+def test_add_positions_refuses_what_it_cannot_replay(demos, tmp_path, capsys):
+    assert main(["agent", "add-positions", str(tmp_path)]) == 2
+    assert "not a demonstrations folder" in capsys.readouterr().err
     moved = tmp_path / "moved"
     shutil.copytree(demos, moved)
     (moved / "named-00000.npy").unlink()
     actions = np.load(moved / "actions-00000.npy")
     np.save(moved / "actions-00000.npy", (actions + 1) % 9)  # not the actions that made these frames
-    assert main(["agent", "add-named", str(moved), "--workers", "1"]) == 2
+    assert main(["agent", "add-positions", str(moved), "--workers", "1"]) == 2
     assert "does not replay" in capsys.readouterr().err
     assert not (moved / "named-00000.npy").exists()
 
@@ -82,7 +100,8 @@ def test_training_with_the_finder_lowers_its_loss_and_saves_it(demos, tmp_path):
     small = {"actor": {"width": 32, "depth": 2, "heads": 2}, "gats": {"width": 32, "heads": 2}}
     out = tmp_path / "agent"
     agent = train_agent(demos, out, steps=40, batch_size=8, window=1, context=1, lr=1e-3, warmup=5, val_episodes=1,
-                        log=tmp_path / "log.jsonl", progress=False, find_weight=1.0, **small)  # fmt: skip
+                        log=tmp_path / "log.jsonl", progress=False, find_weight=1.0, find_goal=True,
+                        **small)  # fmt: skip
     recorded = Demos(demos)
     windows = Episodes(recorded, recorded.episodes, ("top",), 1, agent.tokenize).chunks(16)
     fresh = Agent.from_pretrained(out)
@@ -91,12 +110,14 @@ def test_training_with_the_finder_lowers_its_loss_and_saves_it(demos, tmp_path):
     assert before["val_find_loss"] == pytest.approx(np.log(256), abs=1e-4)
     assert after["val_find_loss"] < before["val_find_loss"] - 0.2, (before, after)
     records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
-    assert {"loss", "find_loss", "locate_loss"} <= set(records[0]) and "val_locate_loss" in records[-1]
+    assert {"loss", "find_loss", "locate_loss", "aim_loss"} <= set(records[0])
+    assert {"val_locate_loss", "val_aim_loss"} <= set(records[-1]) and records[-1]["aim_loss"] < records[0]["aim_loss"]
     with torch.no_grad():
         b = windows[0]
         loaded = Agent.from_pretrained(out)(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
         trained = agent(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
-        assert len(loaded) == 3 and all(torch.equal(x, y) for x, y in zip(loaded, trained, strict=True))
+        assert torch.equal(loaded[0], trained[0]) and all(map(torch.equal, loaded[1], trained[1]))
+        assert loaded[1].aimed.shape == (len(b.valid), 1, 2, agent.bins)
     fresh.finder = None
     with pytest.raises(ValueError, match="no finder"):
         fresh(*b[:2], b.frames, b.valid, effector=b.effector, find=True)

@@ -61,6 +61,11 @@ def add_train_parser(train) -> None:
         default=0.0,
         help="weight of the loss of finding the named block in the frame (gats_mm.agent.find; default 0: off)",
     )
+    stage.add_argument(
+        "--find-goal",
+        action="store_true",
+        help="the finder also reads where the named block is to go (needs --find-weight)",
+    )
     stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
     log = Path("runs/agent/log.jsonl")
     stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
@@ -85,11 +90,12 @@ def add_agent_parser(commands) -> None:
     demos.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     demos.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
 
-    named = actions.add_parser(
-        "add-named", help="add the named block's positions to demonstrations recorded without them (a replay)"
+    positions = actions.add_parser(
+        "add-positions",
+        help="add the named block's and its goal's positions to demonstrations recorded without them (a replay)",
     )
-    named.add_argument("folder", type=Path, help="demonstrations folder")
-    named.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    positions.add_argument("folder", type=Path, help="demonstrations folder")
+    positions.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
 
     evaluate = actions.add_parser("eval", help="success per task family on held-out episodes, with the expert's")
     evaluate.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
@@ -141,6 +147,7 @@ def run(args: argparse.Namespace) -> dict | None:
             language=args.language,
             init=args.init,
             find_weight=args.find_weight,
+            find_goal=args.find_goal,
         )
         print(f"agent saved in {args.out}; log in {args.log}")
         return None
@@ -150,11 +157,11 @@ def run(args: argparse.Namespace) -> dict | None:
         record(args.out, args.episodes, args.seed, args.blocks, args.workers, vq=args.vq, cameras=tuple(args.cameras))
         print(f"{args.episodes} demonstrations in {args.out}")
         return None
-    if args.action == "add-named":
-        from gats_mm.agent.demos import add_named
+    if args.action == "add-positions":
+        from gats_mm.agent.demos import add_positions
 
-        add_named(args.folder, args.workers)
-        print(f"named-block positions added to {args.folder}")
+        add_positions(args.folder, args.workers)
+        print(f"named-block and goal positions added to {args.folder}")
         return None
     from gats_mm.agent.policy import Agent
     from gats_mm.vq import VQTokenizer

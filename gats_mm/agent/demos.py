@@ -12,8 +12,11 @@ per shard k of ``shard_size`` episodes:
   proprioception the agent's action model reads (folders recorded before it lack this file).
 - ``named-k.npy``: float32 [F, 2], the (x, y) of the block the instruction names first (the one
   it moves) at each frame, from the simulator: what the agent must find in its frame, for
-  training's perception target (``gats-mm train agent --find-weight``). Folders recorded before it get
-  it from :func:`add_named`, which replays their episodes without cameras.
+  training's perception target (``gats-mm train agent --find-weight``).
+- ``goal-k.npy``: float32 [F, 2], where the expert takes the block it pushes at each frame
+  (:func:`gats_mm.agent.expert.goal_point`): the finder's other target (``--find-goal``).
+  Folders recorded before these two files get them from :func:`add_positions`, which replays
+  their episodes without cameras.
 - ``episodes-k.json``: one {"seed", "family", "instruction", "start", "length", "success"} per
   episode; its frames are rows start .. start + length - 1 of the shard's arrays. An episode
   ends on success or at the step limit; failures are kept as they happened, flagged
@@ -40,11 +43,13 @@ from tqdm import tqdm
 
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.env import MAX_STEPS, SUBSTEPS, TIMESTEP, TableEnv
+from gats_mm.agent.expert import goal_point
 from gats_mm.checkpoint import weights_sha256
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.world.dataset import write_atomic
 
 MANIFEST = "demos.json"
+POSITIONS = ("named", "goal")  # the finder's targets per frame, from the simulator's state
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -105,8 +110,8 @@ def record(
 class Demos:
     """A complete demonstrations folder: ``episodes`` (dicts as in ``episodes-k.json``, with
     "start" indexing the arrays below), ``codes`` (uint16 [F, C, 256], all shards),
-    ``actions`` (int64 [F, 2]), ``effector`` and ``named`` (float32 [F, 2], or None for a folder
-    recorded without them), ``cameras`` and ``request`` (the manifest)."""
+    ``actions`` (int64 [F, 2]), ``effector``, ``named`` and ``goal`` (float32 [F, 2], or None
+    for a folder recorded without them), ``cameras`` and ``request`` (the manifest)."""
 
     def __init__(self, directory: str | Path):
         directory = Path(directory)
@@ -123,6 +128,7 @@ class Demos:
         self.actions = np.concatenate([np.load(directory / f"actions-{k:05d}.npy") for k in range(n_shards)])
         self.effector = _optional(directory, "effector", n_shards)
         self.named = _optional(directory, "named", n_shards)
+        self.goal = _optional(directory, "goal", n_shards)
         self.episodes, offset = [], 0
         for k, shard in enumerate(codes):
             for episode in json.loads((directory / f"episodes-{k:05d}.json").read_text()):
@@ -133,11 +139,12 @@ class Demos:
         return len(self.episodes)
 
 
-def add_named(directory: str | Path, workers: int | None = None, progress: bool = True) -> Path:
-    """Write the ``named-k.npy`` files of a folder recorded without them: each episode replayed
-    from its seed with its recorded actions, physics only (no cameras). The replay must give the
-    recorded effector positions again, or the folder was recorded by another version (refused).
-    Shards that already have the file are skipped, so an interrupted call resumes."""
+def add_positions(directory: str | Path, workers: int | None = None, progress: bool = True) -> Path:
+    """Write the ``named-k.npy`` and ``goal-k.npy`` files (:data:`POSITIONS`) of a folder
+    recorded without them: each episode replayed from its seed with its recorded actions,
+    physics only (no cameras). The replay must give the recorded effector positions again, or
+    the folder was recorded by another version (refused). Shards that already have both files
+    are skipped, so an interrupted call resumes."""
     directory = Path(directory)
     demos = Demos(directory)
     if demos.effector is None:
@@ -145,7 +152,7 @@ def add_named(directory: str | Path, workers: int | None = None, progress: bool 
     size = demos.request["shard_size"]
     jobs = []
     for k in range(-(-len(demos) // size)):
-        if not (directory / f"named-{k:05d}.npy").is_file():
+        if not all((directory / f"{name}-{k:05d}.npy").is_file() for name in POSITIONS):
             episodes = demos.episodes[k * size : (k + 1) * size]
             rows = slice(episodes[0]["start"], episodes[-1]["start"] + episodes[-1]["length"])
             jobs.append((directory, k, demos.request, episodes, demos.actions[rows], demos.effector[rows]))
@@ -168,26 +175,33 @@ def _run_shards(work, jobs: list, workers: int | None, bar: tqdm) -> None:
             bar.update(count)
 
 
-def _named_position(info: dict) -> tuple[float, float]:
-    """The (x, y) of the block ``info``'s instruction names first, in the current scene."""
+def _positions(info: dict) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The (x, y) of the block ``info``'s instruction names first, in the current scene, and
+    where the expert takes the block it pushes (:data:`POSITIONS`)."""
     named = info["goal"].blocks[0]
-    return next((b.x, b.y) for b in info["scene"].blocks if (b.color, b.shape) == named)
+    block = next((b.x, b.y) for b in info["scene"].blocks if (b.color, b.shape) == named)
+    return block, goal_point(info["goal"], info["start_scene"], info["scene"])
+
+
+def _write_positions(directory: Path, k: int, positions: list) -> None:
+    for name, rows in zip(POSITIONS, zip(*positions, strict=True), strict=True):
+        write_atomic(directory / f"{name}-{k:05d}.npy", _npy(np.asarray(rows, dtype=np.float32)))
 
 
 def _replay_shard(job: tuple) -> int:
     directory, k, request, episodes, actions, effector = job
     env = TableEnv(blocks=request["blocks"], max_steps=request["max_steps"], cameras=(), split=request["split"])
-    named, row = [], 0
+    positions, row = [], 0
     for e in episodes:
         _, info = env.reset(seed=e["seed"], options={"family": e["family"]})
         for t in range(e["length"]):
             if not np.allclose(info["effector"], effector[row + t], atol=1e-5):
                 raise ValueError(f"{directory}: episode seed {e['seed']} does not replay; recorded by another version")
-            named.append(_named_position(info))
+            positions.append(_positions(info))
             _, _, _, _, info = env.step_bins(actions[row + t])
         row += e["length"]
     env.close()
-    write_atomic(directory / f"named-{k:05d}.npy", _npy(np.asarray(named, dtype=np.float32)))
+    _write_positions(directory, k, positions)
     return 1
 
 
@@ -213,7 +227,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     tokenizer = VQTokenizer.from_pretrained(vq_path)
     env = TableEnv(blocks=request["blocks"], size=tokenizer.config.image_size, max_steps=request["max_steps"],
                    cameras=tuple(request["cameras"]), split=request["split"])  # fmt: skip
-    codes, actions, effector, named, episodes = [], [], [], [], []
+    codes, actions, effector, positions, episodes = [], [], [], [], []
     for i in range(start, stop):
         family = env.families[i % len(env.families)]
         obs, info = env.reset(seed=episode_seed(request["seed"], i), options={"family": family})
@@ -223,7 +237,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
             frames.append(np.stack([obs[c] for c in env.cameras]))
             actions.append(bins)
             effector.append(info["effector"])
-            named.append(_named_position(info))
+            positions.append(_positions(info))
             obs, _, terminated, truncated, info = env.step_bins(bins)
             if terminated or truncated:
                 break
@@ -243,7 +257,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     write_atomic(out / f"episodes-{k:05d}.json", json.dumps(episodes).encode())
     write_atomic(out / f"actions-{k:05d}.npy", _npy(np.stack(actions).astype(np.int64)))
     write_atomic(out / f"effector-{k:05d}.npy", _npy(np.asarray(effector, dtype=np.float32)))
-    write_atomic(out / f"named-{k:05d}.npy", _npy(np.asarray(named, dtype=np.float32)))
+    _write_positions(out, k, positions)
     write_atomic(out / f"codes-{k:05d}.npy", _npy(np.concatenate(codes)))  # last: marks the shard done
     return stop - start
 

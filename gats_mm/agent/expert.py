@@ -189,6 +189,15 @@ def _plan(goal: Goal, start_scene: Scene, scene: Scene) -> tuple[int, np.ndarray
     return a, pa + (pa - pb), spacing
 
 
+def goal_point(goal: Goal, start_scene: Scene, scene: Scene) -> tuple[float, float]:
+    """Where the expert takes the block it pushes, in this state (step 1 of the module docstring):
+    the target point of the block the instruction names, or of the other one for a
+    ``separate_blocks`` whose named block has no way out. What the demonstrations record as
+    ``goal`` for the finder (:mod:`gats_mm.agent.find`)."""
+    x, y = _plan(goal, start_scene, scene)[1]
+    return float(x), float(y)
+
+
 def _roomy(target: np.ndarray, others: np.ndarray) -> np.ndarray:
     """The point within 0.12 of ``target`` (inside the tolerance of every target family)
     with the most room round it, up to BLOCK_CLEARANCE from the other blocks' centres, less

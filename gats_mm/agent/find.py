@@ -7,8 +7,11 @@ stream's activations as the last GATS layer gathers them, one logit per patch, t
 cross-entropy against the patches the named block covers (its position from the simulator,
 ``Demos.named``); and from the action stream's final states, the block's position bins. The
 last GATS layer's action queries then only need to find patches the layers below have marked, a
-fixed query like the one that reads the effector. A training aid, not the paper's recipe: its
-weight (``train agent --find-weight``) is 0 by default.
+fixed query like the one that reads the effector. With ``goal`` (``train agent --find-goal``)
+the action stream also reads out the position bins of where the block is to go (``Demos.goal``,
+the expert's target point): the cell, the direction or the side of the reference block the
+instruction names, turned into a point of the table. A training aid, not the paper's recipe:
+its weight (``train agent --find-weight``) is 0 by default.
 
 Geometry: the top camera is orthographic over the table [-1, 1]^2 (``docs/world.md``); patch
 (r, c) of a G x G frame (row-major, row 0 at y = +1) is centred at x = (2c + 1) / G - 1,
@@ -16,6 +19,8 @@ y = 1 - (2r + 1) / G.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -57,22 +62,41 @@ def position_bins(named: Tensor, bins: int) -> Tensor:
     return ((named + 1) / 2 * (bins - 1)).round().clamp(0, bins - 1).long()
 
 
-def locate_loss(logits: Tensor, named: Tensor, keep: Tensor) -> Tensor:
-    """Cross-entropy of the locator's position bins, both axes, mean over the frames ``keep``
-    selects: logits [B, W, 2, bins], named [B, W, 2], keep [B, W] bool."""
+def locate_loss(logits: Tensor, position: Tensor, keep: Tensor) -> Tensor:
+    """Cross-entropy of one read-out's position bins, both axes, mean over the frames ``keep``
+    selects: logits [B, W, 2, bins], position [B, W, 2] (the named block's or its goal's),
+    keep [B, W] bool."""
     if not keep.any():
         return logits.sum() * 0.0
-    return F.cross_entropy(logits[keep].flatten(0, 1).float(), position_bins(named[keep], logits.shape[-1]).flatten())
+    bins = position_bins(position[keep], logits.shape[-1])
+    return F.cross_entropy(logits[keep].flatten(0, 1).float(), bins.flatten())
+
+
+class Found(NamedTuple):
+    """The finder's logits: patches [B, W, G^2]; located and aimed (None without a goal
+    read-out) [B, W, 2, bins], the named block's and its goal's position bins."""
+
+    patches: Tensor
+    located: Tensor
+    aimed: Tensor | None
 
 
 class Finder(nn.Module):
-    """The two read-outs of the named block: ``patches`` (vision width -> 1), a logit per patch
-    of the top camera's activations as the last GATS layer gathers them; ``locate`` (action
-    width -> 2 x bins), its position bins from the mean of the step's final action states, the
-    input of the action head: the action stream must hold where the block is, not only GATS's
-    vision side."""
+    """The read-outs of the named block: ``patches`` (vision width -> 1), a logit per patch of
+    the top camera's activations as the last GATS layer gathers them; ``locate`` (action width
+    -> 2 x bins), its position bins from the mean of the step's final action states, the input
+    of the action head: the action stream must hold where the block is, not only GATS's vision
+    side; with ``goal``, ``aim`` (action width -> 2 x bins), the bins of its goal's position."""
 
-    def __init__(self, vision_width: int, action_width: int, bins: int):
+    def __init__(self, vision_width: int, action_width: int, bins: int, goal: bool = False):
         super().__init__()
         self.patches = nn.Linear(vision_width, 1)
         self.locate = nn.Linear(action_width, 2 * bins)
+        self.aim = nn.Linear(action_width, 2 * bins) if goal else None
+
+    def forward(self, patches: Tensor, states: Tensor) -> Found:
+        """patches [B, W, G^2, vision width]: the top camera's activations as the last GATS layer
+        gathers them; states [B, W, action width]: the step's mean final action states."""
+        bins = self.locate.out_features // 2
+        aimed = self.aim(states).unflatten(-1, (2, bins)) if self.aim is not None else None
+        return Found(self.patches(patches).squeeze(-1), self.locate(states).unflatten(-1, (2, bins)), aimed)

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gats_mm.agent.actions import BINS
-from gats_mm.agent.find import Finder
+from gats_mm.agent.find import Finder, Found
 from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
 from gats_mm.compose import GATHERED, Composite
 from gats_mm.gats import GATS, Modality
@@ -110,7 +110,8 @@ class Agent(ReadsText, nn.Module):
         proprioception: add a linear map of the effector's (x, y) to the step's input tokens.
         find: read where the named block is, from the top camera's activations as the last GATS
             layer gathers them and from the action stream (:class:`gats_mm.agent.find.Finder`,
-            a training aid; acting never runs it).
+            a training aid; acting never runs it). find_goal: the finder also reads where the
+            named block is to go (``Finder(goal=True)``).
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
         language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
             causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
@@ -132,6 +133,7 @@ class Agent(ReadsText, nn.Module):
         language: str = "lm",
         proprioception: bool = False,
         find: bool = False,
+        find_goal: bool = False,
     ):
         super().__init__()
         self.language = check(language)
@@ -147,7 +149,9 @@ class Agent(ReadsText, nn.Module):
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
         if find and FIND_CAMERA not in self.cameras:
             raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
-        self.finder = Finder(vision.width, actor.width, bins) if find else None
+        if find_goal and not find:
+            raise ValueError("find_goal is a read-out of the finder: build the agent with find=True")
+        self.finder = Finder(vision.width, actor.width, bins, find_goal) if find else None
         self.vit_path = Path(vit_path) if vit_path is not None else None
 
     @property
@@ -194,15 +198,15 @@ class Agent(ReadsText, nn.Module):
         drop: Tensor | None = None,
         effector: Tensor | None = None,
         find: bool = False,
-    ) -> Tensor | tuple[Tensor, Tensor, Tensor]:
+    ) -> Tensor | tuple[Tensor, Found]:
         """Parallel pass over windows of W environment steps (training).
 
         text, text_mask: [B, L] instruction ids and bool; frames: {camera: [B, W, frame_tokens]}
         VQ codes; valid: [B, W] bool, False for padded steps; drop: [B] bool, instruction
         removed from GATS; effector: [B, W, 2] its (x, y) per step (agents with
         proprioception). Returns action logits [B, W, 2, bins] (garbage at padded steps); with
-        ``find`` (an agent built with ``find=True``) also the finder's patch logits
-        [B, W, frame_tokens] and position logits [B, W, 2, bins].
+        ``find`` (an agent built with ``find=True``) also the finder's logits
+        (:class:`gats_mm.agent.find.Found`).
         """
         if find and self.finder is None:
             raise ValueError("this agent has no finder (build it with find=True)")
@@ -227,8 +231,7 @@ class Agent(ReadsText, nn.Module):
         if not find:
             return logits
         patches = hidden[FIND_CAMERA + GATHERED].unflatten(1, (w, self.frame_tokens))
-        located = self.finder.locate(self.step_states(hidden[ACTION])).unflatten(-1, (2, self.bins))
-        return logits, self.finder.patches(patches).squeeze(-1), located
+        return logits, self.finder(patches, self.step_states(hidden[ACTION]))
 
     def loss(self, logits: Tensor, actions: Tensor, valid: Tensor) -> Tensor:
         """Cross-entropy of both axes' bins, mean over valid steps: logits [B, W, 2, bins],
@@ -258,6 +261,7 @@ class Agent(ReadsText, nn.Module):
             "language": self.language,
             "proprioception": self.proprioception is not None,
             "find": self.finder is not None,
+            "find_goal": self.finder is not None and self.finder.aim is not None,
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -285,6 +289,7 @@ class Agent(ReadsText, nn.Module):
             language,
             config.get("proprioception", False),
             config.get("find", False),
+            config.get("find_goal", False),
         )
         load_weights(_Trained(agent), directory)
         return agent.eval()

@@ -10,11 +10,12 @@ trained as often as any); shorter windows are padded. The instruction is dropped
 probability ``instruction_drop`` (the paper's p = 0.02) to train the unconditional policy of
 classifier-free guidance.
 
-With ``find_weight`` > 0 the loss adds that weight times the finder's two cross-entropies
+With ``find_weight`` > 0 the loss adds that weight times the finder's cross-entropies
 (:mod:`gats_mm.agent.find`): where the block the instruction names lies in the top camera's
 frame (which patches, read from the frame's activations as the last GATS layer gathers them;
-which position bins, read from the action stream), on every valid step whose instruction was
-not dropped (the demonstrations must hold ``named`` positions).
+which position bins, read from the action stream) and, with ``find_goal``, the position bins of
+where it is to go, on every valid step whose instruction was not dropped (the demonstrations
+must hold ``named`` and ``goal`` positions).
 
 Validation: the last ``val_episodes`` successful demonstrations are held out (never trained on);
 every ``log_every`` steps their loss and the fraction of steps whose two action bins are both
@@ -33,8 +34,8 @@ import numpy as np
 import torch
 
 from gats_mm.agent.actions import BINS, MAX_DELTA
-from gats_mm.agent.demos import Demos
-from gats_mm.agent.find import Finder, find_loss, find_target, locate_loss
+from gats_mm.agent.demos import POSITIONS, Demos
+from gats_mm.agent.find import Finder, Found, find_loss, find_target, locate_loss
 from gats_mm.agent.policy import Agent, action_model, agent_gats, with_context
 from gats_mm.languages import minilm_component
 from gats_mm.paths import DEFAULT_VIT
@@ -45,7 +46,7 @@ from gats_mm.vit import ViT
 
 class Windows(NamedTuple):
     """A batch of windows: text, text_mask [B, L]; frames {camera: [B, W, 256]}; actions
-    [B, W, 2]; valid [B, W]; drop [B]; effector and named [B, W, 2] (zeros where the
+    [B, W, 2]; valid [B, W]; drop [B]; effector, named and goal [B, W, 2] (zeros where the
     demonstrations hold none)."""
 
     text: torch.Tensor
@@ -56,6 +57,7 @@ class Windows(NamedTuple):
     drop: torch.Tensor
     effector: torch.Tensor
     named: torch.Tensor
+    goal: torch.Tensor
 
 
 class Episodes:
@@ -74,8 +76,7 @@ class Episodes:
         b, w = len(picks), self.window
         codes = np.zeros((b, w, len(self.cameras), self.demos.codes.shape[-1]), dtype=np.int64)
         actions = np.zeros((b, w, 2), dtype=np.int64)
-        effector = np.zeros((b, w, 2), dtype=np.float32)
-        named = np.zeros((b, w, 2), dtype=np.float32)
+        positions = {name: np.zeros((b, w, 2), dtype=np.float32) for name in ("effector", *POSITIONS)}
         valid = np.zeros((b, w), dtype=bool)
         for i, (e, first) in enumerate(picks):
             episode = self.episodes[e]
@@ -83,10 +84,9 @@ class Episodes:
             rows = slice(episode["start"] + first, episode["start"] + first + n)
             codes[i, :n] = self.demos.codes[rows][:, self.camera_index]
             actions[i, :n] = self.demos.actions[rows]
-            if self.demos.effector is not None:
-                effector[i, :n] = self.demos.effector[rows]
-            if self.demos.named is not None:
-                named[i, :n] = self.demos.named[rows]
+            for name, array in positions.items():
+                if getattr(self.demos, name) is not None:
+                    array[i, :n] = getattr(self.demos, name)[rows]
             valid[i, :n] = True
         text, text_mask = self.tokenize([self.episodes[e]["instruction"] for e, _ in picks])
         frames = {c: torch.from_numpy(codes[:, :, k]) for k, c in enumerate(self.cameras)}
@@ -97,8 +97,7 @@ class Episodes:
             torch.from_numpy(actions),
             torch.from_numpy(valid),
             torch.from_numpy(drop),
-            torch.from_numpy(effector),
-            torch.from_numpy(named),
+            *(torch.from_numpy(array) for array in positions.values()),
         )
 
     def sample(self, rng: np.random.Generator, batch_size: int, drop: float) -> Windows:
@@ -119,26 +118,36 @@ class Episodes:
         ]
 
 
+def finder_losses(found: Found, b: Windows, keep: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The finder's cross-entropies over the steps ``keep`` [B, W] selects: ``find_loss`` (the
+    patches), ``locate_loss`` (the named block's bins) and, with a goal read-out, ``aim_loss``."""
+    losses = {"find_loss": find_loss(found.patches, b.named, keep)}
+    losses["locate_loss"] = locate_loss(found.located, b.named, keep)
+    if found.aimed is not None:
+        losses["aim_loss"] = locate_loss(found.aimed, b.goal, keep)
+    return losses
+
+
 @torch.no_grad()
 def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict[str, float]:
     """Mean loss per step and exact-action accuracy (both bins right) over held-out windows;
-    with ``find``, also the finder's losses and how often its likeliest patch lies on the named
-    block (:func:`gats_mm.agent.find.find_target`)."""
+    with ``find``, also the finder's losses (:func:`finder_losses`, prefixed ``val_``) and how
+    often its likeliest patch lies on the named block (:func:`gats_mm.agent.find.find_target`)."""
     agent.eval()
-    totals = {"val_loss": 0.0, "val_action_accuracy": 0.0}
-    totals |= {"val_find_loss": 0.0, "val_find_hit": 0.0, "val_locate_loss": 0.0} if find else {}
+    totals: dict[str, float] = {"val_loss": 0.0, "val_action_accuracy": 0.0}
     count = 0
     for b in batches:
         out = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector, find=find)
-        logits, patches, located = out if find else (out, None, None)
+        logits, found = out if find else (out, None)
         steps = int(b.valid.sum())
         totals["val_loss"] += agent.loss(logits, b.actions, b.valid).item() * steps
         totals["val_action_accuracy"] += int((logits.argmax(-1) == b.actions).all(-1)[b.valid].sum())
-        if find:
-            totals["val_find_loss"] += find_loss(patches, b.named, b.valid).item() * steps
-            totals["val_locate_loss"] += locate_loss(located, b.named, b.valid).item() * steps
-            target = find_target(b.named[b.valid], round(patches.shape[-1] ** 0.5))
-            totals["val_find_hit"] += int((target.gather(1, patches[b.valid].argmax(-1, keepdim=True)) > 0).sum())
+        if found is not None:
+            for name, loss in finder_losses(found, b, b.valid).items():
+                totals["val_" + name] = totals.get("val_" + name, 0.0) + loss.item() * steps
+            target = find_target(b.named[b.valid], round(found.patches.shape[-1] ** 0.5))
+            hit = target.gather(1, found.patches[b.valid].argmax(-1, keepdim=True)) > 0
+            totals["val_find_hit"] = totals.get("val_find_hit", 0.0) + int(hit.sum())
         count += steps
     agent.train()
     return {k: v / count for k, v in totals.items()}
@@ -155,13 +164,14 @@ def build_agent(
     language: str = "lm",
     proprioception: bool = True,
     find: bool = False,
+    find_goal: bool = False,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
     arguments ``actor``, reading the effector's position with ``proprioception``) and a GATS
     (:func:`agent_gats` arguments ``gats``; the cameras' recency embeddings start at the vision
     model's patch grid unless ``gats`` says ``frame_grid=None``) from scratch; with ``find``, a
-    finder of the named block (:mod:`gats_mm.agent.find`)."""
+    finder of the named block (:mod:`gats_mm.agent.find`), reading its goal too with ``find_goal``."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -184,6 +194,7 @@ def build_agent(
         language=language,
         proprioception=proprioception,
         find=find,
+        find_goal=find_goal,
     )
 
 
@@ -213,6 +224,7 @@ def train_agent(
     proprioception: bool = True,
     init: str | Path | None = None,
     find_weight: float = 0.0,
+    find_goal: bool = False,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
@@ -222,11 +234,14 @@ def train_agent(
     start from (a curriculum's earlier stage, e.g. trained on scenes of fewer blocks), whose
     configuration then replaces ``vit``, ``steer_vision``, ``context``, ``actor``, ``gats``,
     ``language`` and ``proprioception`` (an ``init`` without a finder gets a fresh one when
-    ``find_weight`` > 0); ``find_weight``: the weight of the finder's loss (module docstring)."""
+    ``find_weight`` > 0); ``find_weight``: the weight of the finder's loss (module docstring);
+    ``find_goal``: the finder also reads where the named block is to go."""
     if steps < 1 or batch_size < 1 or window < 1:
         raise ValueError("--steps, --batch-size and --window must be >= 1")
     if find_weight < 0:
         raise ValueError(f"--find-weight must be >= 0, got {find_weight}")
+    if find_goal and not find_weight:
+        raise ValueError("--find-goal is a read-out of the finder: give it a --find-weight > 0")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
     recorded = Demos(demos)
@@ -243,9 +258,9 @@ def train_agent(
         raise ValueError(f"{demos} holds no effector positions (recorded by an older version); record it again "
                          "or train without proprioception")  # fmt: skip
     find = find_weight > 0
-    if find and recorded.named is None:
-        raise ValueError(f"{demos} holds no named-block positions (recorded by an older version); add them with "
-                         "gats-mm agent add-named DIR, or train without --find-weight")  # fmt: skip
+    if find and (recorded.named is None or (find_goal and recorded.goal is None)):
+        raise ValueError(f"{demos} holds no named-block or goal positions (recorded by an older version); add them "
+                         "with gats-mm agent add-positions DIR, or train without --find-weight")  # fmt: skip
     good = [e for e in recorded.episodes if e["success"]]
     if len(good) <= val_episodes:
         raise ValueError(f"{demos}: {len(good)} successful episodes, need more than --val-episodes {val_episodes}")
@@ -253,7 +268,7 @@ def train_agent(
     torch.manual_seed(seed)
     if init is None:
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
-                            proprioception=proprioception, find=find)  # fmt: skip
+                            proprioception=proprioception, find=find, find_goal=find_goal)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
@@ -261,7 +276,9 @@ def train_agent(
         if agent.proprioception is not None and recorded.effector is None:
             raise ValueError(f"{init} reads the effector's position, which {demos} does not hold")
         if find and agent.finder is None:
-            agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins)
+            agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins, find_goal)
+        elif find_goal and agent.finder.aim is None:
+            agent.finder.aim = torch.nn.Linear(agent.actor.width, 2 * agent.bins)
     train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window, agent.tokenize)
     held = good[len(good) - val_episodes :]
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
@@ -274,14 +291,11 @@ def train_agent(
     for step in run:
         b = train.sample(rng, batch_size, instruction_drop)
         out = agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector, find=find)
-        logits, patches, located = out if find else (out, None, None)
+        logits, found = out if find else (out, None)
         losses = {"loss": agent.loss(logits, b.actions, b.valid)}
-        if find:
-            keep = b.valid & ~b.drop[:, None]
-            losses["find_loss"] = find_loss(patches, b.named, keep)
-            losses["locate_loss"] = locate_loss(located, b.named, keep)
-        aids = losses["find_loss"] + losses["locate_loss"] if find else 0.0
-        norm = optimizer_step(losses["loss"] + find_weight * aids, optimizer, schedule, step)
+        aids = finder_losses(found, b, b.valid & ~b.drop[:, None]) if find else {}
+        losses |= aids
+        norm = optimizer_step(losses["loss"] + find_weight * sum(aids.values()), optimizer, schedule, step)
         validate = (
             functools.partial(validation, agent, held_out, find)
             if held_out and (step % log_every == 0 or step == steps)
