@@ -118,6 +118,14 @@ def test_training_with_the_finder_lowers_its_loss_and_saves_it(demos, tmp_path):
         trained = agent(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
         assert torch.equal(loaded[0], trained[0]) and all(map(torch.equal, loaded[1], trained[1]))
         assert loaded[1].aimed.shape == (len(b.valid), 1, 2, agent.bins)
+    fresh.finder.aim = None  # an agent trained without the goal read-out gets a fresh one to go on with it
+    fresh.save_pretrained(tmp_path / "no-goal")
+    assert json.loads((tmp_path / "no-goal" / "config.json").read_text())["find_goal"] is False
+    go_on = train_agent(demos, tmp_path / "go-on", steps=1, val_episodes=1, log=tmp_path / "go-on.jsonl",
+                        progress=False, init=tmp_path / "no-goal", find_weight=1.0, find_goal=True)  # fmt: skip
+    assert Agent.from_pretrained(tmp_path / "go-on").finder.aim.out_features == 2 * go_on.bins
+    with pytest.raises(ValueError, match="--find-goal is a read-out of the finder"):
+        train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", find_goal=True)
     fresh.finder = None
     with pytest.raises(ValueError, match="no finder"):
         fresh(*b[:2], b.frames, b.valid, effector=b.effector, find=True)

@@ -20,7 +20,13 @@ def add_train_parser(train) -> None:
     stage = train.add_parser(
         "agent", help="the agent: action model and GATS from scratch, LM and vision model frozen (behaviour cloning)"
     )
-    stage.add_argument("--demos", type=Path, required=True, help="demonstrations folder (`gats-mm agent demos`)")
+    stage.add_argument(
+        "--demos",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="demonstrations folders (`gats-mm agent demos`, `gats-mm agent relabel`); the first's are held out",
+    )
     stage.add_argument("--out", type=Path, default=DEFAULT_AGENT, help=f"checkpoint folder (default {DEFAULT_AGENT})")
     stage.add_argument("--vit", type=Path, default=DEFAULT_VIT, help=f"the pretrained ViT (default {DEFAULT_VIT})")
     stage.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
@@ -97,6 +103,18 @@ def add_agent_parser(commands) -> None:
     positions.add_argument("folder", type=Path, help="demonstrations folder")
     positions.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
 
+    relabel = actions.add_parser(
+        "relabel", help="record an agent's own states with the expert's actions (DAgger, gats_mm.agent.dagger)"
+    )
+    relabel.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
+    relabel.add_argument("--episodes", type=int, required=True, help="episodes to run")
+    relabel.add_argument("--out", type=Path, required=True, help="demonstrations folder")
+    relabel.add_argument("--seed", type=int, default=1, help="seed of the episode stream (default 1)")
+    relabel.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5)")
+    relabel.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
+    relabel.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
+    relabel.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+
     evaluate = actions.add_parser("eval", help="success per task family on held-out episodes, with the expert's")
     evaluate.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
     evaluate.add_argument("--episodes-per-family", type=int, default=100, help="episodes per family (default 100)")
@@ -162,6 +180,13 @@ def run(args: argparse.Namespace) -> dict | None:
 
         add_positions(args.folder, args.workers)
         print(f"named-block and goal positions added to {args.folder}")
+        return None
+    if args.action == "relabel":
+        from gats_mm.agent.dagger import relabel
+
+        relabel(args.checkpoint, args.out, args.episodes, args.seed, args.guidance, args.batch_size, args.blocks,
+                args.vq)  # fmt: skip
+        print(f"{args.episodes} relabelled episodes in {args.out}")
         return None
     from gats_mm.agent.policy import Agent
     from gats_mm.vq import VQTokenizer

@@ -36,6 +36,7 @@ import io
 import json
 import multiprocessing
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +78,20 @@ def record(
         raise ValueError("demonstrations record frames: name at least one camera")
     TableEnv(blocks=blocks, max_steps=max_steps, cameras=cameras).close()  # validates them
     out = Path(out)
-    request = {
+    request = manifest(episodes, seed, blocks, cameras, shard_size, max_steps, vq)
+    open_folder(out, request)
+    shards = [(k, k * shard_size, min(episodes, (k + 1) * shard_size)) for k in range(-(-episodes // shard_size))]
+    jobs = [(out, k, start, stop, request, str(vq)) for k, start, stop in shards if not shard_done(out, k)]
+    done = episodes - sum(stop - start for _, _, start, stop, _, _ in jobs)
+    with tqdm(total=episodes, initial=done, unit="episode", disable=not progress) as bar:
+        _run_shards(_record_shard, jobs, workers, bar)
+    return out
+
+
+def manifest(episodes: int, seed: int, blocks: int, cameras: tuple[str, ...], shard_size: int, max_steps: int,
+             vq: str | Path) -> dict:  # fmt: skip
+    """The request a folder's ``demos.json`` holds (training-split episodes)."""
+    return {
         "episodes": episodes,
         "seed": seed,
         "blocks": blocks,
@@ -91,6 +105,11 @@ def record(
         "substeps": SUBSTEPS,
         "vq_sha256": weights_sha256(vq),
     }
+
+
+def open_folder(out: Path, request: dict) -> None:
+    """Create the folder ``out`` with the manifest ``request``, or check that the folder's is the
+    same (an interrupted recording resumes; another request is refused)."""
     out.mkdir(parents=True, exist_ok=True)
     manifest = out / MANIFEST
     if manifest.exists():
@@ -99,12 +118,6 @@ def record(
             raise ValueError(f"{out} holds other demonstrations ({existing}); choose another folder")
     else:
         write_atomic(manifest, json.dumps(request, indent=2).encode())
-    shards = [(k, k * shard_size, min(episodes, (k + 1) * shard_size)) for k in range(-(-episodes // shard_size))]
-    jobs = [(out, k, start, stop, request, str(vq)) for k, start, stop in shards if not _shard_done(out, k)]
-    done = episodes - sum(stop - start for _, _, start, stop, _, _ in jobs)
-    with tqdm(total=episodes, initial=done, unit="episode", disable=not progress) as bar:
-        _run_shards(_record_shard, jobs, workers, bar)
-    return out
 
 
 class Demos:
@@ -119,7 +132,7 @@ class Demos:
             raise FileNotFoundError(f"{directory}: not a demonstrations folder (no {MANIFEST})")
         self.request = json.loads((directory / MANIFEST).read_text())
         n_shards = -(-self.request["episodes"] // self.request["shard_size"])
-        missing = [k for k in range(n_shards) if not _shard_done(directory, k)]
+        missing = [k for k in range(n_shards) if not shard_done(directory, k)]
         if missing:
             raise ValueError(f"{directory}: {len(missing)} of {n_shards} shards missing; rerun its recording")
         self.cameras = tuple(self.request["cameras"])
@@ -137,6 +150,27 @@ class Demos:
 
     def __len__(self) -> int:
         return len(self.episodes)
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[Demos]) -> Demos:
+        """Several folders' demonstrations as one: arrays concatenated (an optional one None
+        unless every part holds it), episodes' "start" moved on; ``request`` is the first part's.
+        Every part must hold the same cameras, in the same order, and the same action space."""
+        first = parts[0]
+        for part in parts[1:]:
+            if part.cameras != first.cameras:
+                raise ValueError(f"demonstrations of cameras {list(part.cameras)} and {list(first.cameras)} do not mix")
+            if (part.request["bins"], part.request["max_delta"]) != (first.request["bins"], first.request["max_delta"]):
+                raise ValueError("demonstrations recorded in different action spaces do not mix")
+        joined = cls.__new__(cls)
+        joined.request, joined.cameras, joined.episodes, offset = first.request, first.cameras, [], 0
+        for part in parts:
+            joined.episodes += [e | {"start": e["start"] + offset} for e in part.episodes]
+            offset += len(part.codes)
+        for name in ("codes", "actions", "effector", *POSITIONS):
+            arrays = [getattr(part, name) for part in parts]
+            setattr(joined, name, None if any(a is None for a in arrays) else np.concatenate(arrays))
+        return joined
 
 
 def add_positions(directory: str | Path, workers: int | None = None, progress: bool = True) -> Path:
@@ -175,7 +209,7 @@ def _run_shards(work, jobs: list, workers: int | None, bar: tqdm) -> None:
             bar.update(count)
 
 
-def _positions(info: dict) -> tuple[tuple[float, float], tuple[float, float]]:
+def positions_of(info: dict) -> tuple[tuple[float, float], tuple[float, float]]:
     """The (x, y) of the block ``info``'s instruction names first, in the current scene, and
     where the expert takes the block it pushes (:data:`POSITIONS`)."""
     named = info["goal"].blocks[0]
@@ -197,7 +231,7 @@ def _replay_shard(job: tuple) -> int:
         for t in range(e["length"]):
             if not np.allclose(info["effector"], effector[row + t], atol=1e-5):
                 raise ValueError(f"{directory}: episode seed {e['seed']} does not replay; recorded by another version")
-            positions.append(_positions(info))
+            positions.append(positions_of(info))
             _, _, _, _, info = env.step_bins(actions[row + t])
         row += e["length"]
     env.close()
@@ -237,7 +271,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
             frames.append(np.stack([obs[c] for c in env.cameras]))
             actions.append(bins)
             effector.append(info["effector"])
-            positions.append(_positions(info))
+            positions.append(positions_of(info))
             obs, _, terminated, truncated, info = env.step_bins(bins)
             if terminated or truncated:
                 break
@@ -254,12 +288,19 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
             }
         )
     env.close()
+    write_shard(out, k, episodes, np.concatenate(codes), actions, effector, positions)
+    return stop - start
+
+
+def write_shard(out: Path, k: int, episodes: list[dict], codes: np.ndarray, actions: list, effector: list,
+                positions: list) -> None:  # fmt: skip
+    """Shard k's files, atomically, codes (uint16 [F, C, 256]) last: they mark the shard done.
+    Per frame: ``actions`` bins [2], ``effector`` (x, y), ``positions`` as :func:`positions_of`."""
     write_atomic(out / f"episodes-{k:05d}.json", json.dumps(episodes).encode())
     write_atomic(out / f"actions-{k:05d}.npy", _npy(np.stack(actions).astype(np.int64)))
     write_atomic(out / f"effector-{k:05d}.npy", _npy(np.asarray(effector, dtype=np.float32)))
     _write_positions(out, k, positions)
-    write_atomic(out / f"codes-{k:05d}.npy", _npy(np.concatenate(codes)))  # last: marks the shard done
-    return stop - start
+    write_atomic(out / f"codes-{k:05d}.npy", _npy(codes))
 
 
 def _npy(array: np.ndarray) -> bytes:
@@ -268,6 +309,6 @@ def _npy(array: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-def _shard_done(directory: Path, k: int) -> bool:
+def shard_done(directory: Path, k: int) -> bool:
     return all((directory / f"{name}-{k:05d}.{ext}").is_file() for name, ext in (("episodes", "json"),
                ("actions", "npy"), ("codes", "npy")))  # fmt: skip

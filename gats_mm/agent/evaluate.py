@@ -41,24 +41,36 @@ def proprioception(effector: Sequence[tuple[float, float]], device: torch.device
 
 
 def run_agent(
-    agent: Agent, vq: VQTokenizer, envs: Sequence[TableEnv], seeds: Sequence[int], family: str, guidance: float
+    agent: Agent,
+    vq: VQTokenizer,
+    envs: Sequence[TableEnv],
+    seeds: Sequence[int],
+    family: str,
+    guidance: float,
+    observe: Callable[[int, dict[str, torch.Tensor], dict], None] | None = None,
 ) -> list[dict]:
     """One batch of episodes, env i from seed ``seeds[i]``: [{success, steps, seed, goal,
-    start_scene, scene}] per episode (``scene``: the blocks at its end)."""
+    start_scene, scene}] per episode (``scene``: the blocks at its end). ``observe(i, codes,
+    info)``, when given, is called at every step for each environment still running, before it
+    acts: codes {camera: [frame_tokens]} the agent reads, ``info`` the state it acts in
+    (:mod:`gats_mm.agent.dagger` records them)."""
     device = next(agent.parameters()).device
     starts = [env.reset(seed=s, options={"family": family}) for env, s in zip(envs, seeds, strict=True)]
     observations = [obs for obs, _ in starts]
-    effector = [info["effector"] for _, info in starts]
-    text, mask = agent.tokenize([info["instruction"] for _, info in starts])
+    infos = [info for _, info in starts]
+    text, mask = agent.tokenize([info["instruction"] for info in infos])
     rollout = agent.rollout(text.to(device), mask.to(device), guidance)
     done = [None] * len(observations)
     while not all(done):
         frames = {c: frame_codes(vq, [o[c] for o in observations], device) for c in agent.cameras}
-        bins = rollout.act(frames, proprioception(effector, device)).cpu().numpy()
+        if observe is not None:
+            for i in (i for i, d in enumerate(done) if d is None):
+                observe(i, {c: codes[i] for c, codes in frames.items()}, infos[i])
+        bins = rollout.act(frames, proprioception([info["effector"] for info in infos], device)).cpu().numpy()
         for i, env in enumerate(envs):
             if done[i] is None:
                 observations[i], _, terminated, truncated, info = env.step_bins(bins[i])
-                effector[i] = info["effector"]
+                infos[i] = info
                 if terminated or truncated:
                     done[i] = {"success": bool(info["success"]), "steps": info["step"], "seed": info["seed"]}
                     done[i] |= {key: info[key] for key in ("goal", "start_scene", "scene")}

@@ -17,16 +17,20 @@ which position bins, read from the action stream) and, with ``find_goal``, the p
 where it is to go, on every valid step whose instruction was not dropped (the demonstrations
 must hold ``named`` and ``goal`` positions).
 
-Validation: the last ``val_episodes`` successful demonstrations are held out (never trained on);
-every ``log_every`` steps their loss and the fraction of steps whose two action bins are both
-predicted exactly are logged. Every random draw comes from one seeded numpy generator, so a run
+Several folders train together (``demos`` a list, ``--demos A B``: the expert's demonstrations
+and the agent's relabelled states of :mod:`gats_mm.agent.dagger`, whose episodes are used
+whether the agent succeeded or not); they must hold the same cameras.
+
+Validation: the last ``val_episodes`` successful demonstrations of the first folder are held
+out (never trained on); every ``log_every`` steps their loss and the fraction of steps whose two
+action bins are both predicted exactly are logged. Every random draw comes from one seeded numpy generator, so a run
 resumes exactly (:class:`gats_mm.train.run.Run`).
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -153,6 +157,18 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
     return {k: v / count for k, v in totals.items()}
 
 
+def split_episodes(recorded: Demos, first: int, val_episodes: int) -> tuple[list[dict], list[dict]]:
+    """(trained on, held out) episodes of ``recorded``, whose first ``first`` episodes are the
+    first folder's: its last ``val_episodes`` successful ones are held out, its other successful
+    ones and every later folder's successful or relabelled ones are trained on."""
+    good = [e for e in recorded.episodes[:first] if e["success"]]
+    if len(good) <= val_episodes:
+        raise ValueError(f"{len(good)} successful episodes in the first folder, need more than --val-episodes "
+                         f"{val_episodes}")  # fmt: skip
+    more = [e for e in recorded.episodes[first:] if e["success"] or e.get("relabelled", False)]
+    return good[: len(good) - val_episodes] + more, good[len(good) - val_episodes :]
+
+
 def build_agent(
     vit: str | Path = DEFAULT_VIT,
     cameras: tuple[str, ...] = ("top",),
@@ -199,7 +215,7 @@ def build_agent(
 
 
 def train_agent(
-    demos: str | Path,
+    demos: str | Path | Sequence[str | Path],
     out: str | Path,
     vit: str | Path = DEFAULT_VIT,
     steps: int = 1500,
@@ -226,7 +242,8 @@ def train_agent(
     find_weight: float = 0.0,
     find_goal: bool = False,
 ) -> Agent:
-    """Train an agent on the demonstrations in ``demos`` and save it in ``out``. ``cameras``
+    """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
+    docstring) and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
     action models see (the paper's 4); ``language``: the frozen instruction encoder, the ViT's
     LM or MiniLM (:data:`gats_mm.languages.LANGUAGES`); ``proprioception``: the action model reads
@@ -244,7 +261,11 @@ def train_agent(
         raise ValueError("--find-goal is a read-out of the finder: give it a --find-weight > 0")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
-    recorded = Demos(demos)
+    folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
+    if not folders:
+        raise ValueError("--demos: name at least one demonstrations folder")
+    parts = [Demos(d) for d in folders]
+    recorded, demos = Demos.concatenate(parts), ", ".join(map(str, folders))
     space = (recorded.request["bins"], recorded.request["max_delta"])
     if space != (BINS, MAX_DELTA):
         raise ValueError(
@@ -261,9 +282,7 @@ def train_agent(
     if find and (recorded.named is None or (find_goal and recorded.goal is None)):
         raise ValueError(f"{demos} holds no named-block or goal positions (recorded by an older version); add them "
                          "with gats-mm agent add-positions DIR, or train without --find-weight")  # fmt: skip
-    good = [e for e in recorded.episodes if e["success"]]
-    if len(good) <= val_episodes:
-        raise ValueError(f"{demos}: {len(good)} successful episodes, need more than --val-episodes {val_episodes}")
+    trained_on, held = split_episodes(recorded, len(parts[0]), val_episodes)
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     if init is None:
@@ -279,8 +298,7 @@ def train_agent(
             agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins, find_goal)
         elif find_goal and agent.finder.aim is None:
             agent.finder.aim = torch.nn.Linear(agent.actor.width, 2 * agent.bins)
-    train = Episodes(recorded, good[: len(good) - val_episodes], cameras, window, agent.tokenize)
-    held = good[len(good) - val_episodes :]
+    train = Episodes(recorded, trained_on, cameras, window, agent.tokenize)
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
 
     trained = [p for p in agent.parameters() if p.requires_grad]
