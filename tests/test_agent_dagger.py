@@ -12,7 +12,7 @@ from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import expert_bins, frame_codes
 from gats_mm.cli import main
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import split_episodes, train_agent
+from gats_mm.train.agent import folder_weights, split_episodes, train_agent
 from gats_mm.vq import VQTokenizer
 
 SMALL = {"actor": {"width": 32, "depth": 2, "heads": 2}, "gats": {"width": 32, "heads": 2}}
@@ -63,13 +63,17 @@ def test_training_uses_every_relabelled_episode_and_holds_out_the_first_folders(
     out = relabel(agent, tmp_path / "relabelled", 2, seed=1, shard_size=2, max_steps=4, progress=False)
     expert, relabelled = Demos(demos), Demos(out)
     joined = Demos.concatenate([expert, relabelled])
-    trained_on, held = split_episodes(joined, len(expert), 1)
+    trained_on, held = split_episodes(joined, [len(expert), len(relabelled)], 1)
     good = [e for e in joined.episodes[: len(expert)] if e["success"]]
-    assert held == good[-1:] and trained_on == good[:-1] + joined.episodes[len(expert) :]
-    row = trained_on[-1]["start"]  # the relabelled episodes' rows follow the expert's
+    assert held == good[-1:] and trained_on == [good[:-1], joined.episodes[len(expert) :]]
+    weights = folder_weights(trained_on, [1, 3])  # a quarter of the draws from the expert's episodes
+    assert weights[: len(good) - 1].sum() == pytest.approx(0.25) and weights[-1] == pytest.approx(0.75 / 2)
+    with pytest.raises(ValueError, match="one weight >= 0 per --demos folder"):
+        folder_weights(trained_on, [1])
+    row = trained_on[1][-1]["start"]  # the relabelled episodes' rows follow the expert's
     assert np.array_equal(joined.codes[row], relabelled.codes[relabelled.episodes[-1]["start"]])
-    train_agent([demos, out], tmp_path / "a", steps=2, batch_size=4, window=1, context=1, warmup=1, val_episodes=1,
-                log=tmp_path / "log.jsonl", progress=False, **SMALL)  # fmt: skip
+    train_agent([demos, out], tmp_path / "a", shares=[1, 1], steps=2, batch_size=4, window=1, context=1, warmup=1,
+                val_episodes=1, log=tmp_path / "log.jsonl", progress=False, **SMALL)  # fmt: skip
     assert "val_loss" in json.loads((tmp_path / "log.jsonl").read_text().splitlines()[-1])
     with pytest.raises(ValueError, match="successful episodes in the first folder"):
-        split_episodes(joined, len(expert), len(expert))
+        split_episodes(joined, [len(expert), len(relabelled)], len(expert))

@@ -72,6 +72,13 @@ def add_train_parser(train) -> None:
         action="store_true",
         help="the finder also reads where the named block is to go (needs --find-weight)",
     )
+    stage.add_argument(
+        "--shares",
+        type=float,
+        nargs="+",
+        default=None,
+        help="share of the training windows drawn from each --demos folder (default: their share of the episodes)",
+    )
     stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
     log = Path("runs/agent/log.jsonl")
     stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
@@ -166,6 +173,7 @@ def run(args: argparse.Namespace) -> dict | None:
             init=args.init,
             find_weight=args.find_weight,
             find_goal=args.find_goal,
+            shares=args.shares,
         )
         print(f"agent saved in {args.out}; log in {args.log}")
         return None

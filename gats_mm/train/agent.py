@@ -30,6 +30,7 @@ resumes exactly (:class:`gats_mm.train.run.Run`).
 from __future__ import annotations
 
 import functools
+import itertools
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -67,10 +68,18 @@ class Windows(NamedTuple):
 class Episodes:
     """Successful demonstrations of a :class:`Demos` folder, cut into training windows."""
 
-    def __init__(self, demos: Demos, episodes: list[dict], cameras: tuple[str, ...], window: int, tokenize: Callable):
+    def __init__(
+        self,
+        demos: Demos,
+        episodes: list[dict],
+        cameras: tuple[str, ...],
+        window: int,
+        tokenize: Callable,
+        weights: np.ndarray | None = None,
+    ):
         if not episodes:
             raise ValueError("no successful demonstrations to train on")
-        self.demos, self.episodes, self.window = demos, episodes, window
+        self.demos, self.episodes, self.window, self.weights = demos, episodes, window, weights
         self.camera_index = [demos.cameras.index(c) for c in cameras]
         self.cameras = cameras
         self.tokenize = tokenize  # texts -> ids, mask (the agent's language model's tokenizer)
@@ -105,9 +114,12 @@ class Episodes:
         )
 
     def sample(self, rng: np.random.Generator, batch_size: int, drop: float) -> Windows:
-        """``batch_size`` windows, each ending at a uniformly drawn step of a uniformly drawn episode."""
+        """``batch_size`` windows, each ending at a uniformly drawn step of an episode drawn
+        uniformly, or with probabilities ``weights`` [episodes] when given."""
         picks = []
-        for e in rng.integers(len(self.episodes), size=batch_size):
+        n = len(self.episodes)
+        drawn = rng.integers(n, size=batch_size) if self.weights is None else rng.choice(n, batch_size, p=self.weights)
+        for e in drawn:
             last = int(rng.integers(self.episodes[e]["length"]))
             picks.append((int(e), max(0, last - self.window + 1)))
         return self.batch(picks, rng.random(batch_size) < drop)
@@ -157,16 +169,31 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
     return {k: v / count for k, v in totals.items()}
 
 
-def split_episodes(recorded: Demos, first: int, val_episodes: int) -> tuple[list[dict], list[dict]]:
-    """(trained on, held out) episodes of ``recorded``, whose first ``first`` episodes are the
-    first folder's: its last ``val_episodes`` successful ones are held out, its other successful
-    ones and every later folder's successful or relabelled ones are trained on."""
-    good = [e for e in recorded.episodes[:first] if e["success"]]
+def split_episodes(recorded: Demos, sizes: Sequence[int], val_episodes: int) -> tuple[list[list[dict]], list[dict]]:
+    """(trained on, per folder; held out) episodes of ``recorded``, the concatenation of folders of
+    ``sizes`` episodes: the first folder's last ``val_episodes`` successful ones are held out, its
+    other successful ones and every later folder's successful or relabelled ones are trained on."""
+    starts = np.cumsum([0, *sizes])
+    parts = [recorded.episodes[a:b] for a, b in itertools.pairwise(starts)]
+    good = [e for e in parts[0] if e["success"]]
     if len(good) <= val_episodes:
         raise ValueError(f"{len(good)} successful episodes in the first folder, need more than --val-episodes "
                          f"{val_episodes}")  # fmt: skip
-    more = [e for e in recorded.episodes[first:] if e["success"] or e.get("relabelled", False)]
-    return good[: len(good) - val_episodes] + more, good[len(good) - val_episodes :]
+    more = [[e for e in part if e["success"] or e.get("relabelled", False)] for part in parts[1:]]
+    return [good[: len(good) - val_episodes], *more], good[len(good) - val_episodes :]
+
+
+def folder_weights(trained_on: list[list[dict]], shares: Sequence[float]) -> np.ndarray:
+    """Probabilities [episodes] that draw each folder's episodes ``shares`` of the time (a folder
+    with no episode to train on gets none), uniformly within it."""
+    if len(shares) != len(trained_on) or min(shares) < 0 or not sum(shares):
+        raise ValueError(
+            f"--shares: one weight >= 0 per --demos folder ({len(trained_on)}), not all 0; got {list(shares)}"
+        )
+    weights = np.concatenate(
+        [np.full(len(part), share / max(len(part), 1)) for part, share in zip(trained_on, shares, strict=True)]
+    )
+    return weights / weights.sum()
 
 
 def build_agent(
@@ -241,9 +268,11 @@ def train_agent(
     init: str | Path | None = None,
     find_weight: float = 0.0,
     find_goal: bool = False,
+    shares: Sequence[float] | None = None,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
-    docstring) and save it in ``out``. ``cameras``
+    docstring; ``shares``: the share of training windows drawn from each, by default their
+    share of the episodes) and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
     action models see (the paper's 4); ``language``: the frozen instruction encoder, the ViT's
     LM or MiniLM (:data:`gats_mm.languages.LANGUAGES`); ``proprioception``: the action model reads
@@ -282,7 +311,7 @@ def train_agent(
     if find and (recorded.named is None or (find_goal and recorded.goal is None)):
         raise ValueError(f"{demos} holds no named-block or goal positions (recorded by an older version); add them "
                          "with gats-mm agent add-positions DIR, or train without --find-weight")  # fmt: skip
-    trained_on, held = split_episodes(recorded, len(parts[0]), val_episodes)
+    trained_on, held = split_episodes(recorded, [len(part) for part in parts], val_episodes)
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     if init is None:
@@ -298,7 +327,8 @@ def train_agent(
             agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins, find_goal)
         elif find_goal and agent.finder.aim is None:
             agent.finder.aim = torch.nn.Linear(agent.actor.width, 2 * agent.bins)
-    train = Episodes(recorded, trained_on, cameras, window, agent.tokenize)
+    weights = folder_weights(trained_on, shares) if shares is not None else None
+    train = Episodes(recorded, [e for part in trained_on for e in part], cameras, window, agent.tokenize, weights)
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
 
     trained = [p for p in agent.parameters() if p.requires_grad]
