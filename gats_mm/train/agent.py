@@ -23,8 +23,8 @@ whether the agent succeeded or not); they must hold the same cameras.
 
 Validation: the last ``val_episodes`` successful demonstrations of the first folder are held
 out (never trained on); every ``log_every`` steps their loss and the fraction of steps whose two
-action bins are both predicted exactly are logged. Every random draw comes from one seeded numpy generator, so a run
-resumes exactly (:class:`gats_mm.train.run.Run`).
+action bins are both predicted exactly are logged. Every random draw comes from one seeded numpy
+generator, so a run resumes exactly (:class:`gats_mm.train.run.Run`).
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ class Windows(NamedTuple):
 
 
 class Episodes:
-    """Successful demonstrations of a :class:`Demos` folder, cut into training windows."""
+    """Episodes of a :class:`Demos` (the ones trained on, or held out), cut into windows."""
 
     def __init__(
         self,
