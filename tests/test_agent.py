@@ -8,7 +8,7 @@ import torch
 from PIL import Image
 
 from gats_mm.agent.actions import BINS
-from gats_mm.agent.demos import Demos, record
+from gats_mm.agent.demos import Demos
 from gats_mm.agent.evaluate import evaluate_agent
 from gats_mm.agent.policy import Agent, action_model, agent_gats
 from gats_mm.cli import main
@@ -110,12 +110,6 @@ def test_a_second_camera_is_a_modality_by_configuration():
 
 
 # -- trained on recorded demonstrations -------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    """Four expert episodes, two shards, recorded in this process."""
-    return record(tmp_path_factory.mktemp("demos"), 4, seed=0, workers=1, shard_size=2, progress=False)
 
 
 @pytest.fixture(scope="module")

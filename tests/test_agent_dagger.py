@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gats_mm.agent.dagger import relabel
-from gats_mm.agent.demos import Demos, positions_of, record
+from gats_mm.agent.demos import Demos, positions_of
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import expert_bins, frame_codes
 from gats_mm.cli import main
@@ -16,11 +16,6 @@ from gats_mm.train.agent import folder_weights, split_episodes, train_agent
 from gats_mm.vq import VQTokenizer
 
 SMALL = {"actor": {"width": 32, "depth": 2, "heads": 2}, "gats": {"width": 32, "heads": 2}}
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    return record(tmp_path_factory.mktemp("demos"), 4, seed=0, workers=1, shard_size=2, progress=False)
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from gats_mm.agent.demos import Demos, add_positions, record
+from gats_mm.agent.demos import Demos, add_positions
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.find import find_loss, find_target, patch_centres
 from gats_mm.agent.policy import Agent
@@ -44,11 +44,6 @@ def test_the_finder_loss_is_lowest_on_the_named_block_and_skips_what_keep_drops(
     assert find_loss(right, named, torch.tensor([[True]])).item() == pytest.approx(best, abs=1e-3)
     assert find_loss(wrong, named, torch.tensor([[True]])) > best + 10
     assert find_loss(wrong, named, torch.tensor([[False]])) == 0
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    return record(tmp_path_factory.mktemp("demos"), 4, seed=0, workers=1, shard_size=2, progress=False)
 
 
 def test_replaying_an_old_folder_adds_the_positions_it_would_have_recorded(demos, tmp_path):
