@@ -156,6 +156,8 @@ class Demos:
         """Several folders' demonstrations as one: arrays concatenated (an optional one None
         unless every part holds it), episodes' "start" moved on; ``request`` is the first part's.
         Every part must hold the same cameras, in the same order, and the same action space."""
+        if len(parts) == 1:
+            return parts[0]
         first = parts[0]
         for part in parts[1:]:
             if part.cameras != first.cameras:

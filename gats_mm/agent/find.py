@@ -92,7 +92,13 @@ class Finder(nn.Module):
         super().__init__()
         self.patches = nn.Linear(vision_width, 1)
         self.locate = nn.Linear(action_width, 2 * bins)
-        self.aim = nn.Linear(action_width, 2 * bins) if goal else None
+        self.aim: nn.Linear | None = None
+        if goal:
+            self.add_goal()
+
+    def add_goal(self) -> None:
+        """Give the finder a fresh goal read-out (``aim``), shaped as ``locate``."""
+        self.aim = nn.Linear(self.locate.in_features, self.locate.out_features)
 
     def forward(self, patches: Tensor, states: Tensor) -> Found:
         """patches [B, W, G^2, vision width]: the top camera's activations as the last GATS layer

@@ -312,6 +312,7 @@ def train_agent(
         raise ValueError(f"{demos} holds no named-block or goal positions (recorded by an older version); add them "
                          "with gats-mm agent add-positions DIR, or train without --find-weight")  # fmt: skip
     trained_on, held = split_episodes(recorded, [len(part) for part in parts], val_episodes)
+    weights = folder_weights(trained_on, shares) if shares is not None else None
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     if init is None:
@@ -326,8 +327,7 @@ def train_agent(
         if find and agent.finder is None:
             agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins, find_goal)
         elif find_goal and agent.finder.aim is None:
-            agent.finder.aim = torch.nn.Linear(agent.actor.width, 2 * agent.bins)
-    weights = folder_weights(trained_on, shares) if shares is not None else None
+            agent.finder.add_goal()
     train = Episodes(recorded, [e for part in trained_on for e in part], cameras, window, agent.tokenize, weights)
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
 
