@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gats_mm.agent.dagger import relabel
-from gats_mm.agent.demos import Demos, positions_of
+from gats_mm.agent.demos import POSITIONS, Demos, positions_of
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import expert_bins, frame_codes
 from gats_mm.cli import main
@@ -38,9 +38,8 @@ def test_relabelled_states_carry_the_experts_actions(agent, tmp_path):
         assert info["instruction"] == e["instruction"]
         assert np.array_equal(folder.actions[row], expert_bins(info))
         assert np.allclose(folder.effector[row], info["effector"])
-        assert np.allclose(folder.named[row], positions_of(info)[0]) and np.allclose(
-            folder.goal[row], positions_of(info)[1]
-        )
+        for name, recorded in zip(POSITIONS, positions_of(info), strict=True):
+            assert np.allclose(getattr(folder, name)[row], recorded, equal_nan=True), name
         assert np.array_equal(folder.codes[row, 0], frame_codes(vq, [obs["top"]])[0].numpy())
     env.close()
     moves = np.concatenate([np.diff(folder.effector[e["start"] : e["start"] + e["length"]], axis=0)

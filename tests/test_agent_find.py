@@ -12,7 +12,7 @@ from gats_mm.agent.demos import Demos, add_positions
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.find import find_loss, find_target, patch_centres
 from gats_mm.agent.policy import Agent
-from gats_mm.agent.tasks import cell_centre, relative_target
+from gats_mm.agent.tasks import cell_centre, position, relative_target
 from gats_mm.cli import main
 from gats_mm.train.agent import Episodes, train_agent, validation
 from gats_mm.world.description import Block, Scene
@@ -52,11 +52,18 @@ def test_replaying_an_old_folder_adds_the_positions_it_would_have_recorded(demos
     for f in [*old.glob("named-*.npy"), old / "goal-00001.npy"]:  # as recorded before the finder, or its goal
         f.unlink()
     assert Demos(old).named is None and Demos(old).goal is None
-    with pytest.raises(ValueError, match="no named-block or goal positions"):
+    with pytest.raises(ValueError, match="no named positions"):
         train_agent(old, tmp_path / "a", steps=1, val_episodes=1, log=tmp_path / "log.jsonl", progress=False,
                     find_weight=1.0)  # fmt: skip
     assert main(["agent", "add-positions", str(old), "--workers", "1"]) == 0
-    assert np.array_equal(Demos(old).named, Demos(demos).named) and np.array_equal(Demos(old).goal, Demos(demos).goal)
+    for name in ("named", "goal", "reference"):
+        assert np.array_equal(getattr(Demos(old), name), getattr(Demos(demos), name), equal_nan=True), name
+    (old / "reference-00000.npy").unlink()  # as recorded before the reference block's positions
+    with pytest.raises(ValueError, match="no reference positions"):
+        train_agent(old, tmp_path / "a", steps=1, val_episodes=1, log=tmp_path / "log.jsonl", progress=False,
+                    find_weight=1.0, find_reference=True)  # fmt: skip
+    assert main(["agent", "add-positions", str(old), "--workers", "1"]) == 0
+    assert np.array_equal(Demos(old).reference, Demos(demos).reference, equal_nan=True)
     add_positions(old, workers=1, progress=False)  # every shard has its files: nothing to do
     episode = Demos(demos).episodes[0]
     first = Demos(demos).named[episode["start"]]
@@ -78,6 +85,21 @@ def test_the_goal_is_where_the_instruction_sends_the_named_block(demos):
     env.close()
 
 
+def test_the_reference_is_the_block_the_instruction_names_second(demos):
+    recorded = Demos(demos)
+    env = TableEnv(blocks=recorded.request["blocks"], cameras=(), split=recorded.request["split"])
+    for e in recorded.episodes:  # block2block, block2absolutelocation, block2relativelocation, block-relative
+        _, info = env.reset(seed=e["seed"], options={"family": e["family"]})
+        reference = recorded.reference[e["start"] : e["start"] + e["length"]]
+        if len(info["goal"].blocks) == 1:
+            assert np.isnan(reference).all(), e
+            continue
+        assert np.allclose(reference[0], position(info["scene"], info["goal"].blocks[1]), atol=1e-6)
+        assert np.linalg.norm(reference[0] - recorded.named[e["start"]]) > 0.3  # another block than the named one
+    assert sum(np.isnan(recorded.reference[e["start"]]).all() for e in recorded.episodes) == 2
+    env.close()
+
+
 def test_add_positions_refuses_what_it_cannot_replay(demos, tmp_path, capsys):
     assert main(["agent", "add-positions", str(tmp_path)]) == 2
     assert "not a demonstrations folder" in capsys.readouterr().err
@@ -96,30 +118,41 @@ def test_training_with_the_finder_lowers_its_loss_and_saves_it(demos, tmp_path):
     out = tmp_path / "agent"
     agent = train_agent(demos, out, steps=40, batch_size=8, window=1, context=1, lr=1e-3, warmup=5, val_episodes=1,
                         log=tmp_path / "log.jsonl", progress=False, find_weight=1.0, find_goal=True,
-                        **small)  # fmt: skip
+                        find_reference=True, **small)  # fmt: skip
     recorded = Demos(demos)
     windows = Episodes(recorded, recorded.episodes, ("top",), 1, agent.tokenize).chunks(16)
     fresh = Agent.from_pretrained(out)
-    torch.nn.init.zeros_(fresh.finder.patches.weight)  # a finder that sees nothing: uniform over the patches
+    for read_out in (fresh.finder.patches, fresh.finder.reference_patches):
+        torch.nn.init.zeros_(read_out.weight)  # a finder that sees nothing: uniform over the patches
     before, after = validation(fresh, windows, find=True), validation(agent, windows, find=True)
     assert before["val_find_loss"] == pytest.approx(np.log(256), abs=1e-4)
+    assert before["val_reference_find_loss"] == pytest.approx(np.log(256), abs=1e-4)
     assert after["val_find_loss"] < before["val_find_loss"] - 0.2, (before, after)
     records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
-    assert {"loss", "find_loss", "locate_loss", "aim_loss"} <= set(records[0])
-    assert {"val_locate_loss", "val_aim_loss"} <= set(records[-1]) and records[-1]["aim_loss"] < records[0]["aim_loss"]
+    assert after["val_reference_find_loss"] < before["val_reference_find_loss"] - 0.2, (before, after)
+    assert 0 <= after["val_reference_find_hit"] <= 1
+    assert {"loss", "find_loss", "locate_loss", "aim_loss", "reference_find_loss", "reference_locate_loss"} <= set(
+        records[0]
+    )
+    assert {"val_locate_loss", "val_aim_loss"} <= set(records[-1])  # its held-out episode names one block
+    assert records[-1]["aim_loss"] < records[0]["aim_loss"]
     with torch.no_grad():
         b = windows[0]
         loaded = Agent.from_pretrained(out)(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
         trained = agent(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
         assert torch.equal(loaded[0], trained[0]) and all(map(torch.equal, loaded[1], trained[1]))
-        assert loaded[1].aimed.shape == (len(b.valid), 1, 2, agent.bins)
-    fresh.finder.aim = None  # an agent trained without the goal read-out gets a fresh one to go on with it
-    fresh.save_pretrained(tmp_path / "no-goal")
-    assert json.loads((tmp_path / "no-goal" / "config.json").read_text())["find_goal"] is False
+        assert loaded[1].aimed.shape == loaded[1].reference_located.shape == (len(b.valid), 1, 2, agent.bins)
+    fresh.finder.aim = fresh.finder.reference_patches = fresh.finder.reference_locate = None  # trained without them,
+    fresh.save_pretrained(tmp_path / "no-goal")  # an agent gets fresh goal and reference read-outs to go on
+    config = json.loads((tmp_path / "no-goal" / "config.json").read_text())
+    assert config["find_goal"] is False and config["find_reference"] is False
     go_on = train_agent(demos, tmp_path / "go-on", steps=1, val_episodes=1, log=tmp_path / "go-on.jsonl",
-                        progress=False, init=tmp_path / "no-goal", find_weight=1.0, find_goal=True)  # fmt: skip
-    assert Agent.from_pretrained(tmp_path / "go-on").finder.aim.out_features == 2 * go_on.bins
-    with pytest.raises(ValueError, match="--find-goal is a read-out of the finder"):
+                        progress=False, init=tmp_path / "no-goal", find_weight=1.0, find_goal=True,
+                        find_reference=True)  # fmt: skip
+    finder = Agent.from_pretrained(tmp_path / "go-on").finder
+    assert finder.aim.out_features == finder.reference_locate.out_features == 2 * go_on.bins
+    assert finder.reference_patches.in_features == agent.vision.width
+    with pytest.raises(ValueError, match="--find-goal and --find-reference are read-outs of the finder"):
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", find_goal=True)
     fresh.finder = None
     with pytest.raises(ValueError, match="no finder"):

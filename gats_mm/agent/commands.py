@@ -73,6 +73,11 @@ def add_train_parser(train) -> None:
         help="the finder also reads where the named block is to go (needs --find-weight)",
     )
     stage.add_argument(
+        "--find-reference",
+        action="store_true",
+        help="the finder also finds the instruction's second block, the reference (needs --find-weight)",
+    )
+    stage.add_argument(
         "--shares",
         type=float,
         nargs="+",
@@ -80,6 +85,7 @@ def add_train_parser(train) -> None:
         help="share of the training windows drawn from each --demos folder (default: their share of the episodes)",
     )
     stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
+    stage.add_argument("--val-every", type=int, default=100, help="steps between validations on them (default 100)")
     log = Path("runs/agent/log.jsonl")
     stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
     stage.add_argument(
@@ -105,7 +111,8 @@ def add_agent_parser(commands) -> None:
 
     positions = actions.add_parser(
         "add-positions",
-        help="add the named block's and its goal's positions to demonstrations recorded without them (a replay)",
+        help="add the named block's, its goal's and the reference block's positions to demonstrations recorded "
+        "without them (a replay)",
     )
     positions.add_argument("folder", type=Path, help="demonstrations folder")
     positions.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
@@ -167,12 +174,14 @@ def run(args: argparse.Namespace) -> dict | None:
             actor=preset(args.preset, "actor"),
             gats=preset(args.preset, "agent_gats"),
             val_episodes=args.val_episodes,
+            log_every=args.val_every,
             log=args.log,
             resume=args.resume,
             language=args.language,
             init=args.init,
             find_weight=args.find_weight,
             find_goal=args.find_goal,
+            find_reference=args.find_reference,
             shares=args.shares,
         )
         print(f"agent saved in {args.out}; log in {args.log}")
@@ -187,7 +196,7 @@ def run(args: argparse.Namespace) -> dict | None:
         from gats_mm.agent.demos import add_positions
 
         add_positions(args.folder, args.workers)
-        print(f"named-block and goal positions added to {args.folder}")
+        print(f"named-block, goal and reference-block positions added to {args.folder}")
         return None
     if args.action == "relabel":
         from gats_mm.agent.dagger import relabel

@@ -15,7 +15,10 @@ per shard k of ``shard_size`` episodes:
   training's perception target (``gats-mm train agent --find-weight``).
 - ``goal-k.npy``: float32 [F, 2], where the expert takes the block it pushes at each frame
   (:func:`gats_mm.agent.expert.goal_point`): the finder's other target (``--find-goal``).
-  Folders recorded before these two files get them from :func:`add_positions`, which replays
+- ``reference-k.npy``: float32 [F, 2], the (x, y) of the block the instruction names second (the
+  reference of block2block, block2block_relative_location and separate_blocks) at each frame,
+  NaN where it names one block: the finder's reference target (``--find-reference``).
+  Folders recorded before these three files get them from :func:`add_positions`, which replays
   their episodes without cameras.
 - ``episodes-k.json``: one {"seed", "family", "instruction", "start", "length", "success"} per
   episode; its frames are rows start .. start + length - 1 of the shard's arrays. An episode
@@ -50,7 +53,7 @@ from gats_mm.paths import DEFAULT_VQ
 from gats_mm.world.dataset import write_atomic
 
 MANIFEST = "demos.json"
-POSITIONS = ("named", "goal")  # the finder's targets per frame, from the simulator's state
+POSITIONS = ("named", "goal", "reference")  # the finder's targets per frame, from the simulator's state
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -123,8 +126,9 @@ def open_folder(out: Path, request: dict) -> None:
 class Demos:
     """A complete demonstrations folder: ``episodes`` (dicts as in ``episodes-k.json``, with
     "start" indexing the arrays below), ``codes`` (uint16 [F, C, 256], all shards),
-    ``actions`` (int64 [F, 2]), ``effector``, ``named`` and ``goal`` (float32 [F, 2], or None
-    for a folder recorded without them), ``cameras`` and ``request`` (the manifest)."""
+    ``actions`` (int64 [F, 2]), ``effector``, ``named``, ``goal`` and ``reference`` (float32
+    [F, 2], or None for a folder recorded without them), ``cameras`` and ``request`` (the
+    manifest)."""
 
     def __init__(self, directory: str | Path):
         directory = Path(directory)
@@ -140,8 +144,7 @@ class Demos:
         self.codes = codes[0] if n_shards == 1 else np.concatenate(codes)
         self.actions = np.concatenate([np.load(directory / f"actions-{k:05d}.npy") for k in range(n_shards)])
         self.effector = _optional(directory, "effector", n_shards)
-        self.named = _optional(directory, "named", n_shards)
-        self.goal = _optional(directory, "goal", n_shards)
+        self.named, self.goal, self.reference = (_optional(directory, name, n_shards) for name in POSITIONS)
         self.episodes, offset = [], 0
         for k, shard in enumerate(codes):
             for episode in json.loads((directory / f"episodes-{k:05d}.json").read_text()):
@@ -176,11 +179,11 @@ class Demos:
 
 
 def add_positions(directory: str | Path, workers: int | None = None, progress: bool = True) -> Path:
-    """Write the ``named-k.npy`` and ``goal-k.npy`` files (:data:`POSITIONS`) of a folder
-    recorded without them: each episode replayed from its seed with its recorded actions,
+    """Write the ``named-k.npy``, ``goal-k.npy`` and ``reference-k.npy`` files (:data:`POSITIONS`)
+    of a folder recorded without them: each episode replayed from its seed with its recorded actions,
     physics only (no cameras). The replay must give the recorded effector positions again, or
-    the folder was recorded by another version (refused). Shards that already have both files
-    are skipped, so an interrupted call resumes."""
+    the folder was recorded by another version (refused). Shards that already have all three
+    files are skipped, so an interrupted call resumes."""
     directory = Path(directory)
     demos = Demos(directory)
     if demos.effector is None:
@@ -211,12 +214,13 @@ def _run_shards(work, jobs: list, workers: int | None, bar: tqdm) -> None:
             bar.update(count)
 
 
-def positions_of(info: dict) -> tuple[tuple[float, float], tuple[float, float]]:
-    """The (x, y) of the block ``info``'s instruction names first, in the current scene, and
-    where the expert takes the block it pushes (:data:`POSITIONS`)."""
-    named = info["goal"].blocks[0]
-    block = next((b.x, b.y) for b in info["scene"].blocks if (b.color, b.shape) == named)
-    return block, goal_point(info["goal"], info["start_scene"], info["scene"])
+def positions_of(info: dict) -> tuple[tuple[float, float], ...]:
+    """(x, y) per name of :data:`POSITIONS`, in the current scene of ``info``: the block its
+    instruction names first, where the expert takes the block it pushes, and the block the
+    instruction names second (NaN where it names one)."""
+    goal, scene = info["goal"], info["scene"]
+    named, *reference = (next((b.x, b.y) for b in scene.blocks if (b.color, b.shape) == c) for c in goal.blocks)
+    return named, goal_point(goal, info["start_scene"], scene), reference[0] if reference else (np.nan, np.nan)
 
 
 def _write_positions(directory: Path, k: int, positions: list) -> None:

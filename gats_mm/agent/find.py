@@ -10,8 +10,12 @@ last GATS layer's action queries then only need to find patches the layers below
 fixed query like the one that reads the effector. With ``goal`` (``train agent --find-goal``)
 the action stream also reads out the position bins of where the block is to go (``Demos.goal``,
 the expert's target point): the cell, the direction or the side of the reference block the
-instruction names, turned into a point of the table. A training aid, not the paper's recipe:
-its weight (``train agent --find-weight``) is 0 by default.
+instruction names, turned into a point of the table. With ``reference`` (``--find-reference``)
+it finds the instruction's second block as well, the reference of block2block,
+block2block_relative_location and separate_blocks instructions (``Demos.reference``; NaN, and
+not trained on, where the instruction names one block): patches and position bins, as for the
+named block. A training aid, not the paper's recipe: its weight (``train agent --find-weight``)
+is 0 by default.
 
 Geometry: the top camera is orthographic over the table [-1, 1]^2 (``docs/world.md``); patch
 (r, c) of a G x G frame (row-major, row 0 at y = +1) is centred at x = (2c + 1) / G - 1,
@@ -46,6 +50,13 @@ def find_target(named: Tensor, grid: int, radius: float = RADIUS) -> Tensor:
     return (target / target.sum(dim=1, keepdim=True)).view(*named.shape[:-1], grid * grid)
 
 
+def find_hits(logits: Tensor, named: Tensor, keep: Tensor) -> Tensor:
+    """How many of the frames ``keep`` [B, W] selects have their likeliest patch (logits
+    [B, W, N]) on the block at ``named`` [B, W, 2] (:func:`find_target`): an int64 scalar."""
+    target = find_target(named[keep], round(logits.shape[-1] ** 0.5))
+    return (target.gather(1, logits[keep].argmax(-1, keepdim=True)) > 0).sum()
+
+
 def find_loss(logits: Tensor, named: Tensor, keep: Tensor) -> Tensor:
     """Cross-entropy of the patch distribution softmax(logits) against :func:`find_target`,
     mean over the frames ``keep`` selects. logits [B, W, N] (N = G^2 patches), named [B, W, 2],
@@ -74,11 +85,15 @@ def locate_loss(logits: Tensor, position: Tensor, keep: Tensor) -> Tensor:
 
 class Found(NamedTuple):
     """The finder's logits: patches [B, W, G^2]; located and aimed (None without a goal
-    read-out) [B, W, 2, bins], the named block's and its goal's position bins."""
+    read-out) [B, W, 2, bins], the named block's and its goal's position bins; reference_patches
+    [B, W, G^2] and reference_located [B, W, 2, bins] (None without reference read-outs), the
+    instruction's second block's."""
 
     patches: Tensor
     located: Tensor
-    aimed: Tensor | None
+    aimed: Tensor | None = None
+    reference_patches: Tensor | None = None
+    reference_located: Tensor | None = None
 
 
 class Finder(nn.Module):
@@ -86,23 +101,41 @@ class Finder(nn.Module):
     the top camera's activations as the last GATS layer gathers them; ``locate`` (action width
     -> 2 x bins), its position bins from the mean of the step's final action states, the input
     of the action head: the action stream must hold where the block is, not only GATS's vision
-    side; with ``goal``, ``aim`` (action width -> 2 x bins), the bins of its goal's position."""
+    side; with ``goal``, ``aim`` (action width -> 2 x bins), the bins of its goal's position;
+    with ``reference``, ``reference_patches`` and ``reference_locate``, shaped as ``patches`` and
+    ``locate``, for the instruction's second block."""
 
-    def __init__(self, vision_width: int, action_width: int, bins: int, goal: bool = False):
+    def __init__(self, vision_width: int, action_width: int, bins: int, goal: bool = False, reference: bool = False):
         super().__init__()
         self.patches = nn.Linear(vision_width, 1)
         self.locate = nn.Linear(action_width, 2 * bins)
         self.aim: nn.Linear | None = None
+        self.reference_patches: nn.Linear | None = None
+        self.reference_locate: nn.Linear | None = None
         if goal:
             self.add_goal()
+        if reference:
+            self.add_reference()
 
     def add_goal(self) -> None:
         """Give the finder a fresh goal read-out (``aim``), shaped as ``locate``."""
         self.aim = nn.Linear(self.locate.in_features, self.locate.out_features)
 
+    def add_reference(self) -> None:
+        """Give the finder fresh read-outs of the reference block, shaped as ``patches`` and ``locate``."""
+        self.reference_patches = nn.Linear(self.patches.in_features, 1)
+        self.reference_locate = nn.Linear(self.locate.in_features, self.locate.out_features)
+
     def forward(self, patches: Tensor, states: Tensor) -> Found:
         """patches [B, W, G^2, vision width]: the top camera's activations as the last GATS layer
         gathers them; states [B, W, action width]: the step's mean final action states."""
         bins = self.locate.out_features // 2
-        aimed = self.aim(states).unflatten(-1, (2, bins)) if self.aim is not None else None
-        return Found(self.patches(patches).squeeze(-1), self.locate(states).unflatten(-1, (2, bins)), aimed)
+        found = Found(self.patches(patches).squeeze(-1), self.locate(states).unflatten(-1, (2, bins)))
+        if self.aim is not None:
+            found = found._replace(aimed=self.aim(states).unflatten(-1, (2, bins)))
+        if self.reference_patches is not None:
+            found = found._replace(
+                reference_patches=self.reference_patches(patches).squeeze(-1),
+                reference_located=self.reference_locate(states).unflatten(-1, (2, bins)),
+            )
+        return found

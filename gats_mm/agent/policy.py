@@ -111,7 +111,8 @@ class Agent(ReadsText, nn.Module):
         find: read where the named block is, from the top camera's activations as the last GATS
             layer gathers them and from the action stream (:class:`gats_mm.agent.find.Finder`,
             a training aid; acting never runs it). find_goal: the finder also reads where the
-            named block is to go (``Finder(goal=True)``).
+            named block is to go (``Finder(goal=True)``); find_reference: it also finds the
+            instruction's second block (``Finder(reference=True)``).
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
         language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
             causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
@@ -134,6 +135,7 @@ class Agent(ReadsText, nn.Module):
         proprioception: bool = False,
         find: bool = False,
         find_goal: bool = False,
+        find_reference: bool = False,
     ):
         super().__init__()
         self.language = check(language)
@@ -149,9 +151,9 @@ class Agent(ReadsText, nn.Module):
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
         if find and FIND_CAMERA not in self.cameras:
             raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
-        if find_goal and not find:
-            raise ValueError("find_goal is a read-out of the finder: build the agent with find=True")
-        self.finder = Finder(vision.width, actor.width, bins, find_goal) if find else None
+        if (find_goal or find_reference) and not find:
+            raise ValueError("find_goal and find_reference are read-outs of the finder: build the agent with find=True")
+        self.finder = Finder(vision.width, actor.width, bins, find_goal, find_reference) if find else None
         self.vit_path = Path(vit_path) if vit_path is not None else None
 
     @property
@@ -262,6 +264,7 @@ class Agent(ReadsText, nn.Module):
             "proprioception": self.proprioception is not None,
             "find": self.finder is not None,
             "find_goal": self.finder is not None and self.finder.aim is not None,
+            "find_reference": self.finder is not None and self.finder.reference_patches is not None,
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -290,6 +293,7 @@ class Agent(ReadsText, nn.Module):
             config.get("proprioception", False),
             config.get("find", False),
             config.get("find_goal", False),
+            config.get("find_reference", False),
         )
         load_weights(_Trained(agent), directory)
         return agent.eval()

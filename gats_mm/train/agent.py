@@ -13,9 +13,11 @@ classifier-free guidance.
 With ``find_weight`` > 0 the loss adds that weight times the finder's cross-entropies
 (:mod:`gats_mm.agent.find`): where the block the instruction names lies in the top camera's
 frame (which patches, read from the frame's activations as the last GATS layer gathers them;
-which position bins, read from the action stream) and, with ``find_goal``, the position bins of
-where it is to go, on every valid step whose instruction was not dropped (the demonstrations
-must hold ``named`` and ``goal`` positions).
+which position bins, read from the action stream), with ``find_goal`` the position bins of
+where it is to go, and with ``find_reference`` the same two for the instruction's second block
+(on the steps whose instruction names one), on every valid step whose instruction was not
+dropped (the demonstrations must hold the ``named``, ``goal`` and ``reference`` positions these
+need).
 
 Several folders train together (``demos`` a list, ``--demos A B``: the expert's demonstrations
 and the agent's relabelled states of :mod:`gats_mm.agent.dagger`, whose episodes are used
@@ -40,7 +42,7 @@ import torch
 
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.demos import POSITIONS, Demos
-from gats_mm.agent.find import Finder, Found, find_loss, find_target, locate_loss
+from gats_mm.agent.find import Finder, Found, find_hits, find_loss, locate_loss
 from gats_mm.agent.policy import Agent, action_model, agent_gats, with_context
 from gats_mm.languages import minilm_component
 from gats_mm.paths import DEFAULT_VIT
@@ -51,8 +53,8 @@ from gats_mm.vit import ViT
 
 class Windows(NamedTuple):
     """A batch of windows: text, text_mask [B, L]; frames {camera: [B, W, 256]}; actions
-    [B, W, 2]; valid [B, W]; drop [B]; effector, named and goal [B, W, 2] (zeros where the
-    demonstrations hold none)."""
+    [B, W, 2]; valid [B, W]; drop [B]; effector, named, goal and reference [B, W, 2] (zeros
+    where the demonstrations hold none; reference NaN where the instruction names one block)."""
 
     text: torch.Tensor
     text_mask: torch.Tensor
@@ -63,6 +65,7 @@ class Windows(NamedTuple):
     effector: torch.Tensor
     named: torch.Tensor
     goal: torch.Tensor
+    reference: torch.Tensor
 
 
 class Episodes:
@@ -136,37 +139,61 @@ class Episodes:
 
 def finder_losses(found: Found, b: Windows, keep: torch.Tensor) -> dict[str, torch.Tensor]:
     """The finder's cross-entropies over the steps ``keep`` [B, W] selects: ``find_loss`` (the
-    patches), ``locate_loss`` (the named block's bins) and, with a goal read-out, ``aim_loss``."""
+    patches), ``locate_loss`` (the named block's bins), with a goal read-out ``aim_loss``, and
+    with reference read-outs ``reference_find_loss`` and ``reference_locate_loss`` (over the
+    steps whose instruction names a second block)."""
     losses = {"find_loss": find_loss(found.patches, b.named, keep)}
     losses["locate_loss"] = locate_loss(found.located, b.named, keep)
     if found.aimed is not None:
         losses["aim_loss"] = locate_loss(found.aimed, b.goal, keep)
+    if found.reference_patches is not None:
+        named_two = keep & b.reference.isfinite().all(-1)
+        losses["reference_find_loss"] = find_loss(found.reference_patches, b.reference, named_two)
+        losses["reference_locate_loss"] = locate_loss(found.reference_located, b.reference, named_two)
     return losses
 
 
 @torch.no_grad()
 def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict[str, float]:
     """Mean loss per step and exact-action accuracy (both bins right) over held-out windows;
-    with ``find``, also the finder's losses (:func:`finder_losses`, prefixed ``val_``) and how
-    often its likeliest patch lies on the named block (:func:`gats_mm.agent.find.find_target`)."""
+    with ``find``, also the finder's losses (:func:`finder_losses`, prefixed ``val_``, each a mean
+    per step over the steps it covers) and how often its likeliest patch lies on the named block
+    (``val_find_hit``; :func:`gats_mm.agent.find.find_hits`) and on the reference block
+    (``val_reference_find_hit``, over the steps whose instruction names one)."""
     agent.eval()
-    totals: dict[str, float] = {"val_loss": 0.0, "val_action_accuracy": 0.0}
-    count = 0
+    totals: dict[str, float] = {}
+    counts: dict[str, int] = {}
+
+    def add(name: str, value: float, steps: int) -> None:
+        totals[name], counts[name] = totals.get(name, 0.0) + value * steps, counts.get(name, 0) + steps
+
     for b in batches:
         out = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector, find=find)
         logits, found = out if find else (out, None)
         steps = int(b.valid.sum())
-        totals["val_loss"] += agent.loss(logits, b.actions, b.valid).item() * steps
-        totals["val_action_accuracy"] += int((logits.argmax(-1) == b.actions).all(-1)[b.valid].sum())
-        if found is not None:
-            for name, loss in finder_losses(found, b, b.valid).items():
-                totals["val_" + name] = totals.get("val_" + name, 0.0) + loss.item() * steps
-            target = find_target(b.named[b.valid], round(found.patches.shape[-1] ** 0.5))
-            hit = target.gather(1, found.patches[b.valid].argmax(-1, keepdim=True)) > 0
-            totals["val_find_hit"] = totals.get("val_find_hit", 0.0) + int(hit.sum())
-        count += steps
+        add("val_loss", agent.loss(logits, b.actions, b.valid).item(), steps)
+        add("val_action_accuracy", (logits.argmax(-1) == b.actions).all(-1)[b.valid].float().mean().item(), steps)
+        if found is None:
+            continue
+        named_two = b.valid & b.reference.isfinite().all(-1)
+        for name, loss in finder_losses(found, b, b.valid).items():
+            add("val_" + name, loss.item(), int(named_two.sum()) if name.startswith("reference") else steps)
+        add("val_find_hit", find_hits(found.patches, b.named, b.valid).item() / steps, steps)
+        if found.reference_patches is not None and named_two.any():
+            hits = find_hits(found.reference_patches, b.reference, named_two).item()
+            add("val_reference_find_hit", hits / int(named_two.sum()), int(named_two.sum()))
     agent.train()
-    return {k: v / count for k, v in totals.items()}
+    return {name: total / counts[name] for name, total in totals.items() if counts[name]}
+
+
+def check_positions(recorded: Demos, demos: str, named: bool, goal: bool, reference: bool) -> None:
+    """Refuse to train a finder's read-outs on positions that ``recorded`` (from the folders
+    ``demos``) does not hold."""
+    needed = zip(POSITIONS, (named, goal, reference), strict=True)
+    lacking = [name for name, need in needed if need and getattr(recorded, name) is None]
+    if lacking:
+        raise ValueError(f"{demos} holds no {' or '.join(lacking)} positions (recorded by an older version); add "
+                         "them with gats-mm agent add-positions DIR, or train without the finder's flags")  # fmt: skip
 
 
 def split_episodes(recorded: Demos, sizes: Sequence[int], val_episodes: int) -> tuple[list[list[dict]], list[dict]]:
@@ -208,13 +235,15 @@ def build_agent(
     proprioception: bool = True,
     find: bool = False,
     find_goal: bool = False,
+    find_reference: bool = False,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
     arguments ``actor``, reading the effector's position with ``proprioception``) and a GATS
     (:func:`agent_gats` arguments ``gats``; the cameras' recency embeddings start at the vision
     model's patch grid unless ``gats`` says ``frame_grid=None``) from scratch; with ``find``, a
-    finder of the named block (:mod:`gats_mm.agent.find`), reading its goal too with ``find_goal``."""
+    finder of the named block (:mod:`gats_mm.agent.find`), reading its goal too with ``find_goal``
+    and the reference block with ``find_reference``."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -238,6 +267,7 @@ def build_agent(
         proprioception=proprioception,
         find=find,
         find_goal=find_goal,
+        find_reference=find_reference,
     )
 
 
@@ -268,6 +298,7 @@ def train_agent(
     init: str | Path | None = None,
     find_weight: float = 0.0,
     find_goal: bool = False,
+    find_reference: bool = False,
     shares: Sequence[float] | None = None,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
@@ -281,13 +312,14 @@ def train_agent(
     configuration then replaces ``vit``, ``steer_vision``, ``context``, ``actor``, ``gats``,
     ``language`` and ``proprioception`` (an ``init`` without a finder gets a fresh one when
     ``find_weight`` > 0); ``find_weight``: the weight of the finder's loss (module docstring);
-    ``find_goal``: the finder also reads where the named block is to go."""
-    if steps < 1 or batch_size < 1 or window < 1:
-        raise ValueError("--steps, --batch-size and --window must be >= 1")
+    ``find_goal``: the finder also reads where the named block is to go; ``find_reference``: it
+    also finds the instruction's second block; ``log_every``: steps between validations."""
+    if min(steps, batch_size, window, log_every) < 1:
+        raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
         raise ValueError(f"--find-weight must be >= 0, got {find_weight}")
-    if find_goal and not find_weight:
-        raise ValueError("--find-goal is a read-out of the finder: give it a --find-weight > 0")
+    if (find_goal or find_reference) and not find_weight:
+        raise ValueError("--find-goal and --find-reference are read-outs of the finder: give it a --find-weight > 0")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
     folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
@@ -308,16 +340,15 @@ def train_agent(
         raise ValueError(f"{demos} holds no effector positions (recorded by an older version); record it again "
                          "or train without proprioception")  # fmt: skip
     find = find_weight > 0
-    if find and (recorded.named is None or (find_goal and recorded.goal is None)):
-        raise ValueError(f"{demos} holds no named-block or goal positions (recorded by an older version); add them "
-                         "with gats-mm agent add-positions DIR, or train without --find-weight")  # fmt: skip
+    check_positions(recorded, demos, find, find_goal, find_reference)
     trained_on, held = split_episodes(recorded, [len(part) for part in parts], val_episodes)
     weights = folder_weights(trained_on, shares) if shares is not None else None
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     if init is None:
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
-                            proprioception=proprioception, find=find, find_goal=find_goal)  # fmt: skip
+                            proprioception=proprioception, find=find, find_goal=find_goal,
+                            find_reference=find_reference)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
@@ -325,9 +356,14 @@ def train_agent(
         if agent.proprioception is not None and recorded.effector is None:
             raise ValueError(f"{init} reads the effector's position, which {demos} does not hold")
         if find and agent.finder is None:
-            agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins, find_goal)
-        elif find_goal and agent.finder.aim is None:
+            agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins, find_goal, find_reference)
+        if find_goal and agent.finder.aim is None:
             agent.finder.add_goal()
+        if find_reference and agent.finder.reference_patches is None:
+            agent.finder.add_reference()
+        if find:  # the read-outs the checkpoint brings train too
+            finder = agent.finder
+            check_positions(recorded, demos, True, finder.aim is not None, finder.reference_patches is not None)
     train = Episodes(recorded, [e for part in trained_on for e in part], cameras, window, agent.tokenize, weights)
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
 
