@@ -147,9 +147,9 @@ def finder_losses(found: Found, b: Windows, keep: torch.Tensor) -> dict[str, tor
     if found.aimed is not None:
         losses["aim_loss"] = locate_loss(found.aimed, b.goal, keep)
     if found.reference_patches is not None:
-        named_two = keep & b.reference.isfinite().all(-1)
-        losses["reference_find_loss"] = find_loss(found.reference_patches, b.reference, named_two)
-        losses["reference_locate_loss"] = locate_loss(found.reference_located, b.reference, named_two)
+        referenced = keep & b.reference.isfinite().all(-1)
+        losses["reference_find_loss"] = find_loss(found.reference_patches, b.reference, referenced)
+        losses["reference_locate_loss"] = locate_loss(found.reference_located, b.reference, referenced)
     return losses
 
 
@@ -164,24 +164,25 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
     totals: dict[str, float] = {}
     counts: dict[str, int] = {}
 
-    def add(name: str, value: float, steps: int) -> None:
-        totals[name], counts[name] = totals.get(name, 0.0) + value * steps, counts.get(name, 0) + steps
+    def add(name: str, total: float, count: int) -> None:  # a sum over ``count`` steps
+        totals[name], counts[name] = totals.get(name, 0.0) + total, counts.get(name, 0) + count
 
     for b in batches:
         out = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector, find=find)
         logits, found = out if find else (out, None)
         steps = int(b.valid.sum())
-        add("val_loss", agent.loss(logits, b.actions, b.valid).item(), steps)
-        add("val_action_accuracy", (logits.argmax(-1) == b.actions).all(-1)[b.valid].float().mean().item(), steps)
+        add("val_loss", agent.loss(logits, b.actions, b.valid).item() * steps, steps)
+        add("val_action_accuracy", (logits.argmax(-1) == b.actions).all(-1)[b.valid].sum().item(), steps)
         if found is None:
             continue
-        named_two = b.valid & b.reference.isfinite().all(-1)
+        referenced = b.valid & b.reference.isfinite().all(-1)
         for name, loss in finder_losses(found, b, b.valid).items():
-            add("val_" + name, loss.item(), int(named_two.sum()) if name.startswith("reference") else steps)
-        add("val_find_hit", find_hits(found.patches, b.named, b.valid).item() / steps, steps)
-        if found.reference_patches is not None and named_two.any():
-            hits = find_hits(found.reference_patches, b.reference, named_two).item()
-            add("val_reference_find_hit", hits / int(named_two.sum()), int(named_two.sum()))
+            count = int(referenced.sum()) if name.startswith("reference") else steps
+            add("val_" + name, loss.item() * count, count)
+        add("val_find_hit", find_hits(found.patches, b.named, b.valid).item(), steps)
+        if found.reference_patches is not None:
+            add("val_reference_find_hit", find_hits(found.reference_patches, b.reference, referenced).item(),
+                int(referenced.sum()))  # fmt: skip
     agent.train()
     return {name: total / counts[name] for name, total in totals.items() if counts[name]}
 
