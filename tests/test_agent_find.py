@@ -154,6 +154,8 @@ def test_training_with_the_finder_lowers_its_loss_and_saves_it(demos, tmp_path):
     assert finder.reference_patches.in_features == agent.vision.width
     with pytest.raises(ValueError, match="--find-goal and --find-reference are read-outs of the finder"):
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", find_goal=True)
+    with pytest.raises(ValueError, match="--val-every must be >= 1"):
+        train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", log_every=0)
     fresh.finder = None
     with pytest.raises(ValueError, match="no finder"):
         fresh(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
