@@ -137,6 +137,11 @@ class Episodes:
         ]
 
 
+def referenced(b: Windows, keep: torch.Tensor) -> torch.Tensor:
+    """The steps of ``keep`` [B, W] whose instruction names a reference block (its position finite)."""
+    return keep & b.reference.isfinite().all(-1)
+
+
 def finder_losses(found: Found, b: Windows, keep: torch.Tensor) -> dict[str, torch.Tensor]:
     """The finder's cross-entropies over the steps ``keep`` [B, W] selects: ``find_loss`` (the
     patches), ``locate_loss`` (the named block's bins), with a goal read-out ``aim_loss``, and
@@ -147,9 +152,9 @@ def finder_losses(found: Found, b: Windows, keep: torch.Tensor) -> dict[str, tor
     if found.aimed is not None:
         losses["aim_loss"] = locate_loss(found.aimed, b.goal, keep)
     if found.reference_patches is not None:
-        referenced = keep & b.reference.isfinite().all(-1)
-        losses["reference_find_loss"] = find_loss(found.reference_patches, b.reference, referenced)
-        losses["reference_locate_loss"] = locate_loss(found.reference_located, b.reference, referenced)
+        steps = referenced(b, keep)
+        losses["reference_find_loss"] = find_loss(found.reference_patches, b.reference, steps)
+        losses["reference_locate_loss"] = locate_loss(found.reference_located, b.reference, steps)
     return losses
 
 
@@ -175,14 +180,13 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
         add("val_action_accuracy", (logits.argmax(-1) == b.actions).all(-1)[b.valid].sum().item(), steps)
         if found is None:
             continue
-        referenced = b.valid & b.reference.isfinite().all(-1)
+        two = referenced(b, b.valid)
         for name, loss in finder_losses(found, b, b.valid).items():
-            count = int(referenced.sum()) if name.startswith("reference") else steps
+            count = int(two.sum()) if name.startswith("reference") else steps
             add("val_" + name, loss.item() * count, count)
         add("val_find_hit", find_hits(found.patches, b.named, b.valid).item(), steps)
         if found.reference_patches is not None:
-            add("val_reference_find_hit", find_hits(found.reference_patches, b.reference, referenced).item(),
-                int(referenced.sum()))  # fmt: skip
+            add("val_reference_find_hit", find_hits(found.reference_patches, b.reference, two).item(), int(two.sum()))
     agent.train()
     return {name: total / counts[name] for name, total in totals.items() if counts[name]}
 
