@@ -28,9 +28,11 @@ from gats_mm.transformer import Transformer
 from gats_mm.vit import IMAGE, TEXT, ViT, vit_gats
 
 
-def bimodal_gats(text_width: int, image_width: int, depth: int = 2, width: int = 128, heads: int = 8, **kwargs):
-    """The bimodal GATS: both streams steered; by default twice the ViT's GATS width and heads
-    (the paper's tables go from 512 wide, 8 heads to 2048, 16 for the bimodal model).
+def bimodal_gats(text_width: int, image_width: int, depth: int = 2, width: int = 128, heads: int = 16, **kwargs):
+    """The bimodal GATS: both streams steered; by default twice the ViT's GATS width and four
+    times its heads (the paper's tables go from 512 wide, 8 heads to 2048, 16 for the bimodal
+    model; with 16 heads of 8 rather than 8 of 16 the shipped recipe reaches the ViT's MaskGIT
+    loss sooner and draws two-block prompts better, ``docs/swap.md``).
     ``image_grid`` (in ``kwargs``): see :func:`gats_mm.vit.vit_gats`."""
     return vit_gats(text_width, image_width, depth=depth, width=width, heads=heads, steer_text=True, **kwargs)
 

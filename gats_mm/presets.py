@@ -22,7 +22,7 @@ PRESETS: dict[str, dict[str, dict]] = {
         "lm": {"width": 128, "depth": 4, "heads": 4},
         "vision": {"width": 128, "depth": 4, "heads": 4},
         "vit_gats": {"depth": 2, "width": 64, "heads": 4},
-        "bimodal_gats": {"depth": 2, "width": 128, "heads": 8},
+        "bimodal_gats": {"depth": 2, "width": 128, "heads": 16},  # 16 heads: docs/swap.md
         "agent_gats": {"depth": 2, "width": 64, "heads": 4},
         "actor": {"width": 64, "depth": 4, "heads": 4},
     },

@@ -206,6 +206,16 @@ def test_cli_evaluates_and_rolls_out_a_trained_agent(trained, tmp_path):
         assert image.n_frames >= 2 and image.size == (256, 256)
 
 
+def test_cli_trains_with_the_gats_heads_it_is_given(demos, tmp_path):
+    out = tmp_path / "agent"
+    code = main(["train", "agent", "--demos", str(demos), "--out", str(out), "--steps", "1", "--batch-size", "2",
+                 "--window", "1", "--context", "1", "--val-episodes", "1", "--gats-heads", "8",
+                 "--log", str(tmp_path / "log.jsonl")])  # fmt: skip
+    assert code == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["gats"]["heads"] == 8 and Agent.from_pretrained(out).gats.layers[0].heads == 8  # the preset: 4
+
+
 def test_cli_refuses_an_instruction_outside_the_grammar(trained, tmp_path, capsys):
     _, out, _ = trained
     code = main(["agent", "rollout", "--instruction", "dance", "-o", str(tmp_path / "x.gif"), "--checkpoint", str(out)])

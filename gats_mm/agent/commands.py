@@ -91,6 +91,7 @@ def add_train_parser(train) -> None:
     stage.add_argument(
         "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
     )
+    stage.add_argument("--gats-heads", type=int, default=None, help="GATS attention heads (default: the preset's)")
     stage.add_argument(
         "--resume", action="store_true", help="continue the run logged at --log from its last saved state (LOG.states/)"
     )
@@ -172,7 +173,7 @@ def run(args: argparse.Namespace) -> dict | None:
             proprioception=not args.no_proprioception,
             cameras=tuple(args.cameras) if args.cameras else None,
             actor=preset(args.preset, "actor"),
-            gats=preset(args.preset, "agent_gats"),
+            gats=preset(args.preset, "agent_gats") | ({} if args.gats_heads is None else {"heads": args.gats_heads}),
             val_episodes=args.val_episodes,
             log_every=args.val_every,
             log=args.log,
