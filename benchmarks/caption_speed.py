@@ -2,7 +2,7 @@
 HuggingFace transformers' ``GPT2LMHeadModel.generate`` (section 5.1).
 
 Ours is a :class:`gats_mm.bimodal.Bimodal` with the shipped LM's and vision model's shapes and the
-default bimodal GATS (2 layers, width 128, 8 heads), all randomly initialised: cost does not
+default bimodal GATS (2 layers, width 128, 16 heads), all randomly initialised: cost does not
 depend on the weights. Per image it feeds the 256 VQ codes as one step, then [BOS] + "An image
 of", then decodes greedily, running the GATS layers at every token. The reference is GPT-2 with
 the LM's width, depth, heads, MLP width and vocabulary, randomly initialised, ``use_cache=True``,
