@@ -13,6 +13,7 @@ from pathlib import Path
 from gats_mm.agent import commands as agent_commands
 from gats_mm.languages import LANGUAGES
 from gats_mm.paths import APP, DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_TEXT_TOKENIZER, DEFAULT_VIT, DEFAULT_VQ
+from gats_mm.presets import sized
 from gats_mm.train.optim import SCHEDULES
 
 DEFAULT_GUIDANCE = 1.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
@@ -222,13 +223,6 @@ def _run_arguments(parser: argparse.ArgumentParser, sizes: bool = True) -> None:
     )
 
 
-def _sized(name: str, part: str, **given: int | None) -> dict:
-    """Preset ``name``'s sizes of ``part``, with the flags a user gave instead."""
-    from gats_mm.presets import preset
-
-    return preset(name, part) | {k: v for k, v in given.items() if v is not None}
-
-
 def _caption_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--checkpoint", type=Path, default=DEFAULT_BIMODAL, help=f"bimodal model folder (default {DEFAULT_BIMODAL})"
@@ -307,7 +301,7 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "lm":
         from gats_mm.train.lm import train_lm
 
-        sizes = _sized(args.preset, "lm")
+        sizes = sized(args.preset, "lm")
         return train_lm(
             args.out, args.steps, args.seed, args.texts, log=args.log, resume=args.resume, data=args.data, **sizes
         )[1]
@@ -331,8 +325,8 @@ def _run(args: argparse.Namespace) -> dict | None:
             args.batch_size,
             args.lr,
             caption_drop=args.caption_drop,
-            vision=_sized(args.preset, "vision", width=args.width, depth=args.depth) if fresh else None,
-            gats=_sized(args.preset, "vit_gats", width=args.gats_width, depth=args.gats_depth) if fresh else None,
+            vision=sized(args.preset, "vision", width=args.width, depth=args.depth) if fresh else None,
+            gats=sized(args.preset, "vit_gats", width=args.gats_width, depth=args.gats_depth) if fresh else None,
             log=args.log,
             resume=args.resume,
             schedule=args.schedule,
@@ -426,10 +420,10 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "bimodal":
         from gats_mm.train.bimodal import train_bimodal
 
-        sized = any(v is not None for v in (args.gats_width, args.gats_depth, args.gats_heads))
+        resized = any(v is not None for v in (args.gats_width, args.gats_depth, args.gats_heads))
         gats = None  # with --init, the checkpoint's; sizes given anyway reach train_bimodal, which refuses them
-        if args.init is None or sized or args.preset != "tiny":
-            gats = _sized(
+        if args.init is None or resized or args.preset != "tiny":
+            gats = sized(
                 args.preset, "bimodal_gats", width=args.gats_width, depth=args.gats_depth, heads=args.gats_heads
             )
         train_bimodal(

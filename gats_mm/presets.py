@@ -45,3 +45,8 @@ def preset(name: str, part: str) -> dict:
     if part not in PRESETS[name]:
         raise ValueError(f"preset {name!r} has no {part!r}; it has {sorted(PRESETS[name])}")
     return dict(PRESETS[name][part])
+
+
+def sized(name: str, part: str, **given: int | None) -> dict:
+    """Preset ``name``'s sizes of ``part``, with the sizes a user gave (not None) instead."""
+    return preset(name, part) | {k: v for k, v in given.items() if v is not None}

@@ -154,7 +154,7 @@ def add_agent_parser(commands) -> None:
 def run(args: argparse.Namespace) -> dict | None:
     """Run a parsed agent command; returns what the CLI prints as JSON (eval), else None."""
     if args.command == "train":
-        from gats_mm.presets import preset
+        from gats_mm.presets import preset, sized
         from gats_mm.train.agent import train_agent
 
         train_agent(
@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> dict | None:
             proprioception=not args.no_proprioception,
             cameras=tuple(args.cameras) if args.cameras else None,
             actor=preset(args.preset, "actor"),
-            gats=preset(args.preset, "agent_gats") | ({} if args.gats_heads is None else {"heads": args.gats_heads}),
+            gats=sized(args.preset, "agent_gats", heads=args.gats_heads),
             val_episodes=args.val_episodes,
             log_every=args.val_every,
             log=args.log,
