@@ -5,10 +5,13 @@ Each stage takes the shipped (tiny) sizes and the batch its recipe uses, on rand
 recipe's shapes: ``lm`` (64 texts of 48 tokens), ``vq`` (32 images), ``vit`` (32 captions of 40
 tokens and 256 masked codes; the LM frozen), ``bimodal`` (the same batch through both passes).
 FLOPs of a step (forward, backward, Adam) are counted by ``torch.utils.flop_counter`` (matmuls
-and attention). The machine's rate is that of a float32 square matmul (side ``--matmul``,
-default 1024), timed right after each of the ``--repeats`` timed steps (after a warm-up), so that
-a shared machine's changing speed meets both alike: the share is the median over the repeats of
-(the step's FLOP/s / the matmul's just after it). The best matmul of the run is printed too.
+and attention; the counter has no formula for PyTorch's CPU attention kernel, so the CUDA
+kernels' formulas are given it here), with :func:`gats_mm.gats.attention`'s zero-padding of
+narrow heads turned off: the padded channels are work the machine does, not work the model needs.
+The machine's rate is that of a float32 square matmul (side ``--matmul``, default 1024), timed
+right after each of the ``--repeats`` timed steps (after a warm-up), so that a shared machine's
+changing speed meets both alike: the share is the median over the repeats of (the step's FLOP/s /
+the matmul's just after it). The best matmul of the run is printed too.
 """
 
 from __future__ import annotations
@@ -19,8 +22,9 @@ from collections.abc import Callable
 
 import torch
 from timing import processor, time_ms
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
+from gats_mm import gats
 from gats_mm.bimodal import swap
 from gats_mm.language_model import next_token_loss, tied_logits
 from gats_mm.maskgit import mask_tokens, maskgit_loss
@@ -65,6 +69,25 @@ def stages(device: str) -> dict[str, tuple[torch.nn.Module, Callable[[], torch.T
     }
 
 
+ATTENTION_FLOPS = {  # (query, key, value[, ...]) shapes -> FLOPs, as the counter's formulas for CUDA
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: lambda q, k, v, *_, **__: sdpa_flop_count(q, k, v),
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: (
+        lambda grad, q, k, v, *_, **__: sdpa_backward_flop_count(grad, q, k, v)
+    ),
+}
+
+
+def counted_flops(step: Callable[[], None]) -> int:
+    """FLOPs of one call of ``step``, narrow heads unpadded (see the module's docstring)."""
+    padding, gats.CPU_MIN_HEAD_WIDTH = gats.CPU_MIN_HEAD_WIDTH, 0
+    try:
+        with FlopCounterMode(display=False, custom_mapping=ATTENTION_FLOPS) as counter:
+            step()
+    finally:
+        gats.CPU_MIN_HEAD_WIDTH = padding
+    return counter.get_total_flops()
+
+
 def step_fn(model: torch.nn.Module, loss: Callable[[], torch.Tensor]) -> Callable[[], None]:
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4)
 
@@ -95,9 +118,7 @@ def main() -> None:
     for name, (model, loss) in stages(args.device).items():
         step = step_fn(model, loss)
         step()  # warm-up (Adam's state, allocator)
-        with FlopCounterMode(display=False) as counter:
-            step()
-        flops = counter.get_total_flops()
+        flops = counted_flops(step)
         times, shares = [], []
         for _ in range(args.repeats):
             times.append(time_ms(step, args.device))

@@ -345,11 +345,11 @@ class GATSLayer(nn.Module):
             k, v = rearrange(
                 torch.cat([w.kv for w in windows], dim=2), "b u n (two h c) -> two b u h n c", two=2, h=self.heads
             )
-            out = F.scaled_dot_product_attention(
+            out = attention(
                 rearrange(q, "b u l (h c) -> (b u) h l c", h=self.heads),
                 k.flatten(0, 1),
                 v.flatten(0, 1),
-                attn_mask=rearrange(ok, "b u n -> (b u) 1 1 n"),
+                rearrange(ok, "b u n -> (b u) 1 1 n"),
             )
             return rearrange(out, "(b u) h l c -> b u l (h c)", b=b)
         q = rearrange(q, "b u l (h c) -> b h u l c", h=self.heads) * (self.width // self.heads) ** -0.5
@@ -546,6 +546,25 @@ def layouts_for(
         m: StreamLayout.build(x.shape[0], x.shape[1], steps.get(m), mask.get(m), device=x.device, name=m)
         for m, x in xs.items()
     }
+
+
+CPU_MIN_HEAD_WIDTH = 16
+
+
+def attention(q: Tensor, k: Tensor, v: Tensor, allowed: Tensor | None) -> Tensor:
+    """Scaled dot-product attention of q [B, H, L, c] over k, v [B, H, N, c] where ``allowed``
+    [B, 1, 1, N] (or broadcastable; None: everywhere) is True. Returns [B, H, L, c].
+
+    On CPU, heads narrower than ``CPU_MIN_HEAD_WIDTH`` channels (the bimodal GATS's 16 heads of 8)
+    are zero-padded to it: the zeros add nothing to q . k or to the weighted values, and PyTorch's
+    CPU attention kernel runs a 16-channel head about twice as fast as an 8-channel one
+    (``benchmarks/attention_width.py``). Elsewhere the call is PyTorch's as it is.
+    """
+    c = q.shape[-1]
+    if q.device.type != "cpu" or c >= CPU_MIN_HEAD_WIDTH:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+    q, k, v = (F.pad(t, (0, CPU_MIN_HEAD_WIDTH - c)) for t in (q, k, v))
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, scale=c**-0.5)[..., :c]
 
 
 def _gatherable(valid: Tensor, drop: Tensor | None) -> Tensor:

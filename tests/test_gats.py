@@ -1,9 +1,10 @@
 import pytest
 import torch
+import torch.nn.functional as F
 from helpers import randomize_scatter
 
 from gats_mm import GATSLayer, Modality
-from gats_mm.gats import RECENCY_GRID_RMS, query_units, recency_init
+from gats_mm.gats import RECENCY_GRID_RMS, attention, query_units, recency_init
 from gats_mm.reference import dense_gats_layer
 from gats_mm.transformer import patch_positions
 
@@ -179,3 +180,20 @@ def test_a_grid_stream_starts_each_recency_slot_at_the_position_of_the_patch_it_
         recency_init(image, 6)
     with pytest.raises(ValueError, match="grid"):
         Modality("image", width=8, context=4, grid=0)
+
+
+@pytest.mark.parametrize("channels", [4, 8, 16])
+@pytest.mark.parametrize("masked", [True, False])
+def test_attention_pads_narrow_heads_without_changing_the_result(channels, masked):
+    """Zero channels added to queries, keys and values change neither the output nor the gradients."""
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 3, n, channels, generator=g).requires_grad_() for n in (5, 7, 7))
+    allowed = torch.rand(2, 1, 1, 7, generator=g) > 0.3 if masked else None
+    grad = torch.randn(2, 3, 5, channels, generator=g)
+    results = []
+    for fn in (attention, lambda q, k, v, a: F.scaled_dot_product_attention(q, k, v, attn_mask=a)):
+        out = fn(q, k, v, allowed)
+        results.append((out, *torch.autograd.grad(out, (q, k, v), grad)))
+    for ours, theirs in zip(*results, strict=True):
+        assert ours.shape == theirs.shape
+        assert (ours - theirs).abs().max() <= 1e-6
