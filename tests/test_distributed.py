@@ -1,9 +1,10 @@
 """Data-parallel training (issue 8, item 1): two CPU processes under torchrun (gloo), each on its
 half of the global batch, end with the weights one process reaches on the whole batch.
 
-lm, vit and bimodal (two passes through one GATS, both loss kinds) are compared. Their losses are
-means over counts that differ between the halves (real token pairs, masked codes), so a rank's
-mean of its own half would not do. Half the captions are dropped, so that in some steps one
+lm, vit, bimodal (two passes through one GATS, both loss kinds) and the agent (with its finder's
+losses) are compared. Their losses are means over counts that differ between the halves (real
+token pairs, masked codes, valid steps, steps whose instruction is kept), so a rank's mean of its
+own half would not do. Half the captions and instructions are dropped, so that in some steps one
 rank's text projections get no gradient and the other's do. The two-process lm run is also
 stopped before step 4 and resumed from its state of step 2. vq is left out: a code is an argmin
 over the codebook, and a batch of 2 instead of 4 moves the convolutions' output by ~1e-7, enough
@@ -11,7 +12,7 @@ to move one of 1024 vectors to its second-nearest code, one dead-code restart mo
 the codebook apart.
 
 torchrun runs this file as a script for the two-process run:
-``python tests/test_distributed.py DATA OUT FROZEN``.
+``python tests/test_distributed.py DATA OUT FROZEN DEMOS``.
 """
 
 import functools
@@ -29,13 +30,15 @@ from safetensors.torch import load_file
 STEPS, BATCH = 5, 4
 
 
-def train_stages(data: Path, out: Path, frozen: Path | None = None, interrupt: bool = False) -> None:
-    """lm, vit and bimodal, 5 steps each on a global batch of 4, tiny sizes, learning rates high
-    enough that the first steps move. The ViT freezes the LM of the run in ``frozen`` (this one's
-    when None) and bimodal swaps that run's ViT, so that both runs train from the same models.
-    ``interrupt``: the lm run stops before step 4 and resumes from its state of step 2."""
+def train_stages(data: Path, out: Path, demos: Path, frozen: Path | None = None, interrupt: bool = False) -> None:
+    """lm, vit, bimodal and the agent (on the demonstrations in ``demos``), 5 steps each on a
+    global batch of 4, tiny sizes, learning rates high enough that the first steps move. The ViT
+    freezes the LM of the run in ``frozen`` (this one's when None), and bimodal and the agent take
+    that run's ViT, so that both runs train from the same models. ``interrupt``: the lm run stops
+    before step 4 and resumes from its state of step 2."""
     import gats_mm.train.lm as lm
     from gats_mm.train import distributed
+    from gats_mm.train.agent import train_agent
     from gats_mm.train.bimodal import train_bimodal
     from gats_mm.train.vit import train_vit
 
@@ -70,13 +73,18 @@ def train_stages(data: Path, out: Path, frozen: Path | None = None, interrupt: b
     train_bimodal(
         data / "train", data / "val", out / "bimodal", frozen / "vit", log=out / "bimodal.jsonl", **text_image
     )
+    train_agent(
+        demos, out / "agent", frozen / "vit", window=2, context=2, lr=0.01, warmup=2, instruction_drop=0.5,
+        actor={"width": 16, "depth": 1, "heads": 2}, gats={"width": 16, "heads": 2}, find_weight=1, find_goal=True,
+        val_episodes=1, log=out / "agent.jsonl", **small,
+    )  # fmt: skip
 
 
 @pytest.mark.skipif(
     not (torch.distributed.is_available() and torch.distributed.is_gloo_available()),
     reason="torch.distributed with the gloo backend is not available",
 )
-def test_two_processes_reach_the_weights_of_one_on_the_same_global_batch(tmp_path):
+def test_two_processes_reach_the_weights_of_one_on_the_same_global_batch(tmp_path, demos):
     from gats_mm.world.dataset import build
 
     build(tmp_path / "data" / "train", 8, seed=0, workers=1, progress=False)
@@ -85,17 +93,17 @@ def test_two_processes_reach_the_weights_of_one_on_the_same_global_batch(tmp_pat
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread, as each rank has (two spin on two busy cores, 7x slower)
     try:
-        train_stages(tmp_path / "data", one)
+        train_stages(tmp_path / "data", one, demos)
     finally:
         torch.set_num_threads(threads)
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     env |= {"CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}  # gloo on the CPU, one core per rank
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
-    args = [__file__, str(tmp_path / "data"), str(two), str(one)]
+    args = [__file__, str(tmp_path / "data"), str(two), str(demos), str(one)]
     done = subprocess.run(torchrun + args, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     differences, logs = {}, {}
-    for stage in ("lm", "vit", "bimodal"):
+    for stage in ("lm", "vit", "bimodal", "agent"):
         a, b = (load_file(run / stage / "model.safetensors") for run in (one, two))
         assert a.keys() == b.keys()
         differences[stage] = max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
@@ -131,4 +139,4 @@ def test_one_process_is_left_as_it_was():
 
 
 if __name__ == "__main__":
-    train_stages(Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3]), interrupt=True)
+    train_stages(*map(Path, sys.argv[1:5]), interrupt=True)

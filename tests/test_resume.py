@@ -143,6 +143,49 @@ def test_an_interrupted_bimodal_run_resumes_to_the_same_weights(tmp_path, monkey
     assert len(logs[0]) == 8 and logs[0] == logs[1]
 
 
+def test_an_interrupted_agent_run_resumes_to_the_same_weights(tmp_path, monkeypatch, demos):
+    """The agent's loop (its numpy generator draws the windows and the dropped instructions): a
+    run stopped after step 5 and resumed from its state at step 4 matches the uninterrupted run."""
+    from test_bimodal import tiny_vit
+
+    import gats_mm.train.agent as agent
+
+    tiny_vit().save_pretrained(tmp_path / "vit")
+
+    def run(name, resume=False):
+        return agent.train_agent(
+            demos, tmp_path / name, tmp_path / "vit", steps=8, batch_size=4, window=2, context=2, warmup=2,
+            instruction_drop=0.5, actor={"width": 16, "depth": 1, "heads": 2}, gats={"width": 16, "heads": 2},
+            find_weight=1, val_episodes=1, log_every=2, save_every=4, log=tmp_path / f"{name}.jsonl",
+            resume=resume, progress=False,
+        )  # fmt: skip
+
+    run("whole")
+    step = agent.optimizer_step
+
+    def crash_at_6(loss, optimizer, schedule, at):
+        if at == 6:
+            raise KeyboardInterrupt
+        return step(loss, optimizer, schedule, at)
+
+    monkeypatch.setattr(agent, "optimizer_step", crash_at_6)
+    with pytest.raises(KeyboardInterrupt):
+        run("stopped")
+    taken = []
+
+    def counted(loss, optimizer, schedule, at):
+        taken.append(at)
+        return step(loss, optimizer, schedule, at)
+
+    monkeypatch.setattr(agent, "optimizer_step", counted)
+    run("stopped", resume=True)
+    assert taken == [5, 6, 7, 8]  # it went on from the state of step 4, not from the start
+    whole, resumed = (load_file(tmp_path / name / "model.safetensors") for name in ("whole", "stopped"))
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
+    logs = [[json.loads(line)["loss"] for line in (tmp_path / f"{n}.jsonl").open()] for n in ("whole", "stopped")]
+    assert len(logs[0]) == 8 and logs[0] == logs[1]
+
+
 def test_a_save_removes_what_a_killed_save_left_half_written(tmp_path):
     half = tmp_path / ".state-00000002.x1y2z3"  # the temporary name write_atomically uses
     half.mkdir()

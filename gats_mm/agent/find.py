@@ -57,15 +57,14 @@ def find_hits(logits: Tensor, named: Tensor, keep: Tensor) -> Tensor:
     return (target.gather(1, logits[keep].argmax(-1, keepdim=True)) > 0).sum()
 
 
-def find_loss(logits: Tensor, named: Tensor, keep: Tensor) -> Tensor:
+def find_loss(logits: Tensor, named: Tensor, keep: Tensor, reduction: str = "mean") -> Tensor:
     """Cross-entropy of the patch distribution softmax(logits) against :func:`find_target`,
-    mean over the frames ``keep`` selects. logits [B, W, N] (N = G^2 patches), named [B, W, 2],
-    keep [B, W] bool (valid steps whose instruction was not dropped)."""
-    grid = round(logits.shape[-1] ** 0.5)
-    target = find_target(named[keep], grid)
-    if not len(target):
-        return logits.sum() * 0.0  # nothing to find in this batch (every instruction dropped)
-    return -(target * F.log_softmax(logits[keep].float(), dim=-1)).sum(dim=-1).mean()
+    mean (or, ``reduction="sum"``, sum) over the frames ``keep`` selects; 0 when it selects none.
+    logits [B, W, N] (N = G^2 patches), named [B, W, 2], keep [B, W] bool (valid steps whose
+    instruction was not dropped)."""
+    target = find_target(named[keep], round(logits.shape[-1] ** 0.5))
+    total = -(target * F.log_softmax(logits[keep].float(), dim=-1)).sum()
+    return total if reduction == "sum" else total / max(len(target), 1)
 
 
 def position_bins(named: Tensor, bins: int) -> Tensor:
@@ -73,14 +72,13 @@ def position_bins(named: Tensor, bins: int) -> Tensor:
     return ((named + 1) / 2 * (bins - 1)).round().clamp(0, bins - 1).long()
 
 
-def locate_loss(logits: Tensor, position: Tensor, keep: Tensor) -> Tensor:
-    """Cross-entropy of one read-out's position bins, both axes, mean over the frames ``keep``
-    selects: logits [B, W, 2, bins], position [B, W, 2] (the named block's or its goal's),
-    keep [B, W] bool."""
-    if not keep.any():
-        return logits.sum() * 0.0
-    bins = position_bins(position[keep], logits.shape[-1])
-    return F.cross_entropy(logits[keep].flatten(0, 1).float(), bins.flatten())
+def locate_loss(logits: Tensor, position: Tensor, keep: Tensor, reduction: str = "mean") -> Tensor:
+    """Cross-entropy of one read-out's position bins, mean (or, ``reduction="sum"``, sum) over
+    both axes of the frames ``keep`` selects; 0 when it selects none. logits [B, W, 2, bins],
+    position [B, W, 2] (the named block's or its goal's), keep [B, W] bool."""
+    bins = position_bins(position[keep], logits.shape[-1]).flatten()
+    total = F.cross_entropy(logits[keep].flatten(0, 1).float(), bins, reduction="sum")
+    return total if reduction == "sum" else total / max(len(bins), 1)
 
 
 class Found(NamedTuple):
@@ -103,11 +101,16 @@ class Finder(nn.Module):
     of the action head: the action stream must hold where the block is, not only GATS's vision
     side; with ``goal``, ``aim`` (action width -> 2 x bins), the bins of its goal's position;
     with ``reference``, ``reference_patches`` and ``reference_locate``, shaped as ``patches`` and
-    ``locate``, for the instruction's second block."""
+    ``locate``, for the instruction's second block.
+
+    The patch read-outs' biases are not trained: one bias shifts every patch's logit alike, which
+    the softmax over the patches ignores, so its gradient is zero up to rounding, and Adam, which
+    divides a gradient by its own scale, would step it by the learning rate on that rounding alone.
+    """
 
     def __init__(self, vision_width: int, action_width: int, bins: int, goal: bool = False, reference: bool = False):
         super().__init__()
-        self.patches = nn.Linear(vision_width, 1)
+        self.patches = _patch_logits(vision_width)
         self.locate = nn.Linear(action_width, 2 * bins)
         self.aim: nn.Linear | None = None
         self.reference_patches: nn.Linear | None = None
@@ -123,7 +126,7 @@ class Finder(nn.Module):
 
     def add_reference(self) -> None:
         """Give the finder fresh read-outs of the reference block, shaped as ``patches`` and ``locate``."""
-        self.reference_patches = nn.Linear(self.patches.in_features, 1)
+        self.reference_patches = _patch_logits(self.patches.in_features)
         self.reference_locate = nn.Linear(self.locate.in_features, self.locate.out_features)
 
     def forward(self, patches: Tensor, states: Tensor) -> Found:
@@ -139,3 +142,10 @@ class Finder(nn.Module):
                 reference_located=self.reference_locate(states).unflatten(-1, (2, bins)),
             )
         return found
+
+
+def _patch_logits(width: int) -> nn.Linear:
+    """width -> 1 logit per patch, its bias frozen (:class:`Finder`)."""
+    linear = nn.Linear(width, 1)
+    linear.bias.requires_grad_(False)
+    return linear

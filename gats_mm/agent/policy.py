@@ -235,10 +235,10 @@ class Agent(ReadsText, nn.Module):
         patches = hidden[FIND_CAMERA + GATHERED].unflatten(1, (w, self.frame_tokens))
         return logits, self.finder(patches, self.step_states(hidden[ACTION]))
 
-    def loss(self, logits: Tensor, actions: Tensor, valid: Tensor) -> Tensor:
-        """Cross-entropy of both axes' bins, mean over valid steps: logits [B, W, 2, bins],
-        actions [B, W, 2] bins, valid [B, W]."""
-        return F.cross_entropy(logits[valid].flatten(0, 1), actions[valid].flatten())
+    def loss(self, logits: Tensor, actions: Tensor, valid: Tensor, reduction: str = "mean") -> Tensor:
+        """Cross-entropy of both axes' bins, mean (or, ``reduction="sum"``, sum) over the valid
+        steps' axes: logits [B, W, 2, bins], actions [B, W, 2] bins, valid [B, W]."""
+        return F.cross_entropy(logits[valid].flatten(0, 1), actions[valid].flatten(), reduction=reduction)
 
     def rollout(self, text: Tensor, text_mask: Tensor, guidance: float = 0.5) -> Rollout:
         """A streaming policy for a batch of episodes (see :class:`Rollout`)."""

@@ -26,7 +26,8 @@ whether the agent succeeded or not); they must hold the same cameras.
 Validation: the last ``val_episodes`` successful demonstrations of the first folder are held
 out (never trained on); every ``log_every`` steps their loss and the fraction of steps whose two
 action bins are both predicted exactly are logged. Every random draw comes from one seeded numpy
-generator, so a run resumes exactly (:class:`gats_mm.train.run.Run`).
+generator, so a run resumes exactly (:class:`gats_mm.train.run.Run`). Under torchrun every rank
+draws the same global batch and trains on its rows (:mod:`gats_mm.train.distributed`).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from gats_mm.agent.find import Finder, Found, find_hits, find_loss, locate_loss
 from gats_mm.agent.policy import Agent, action_model, agent_gats, with_context
 from gats_mm.languages import minilm_component
 from gats_mm.paths import DEFAULT_VIT
+from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
 from gats_mm.vit import ViT
@@ -66,6 +68,13 @@ class Windows(NamedTuple):
     named: torch.Tensor
     goal: torch.Tensor
     reference: torch.Tensor
+
+    def part(self, rows: slice, device: torch.device) -> Windows:
+        """The windows ``rows`` (a rank's share of a global batch) on ``device``."""
+        return Windows(*(
+            {k: v[rows].to(device) for k, v in field.items()} if isinstance(field, dict) else field[rows].to(device)
+            for field in self
+        ))  # fmt: skip
 
 
 class Episodes:
@@ -142,19 +151,26 @@ def referenced(b: Windows, keep: torch.Tensor) -> torch.Tensor:
     return keep & b.reference.isfinite().all(-1)
 
 
-def finder_losses(found: Found, b: Windows, keep: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The finder's cross-entropies over the steps ``keep`` [B, W] selects: ``find_loss`` (the
-    patches), ``locate_loss`` (the named block's bins), with a goal read-out ``aim_loss``, and
-    with reference read-outs ``reference_find_loss`` and ``reference_locate_loss`` (over the
-    steps whose instruction names a second block)."""
-    losses = {"find_loss": find_loss(found.patches, b.named, keep)}
-    losses["locate_loss"] = locate_loss(found.located, b.named, keep)
+def finder_losses(found: Found, b: Windows, keep: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """The finder's cross-entropies over the steps ``keep`` [B, W] selects, each as (its sum, the
+    number of terms it is a mean over): ``find_loss`` (the patches, one term a step),
+    ``locate_loss`` (the named block's bins, one a step and axis), with a goal read-out
+    ``aim_loss``, and with reference read-outs ``reference_find_loss`` and
+    ``reference_locate_loss`` (over the steps whose instruction names a second block)."""
+    steps = keep.sum()
+    losses = {
+        "find_loss": (find_loss(found.patches, b.named, keep, "sum"), steps),
+        "locate_loss": (locate_loss(found.located, b.named, keep, "sum"), 2 * steps),
+    }
     if found.aimed is not None:
-        losses["aim_loss"] = locate_loss(found.aimed, b.goal, keep)
+        losses["aim_loss"] = (locate_loss(found.aimed, b.goal, keep, "sum"), 2 * steps)
     if found.reference_patches is not None:
-        steps = referenced(b, keep)
-        losses["reference_find_loss"] = find_loss(found.reference_patches, b.reference, steps)
-        losses["reference_locate_loss"] = locate_loss(found.reference_located, b.reference, steps)
+        two = referenced(b, keep)
+        losses["reference_find_loss"] = (find_loss(found.reference_patches, b.reference, two, "sum"), two.sum())
+        losses["reference_locate_loss"] = (
+            locate_loss(found.reference_located, b.reference, two, "sum"),
+            2 * two.sum(),
+        )
     return losses
 
 
@@ -172,20 +188,21 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
     def add(name: str, total: float, count: int) -> None:  # a sum over ``count`` steps
         totals[name], counts[name] = totals.get(name, 0.0) + total, counts.get(name, 0) + count
 
+    device = next(agent.parameters()).device
     for b in batches:
+        b = b.part(slice(None), device)
         out = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector, find=find)
         logits, found = out if find else (out, None)
         steps = int(b.valid.sum())
-        add("val_loss", agent.loss(logits, b.actions, b.valid).item() * steps, steps)
+        add("val_loss", agent.loss(logits, b.actions, b.valid, "sum").item(), 2 * steps)  # one term a step and axis
         add("val_action_accuracy", (logits.argmax(-1) == b.actions).all(-1)[b.valid].sum().item(), steps)
         if found is None:
             continue
-        two = referenced(b, b.valid)
-        for name, loss in finder_losses(found, b, b.valid).items():
-            count = int(two.sum()) if name.startswith("reference") else steps
-            add("val_" + name, loss.item() * count, count)
+        for name, (total, count) in finder_losses(found, b, b.valid).items():
+            add("val_" + name, total.item(), int(count))
         add("val_find_hit", find_hits(found.patches, b.named, b.valid).item(), steps)
         if found.reference_patches is not None:
+            two = referenced(b, b.valid)
             add("val_reference_find_hit", find_hits(found.reference_patches, b.reference, two).item(), int(two.sum()))
     agent.train()
     return {name: total / counts[name] for name, total in totals.items() if counts[name]}
@@ -348,6 +365,7 @@ def train_agent(
     check_positions(recorded, demos, find, find_goal, find_reference)
     trained_on, held = split_episodes(recorded, [len(part) for part in parts], val_episodes)
     weights = folder_weights(trained_on, shares) if shares is not None else None
+    device, rows = distributed.init(), distributed.rows(batch_size)
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     if init is None:
@@ -372,24 +390,33 @@ def train_agent(
     train = Episodes(recorded, [e for part in trained_on for e in part], cameras, window, agent.tokenize, weights)
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
 
+    agent.to(device)
     trained = [p for p in agent.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trained, lr=lr)
     schedule = warmup_schedule(optimizer, warmup, steps)
     save = functools.partial(agent.save_pretrained, out)
     run = Run(steps, agent, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
-    for step in run:
-        b = train.sample(rng, batch_size, instruction_drop)
+
+    def losses(b: Windows) -> dict[str, torch.Tensor]:
+        """This rank's part of the global batch's mean losses (:func:`distributed.share`)."""
         out = agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector, find=find)
         logits, found = out if find else (out, None)
-        losses = {"loss": agent.loss(logits, b.actions, b.valid)}
-        aids = finder_losses(found, b, b.valid & ~b.drop[:, None]) if find else {}
-        losses |= aids
-        norm = optimizer_step(losses["loss"] + find_weight * sum(aids.values()), optimizer, schedule, step)
+        parts = {"loss": distributed.share(agent.loss(logits, b.actions, b.valid, "sum"), 2 * b.valid.sum())}
+        if find:
+            aids = finder_losses(found, b, b.valid & ~b.drop[:, None])
+            parts |= {name: distributed.share(total, count) for name, (total, count) in aids.items()}
+        return parts
+
+    objective = distributed.wrap(agent, losses, unused=True)
+    for step in run:
+        parts = objective(train.sample(rng, batch_size, instruction_drop).part(rows, device))
+        aids = sum(value for name, value in parts.items() if name != "loss")
+        norm = optimizer_step(parts["loss"] + find_weight * aids, optimizer, schedule, step)
         validate = (
             functools.partial(validation, agent, held_out, find)
             if held_out and (step % log_every == 0 or step == steps)
             else None
         )
-        run.record(step, {k: v.item() for k, v in losses.items()}, norm, batch_size, validate)
+        run.record(step, {k: v.item() for k, v in parts.items()}, norm, batch_size, validate)
         run.end_of(step)
     return agent.eval()

@@ -125,12 +125,13 @@ def share(total: Tensor, count: Tensor) -> Tensor:
     """This rank's part of a mean over the global batch: ``total``, the sum of the loss over this
     rank's items, times the world size over ``count``, its number of items, summed over every
     rank. DDP averages the parts' gradients, which is the gradient of the global mean (and
-    :func:`mean` of the parts is its value). One process: ``total / count``."""
+    :func:`mean` of the parts is its value). One process: ``total / count``. A mean over no item
+    at all (every rank's ``count`` 0, and its ``total`` 0) is 0."""
     if not is_distributed():
-        return total / count
+        return total / count.clamp(min=1)
     count = count.detach().clone()
     dist.all_reduce(count)
-    return total * world_size() / count
+    return total * world_size() / count.clamp(min=1)
 
 
 def total(value: Tensor) -> Tensor:
