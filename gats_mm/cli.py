@@ -85,7 +85,7 @@ def _parser() -> argparse.ArgumentParser:
     vq.add_argument(
         "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
     )
-    _run_arguments(vq, sizes=False)
+    _run_arguments(vq)
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
     _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1600)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
@@ -212,12 +212,11 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     _run_arguments(parser)
 
 
-def _run_arguments(parser: argparse.ArgumentParser, sizes: bool = True) -> None:
-    """``--resume`` (every stage) and ``--preset`` (stages whose sizes have presets)."""
-    if sizes:
-        parser.add_argument(
-            "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
-        )
+def _run_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--preset`` and ``--resume``, the flags every stage takes."""
+    parser.add_argument(
+        "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
+    )
     parser.add_argument(
         "--resume", action="store_true", help="continue the run logged at --log from its last saved state (LOG.states/)"
     )
@@ -340,6 +339,9 @@ def _run(args: argparse.Namespace) -> dict | None:
         from gats_mm.train.vq import train_vq
         from gats_mm.vq import GRIDS
 
+        if args.preset != "tiny":
+            raise ValueError("the paper gives no sizes of its VQ tokenizer (it adapts Parti's); --preset paper "
+                             "sizes lm, vit, bimodal and agent")  # fmt: skip
         config = GRIDS[args.grid]
         train_vq(
             args.data, args.out, args.steps, args.seed, args.batch_size, config=config, log=args.log, resume=args.resume

@@ -62,6 +62,7 @@ def test_caption_captions_a_file_or_names_its_problem(case, bimodal_folder, tmp_
     "args, message",
     [
         (["train", "vq", "--data", "no/such/folder"], "not a dataset folder"),
+        (["train", "vq", "--data", "no/such/folder", "--preset", "paper"], "gives no sizes of its VQ tokenizer"),
         (["eval", "vq", "--checkpoint", "no/such/folder"], "not a checkpoint folder"),
         (["train", "vit", "--data", "no/such/folder", "--val-data", "no/such/folder"], "not a dataset folder"),
         (["train", "bimodal", "--data", "no/such/folder", "--val-data", "no/such/folder"], "not a dataset folder"),
