@@ -549,6 +549,7 @@ def layouts_for(
 
 
 CPU_MIN_HEAD_WIDTH = 16
+CPU_PAD_MIN_QUERIES = 64
 
 
 def attention(q: Tensor, k: Tensor, v: Tensor, allowed: Tensor | None) -> Tensor:
@@ -556,12 +557,14 @@ def attention(q: Tensor, k: Tensor, v: Tensor, allowed: Tensor | None) -> Tensor
     [B, 1, 1, N] (or broadcastable; None: everywhere) is True. Returns [B, H, L, c].
 
     On CPU, heads narrower than ``CPU_MIN_HEAD_WIDTH`` channels (the bimodal GATS's 16 heads of 8)
-    are zero-padded to it: the zeros add nothing to q . k or to the weighted values, and PyTorch's
-    CPU attention kernel runs a 16-channel head about twice as fast as an 8-channel one
-    (``benchmarks/attention_width.py``). Elsewhere the call is PyTorch's as it is.
+    are zero-padded to it when they hold at least ``CPU_PAD_MIN_QUERIES`` queries: the zeros add
+    nothing to q . k or to the weighted values, and PyTorch's CPU attention kernel runs a
+    16-channel head about twice as fast as an 8-channel one (``benchmarks/attention_width.py``);
+    with fewer queries the padding's copies cost more than they save (one caption token's query
+    against a 320-key window: 155 µs padded, 35 plain). Elsewhere the call is PyTorch's as it is.
     """
     c = q.shape[-1]
-    if q.device.type != "cpu" or c >= CPU_MIN_HEAD_WIDTH:
+    if q.device.type != "cpu" or c >= CPU_MIN_HEAD_WIDTH or q.shape[-2] < CPU_PAD_MIN_QUERIES:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
     q, k, v = (F.pad(t, (0, CPU_MIN_HEAD_WIDTH - c)) for t in (q, k, v))
     return F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, scale=c**-0.5)[..., :c]

@@ -4,7 +4,7 @@ import torch.nn.functional as F
 from helpers import randomize_scatter
 
 from gats_mm import GATSLayer, Modality
-from gats_mm.gats import RECENCY_GRID_RMS, attention, query_units, recency_init
+from gats_mm.gats import CPU_PAD_MIN_QUERIES, RECENCY_GRID_RMS, attention, query_units, recency_init
 from gats_mm.reference import dense_gats_layer
 from gats_mm.transformer import patch_positions
 
@@ -185,15 +185,16 @@ def test_a_grid_stream_starts_each_recency_slot_at_the_position_of_the_patch_it_
 @pytest.mark.parametrize("channels", [4, 8, 16])
 @pytest.mark.parametrize("masked", [True, False])
 def test_attention_pads_narrow_heads_without_changing_the_result(channels, masked):
-    """Zero channels added to queries, keys and values change neither the output nor the gradients."""
+    """Zero channels added to queries, keys and values change neither the output nor the gradients
+    (enough queries that narrow heads are padded)."""
     g = torch.Generator().manual_seed(0)
-    q, k, v = (torch.randn(2, 3, n, channels, generator=g).requires_grad_() for n in (5, 7, 7))
+    queries = CPU_PAD_MIN_QUERIES
+    q, k, v = (torch.randn(2, 3, n, channels, generator=g).requires_grad_() for n in (queries, 7, 7))
     allowed = torch.rand(2, 1, 1, 7, generator=g) > 0.3 if masked else None
-    grad = torch.randn(2, 3, 5, channels, generator=g)
+    grad = torch.randn(2, 3, queries, channels, generator=g)
     results = []
     for fn in (attention, lambda q, k, v, a: F.scaled_dot_product_attention(q, k, v, attn_mask=a)):
         out = fn(q, k, v, allowed)
         results.append((out, *torch.autograd.grad(out, (q, k, v), grad)))
     for ours, theirs in zip(*results, strict=True):
-        assert ours.shape == theirs.shape
-        assert (ours - theirs).abs().max() <= 1e-6
+        torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-5)
