@@ -271,8 +271,11 @@ class Session:
             for m, lay in layouts.items():
                 self.tails[m] = lay.tail(self.tails[m])
                 keep = self._still_visible(m, keys[m])
-                self.keys[m] = keys[m].select(keep)
-                self.kv[m] = [(k[:, :, keep], v[:, :, keep]) for k, v in kv[m]]
+                if bool(keep.all()):  # nothing to evict (a caption under its context): no copy
+                    self.keys[m], self.kv[m] = keys[m], kv[m]
+                else:
+                    self.keys[m] = keys[m].select(keep)
+                    self.kv[m] = [(k[:, :, keep], v[:, :, keep]) for k, v in kv[m]]
             self.memory = memory
             fed = torch.cat([lay.steps[lay.valid] for lay in layouts.values()])
             if fed.numel():
