@@ -185,7 +185,7 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
     totals: dict[str, float] = {}
     counts: dict[str, int] = {}
 
-    def add(name: str, total: float, count: int) -> None:  # a sum over ``count`` steps
+    def add(name: str, total: float, count: int) -> None:  # a sum of ``count`` terms
         totals[name], counts[name] = totals.get(name, 0.0) + total, counts.get(name, 0) + count
 
     device = next(agent.parameters()).device
