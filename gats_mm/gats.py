@@ -500,6 +500,8 @@ def query_units(steps: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
     """
     b, t = steps.shape
     arange = torch.arange(t, device=steps.device).expand(b, t)
+    if t == 1 or bool((steps == steps[:, :1]).all()):  # one step of queries (a frame, a token): one unit
+        return torch.zeros_like(steps), arange, steps[:, :1], t
     change = torch.ones_like(steps, dtype=torch.bool)
     change[:, 1:] = steps[:, 1:] != steps[:, :-1]
     run = torch.cumsum(change.long(), dim=1) - 1
