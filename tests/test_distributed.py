@@ -12,7 +12,7 @@ to move one of 1024 vectors to its second-nearest code, one dead-code restart mo
 the codebook apart.
 
 torchrun runs this file as a script for the two-process run:
-``python tests/test_distributed.py DATA OUT FROZEN DEMOS``.
+``python tests/test_distributed.py DATA OUT DEMOS FROZEN``.
 """
 
 import functools
