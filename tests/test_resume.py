@@ -104,9 +104,38 @@ def test_a_broken_state_is_named_and_the_one_before_is_used(tmp_path, capsys, da
     assert str(newest) in capsys.readouterr().err
 
 
+def stopped_and_resumed_matches_whole(run, loop, monkeypatch, tmp_path) -> None:
+    """``run(name, resume)`` trains 8 steps, saving every 4, logging to ``tmp_path / name.jsonl``
+    through ``loop``'s ``optimizer_step``: a run stopped at step 6 and resumed goes on from its
+    state of step 4 (steps 5-8 only) and ends with the uninterrupted run's weights and log."""
+    run("whole")
+    step = loop.optimizer_step
+
+    def crash_at_6(loss, optimizer, schedule, at):
+        if at == 6:
+            raise KeyboardInterrupt
+        return step(loss, optimizer, schedule, at)
+
+    monkeypatch.setattr(loop, "optimizer_step", crash_at_6)
+    with pytest.raises(KeyboardInterrupt):
+        run("stopped")
+    taken = []
+
+    def counted(loss, optimizer, schedule, at):
+        taken.append(at)
+        return step(loss, optimizer, schedule, at)
+
+    monkeypatch.setattr(loop, "optimizer_step", counted)
+    run("stopped", resume=True)
+    assert taken == [5, 6, 7, 8]  # it went on from the state of step 4, not from the start
+    whole, resumed = (load_file(tmp_path / name / "model.safetensors") for name in ("whole", "stopped"))
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
+    logs = [[json.loads(line)["loss"] for line in (tmp_path / f"{n}.jsonl").open()] for n in ("whole", "stopped")]
+    assert len(logs[0]) == 8 and logs[0] == logs[1]
+
+
 def test_an_interrupted_bimodal_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
-    """The text-image loop (``fit``, both passes): a run stopped after step 5 and resumed from
-    its state at step 4 matches the uninterrupted run, weights and log."""
+    """The text-image loop (``fit``, both passes)."""
     from test_bimodal import tiny_vit
 
     import gats_mm.train.text_image as text_image
@@ -124,28 +153,11 @@ def test_an_interrupted_bimodal_run_resumes_to_the_same_weights(tmp_path, monkey
             log_every=2, save_every=4, log=tmp_path / f"{name}.jsonl", resume=resume, progress=False,
         )  # fmt: skip
 
-    run("whole")
-    step = text_image.optimizer_step
-
-    def crash_at_6(loss, optimizer, schedule, at):
-        if at == 6:
-            raise KeyboardInterrupt
-        step(loss, optimizer, schedule, at)
-
-    monkeypatch.setattr(text_image, "optimizer_step", crash_at_6)
-    with pytest.raises(KeyboardInterrupt):
-        run("stopped")
-    monkeypatch.setattr(text_image, "optimizer_step", step)
-    run("stopped", resume=True)
-    whole, resumed = (load_file(tmp_path / name / "model.safetensors") for name in ("whole", "stopped"))
-    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
-    logs = [[json.loads(line)["loss"] for line in (tmp_path / f"{n}.jsonl").open()] for n in ("whole", "stopped")]
-    assert len(logs[0]) == 8 and logs[0] == logs[1]
+    stopped_and_resumed_matches_whole(run, text_image, monkeypatch, tmp_path)
 
 
 def test_an_interrupted_agent_run_resumes_to_the_same_weights(tmp_path, monkeypatch, demos):
-    """The agent's loop (its numpy generator draws the windows and the dropped instructions): a
-    run stopped after step 5 and resumed from its state at step 4 matches the uninterrupted run."""
+    """The agent's loop (its numpy generator draws the windows and the dropped instructions)."""
     from test_bimodal import tiny_vit
 
     import gats_mm.train.agent as agent
@@ -160,30 +172,7 @@ def test_an_interrupted_agent_run_resumes_to_the_same_weights(tmp_path, monkeypa
             resume=resume, progress=False,
         )  # fmt: skip
 
-    run("whole")
-    step = agent.optimizer_step
-
-    def crash_at_6(loss, optimizer, schedule, at):
-        if at == 6:
-            raise KeyboardInterrupt
-        return step(loss, optimizer, schedule, at)
-
-    monkeypatch.setattr(agent, "optimizer_step", crash_at_6)
-    with pytest.raises(KeyboardInterrupt):
-        run("stopped")
-    taken = []
-
-    def counted(loss, optimizer, schedule, at):
-        taken.append(at)
-        return step(loss, optimizer, schedule, at)
-
-    monkeypatch.setattr(agent, "optimizer_step", counted)
-    run("stopped", resume=True)
-    assert taken == [5, 6, 7, 8]  # it went on from the state of step 4, not from the start
-    whole, resumed = (load_file(tmp_path / name / "model.safetensors") for name in ("whole", "stopped"))
-    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
-    logs = [[json.loads(line)["loss"] for line in (tmp_path / f"{n}.jsonl").open()] for n in ("whole", "stopped")]
-    assert len(logs[0]) == 8 and logs[0] == logs[1]
+    stopped_and_resumed_matches_whole(run, agent, monkeypatch, tmp_path)
 
 
 def test_a_save_removes_what_a_killed_save_left_half_written(tmp_path):
