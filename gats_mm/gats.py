@@ -27,15 +27,16 @@ the cross term p(x) . e_j) so the key/value projection runs once per token, not 
 (query, slot) pair. Queries of one step share one gathered set (a whole image, a whole frame):
 its keys and values are built once and the step's queries attend to them together. A source no
 longer than its window (a caption) is not built per query at all: scores against its tokens and
-against the recency slots are taken apart and combined per slot (:class:`Window`). Only queries
-inside their own window finish the block. :mod:`gats_mm.reference` computes the same layer the
-direct, quadratic way.
+against the recency slots are taken apart and combined per slot (:class:`Window`). In a streaming
+session a stream that gets no new tokens keeps its built window (:meth:`Memory.whole`): a caption's
+tokens reuse the image's. Only queries inside their own window finish the block.
+:mod:`gats_mm.reference` computes the same layer the direct, quadratic way.
 """
 
 from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -108,6 +109,7 @@ class Memory:
 
     kv: [B, S, 2d]; inv_std: [B, S, N] (token x recency slot); steps, valid: [B, S]; slot: [N, 2d],
     the recency slots' share of every key and value (one per layer and stream, not per token).
+    ``built`` caches what :meth:`whole` builds from these (a memory is never changed, only replaced).
     """
 
     kv: Tensor
@@ -115,6 +117,7 @@ class Memory:
     steps: Tensor
     valid: Tensor
     slot: Tensor
+    built: dict = field(default_factory=dict, compare=False, repr=False)
 
     def cat(self, other: Memory) -> Memory:
         tokens = (torch.cat([a, b], dim=1) for a, b in zip(self.tokens(), other.tokens(), strict=True))
@@ -136,11 +139,26 @@ class Memory:
         rows, cols = (self.valid & (from_end <= n)).nonzero(as_tuple=True)
         slots = (n - from_end)[rows, cols]
         kept = []
-        for field in self.tokens():
-            out = field.new_zeros(b, n, *field.shape[2:])
-            out[rows, slots] = field[rows, cols]
+        for column in self.tokens():
+            out = column.new_zeros(b, n, *column.shape[2:])
+            out[rows, slots] = column[rows, cols]
             kept.append(out)
         return Memory(*kept, self.slot)
+
+    def newest(self) -> Tensor:
+        """[B, 1]: each sample's latest step among its valid tokens (-1 when it has none)."""
+        if "newest" not in self.built:
+            self.built["newest"] = torch.where(self.valid, self.steps, -1).amax(1, keepdim=True)
+        return self.built["newest"]
+
+    def whole(self, n: int, heads: int) -> Window:
+        """The window of a query whose step is at or after :meth:`newest`: the last ``n`` valid
+        tokens, the same for every such query. Built once per memory, so a streaming session builds
+        a stream's window again only when the stream gets new tokens (a caption decoded against an
+        image, an agent's steps against its instruction)."""
+        if (n, heads) not in self.built:
+            self.built[n, heads] = Window.of(self, *gather_windows(self.steps, self.valid, self.newest(), n), heads)
+        return self.built[n, heads]
 
 
 def window_ends(steps: Tensor, valid: Tensor, query_steps: Tensor) -> tuple[Tensor, Tensor]:
@@ -164,8 +182,12 @@ def gather_windows(steps: Tensor, valid: Tensor, query_steps: Tensor, n: int) ->
     (long, into the source's S axis) and ok [B, T_q, n] (bool): slot j of query q holds the
     (j+1)-th most recent valid source token with step <= step(q), when ``ok``.
     """
-    ends, order = window_ends(steps, valid, query_steps)
-    rank = ends[..., None] - 1 - torch.arange(n, device=steps.device)  # [B, T_q, n]
+    return window_slots(*window_ends(steps, valid, query_steps), n)
+
+
+def window_slots(ends: Tensor, order: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """:func:`gather_windows` from the source's :func:`window_ends` (ends [B, T_q], order [B, S])."""
+    rank = ends[..., None] - 1 - torch.arange(n, device=ends.device)  # [B, T_q, n]
     idx = order.gather(1, rank.clamp(min=0).flatten(1)).view(rank.shape)
     return idx, rank >= 0
 
@@ -294,7 +316,7 @@ class GATSLayer(nn.Module):
         out = dict(xs)
         for name, x in xs.items():
             if self.modalities[name].steered and x.shape[1] > 0 and name not in unused:
-                out[name] = self._steer(name, x, u[name], new[name], sources)
+                out[name] = self._steer(name, x, u[name], new[name], sources, set(sources) - set(new))
         if memory is None:
             return out, None
         return out, {name: src.last(self.modalities[name].context) for name, src in sources.items()}
@@ -366,9 +388,11 @@ class GATSLayer(nn.Module):
         u: Tensor,
         query: Memory,
         sources: Mapping[str, Memory],
+        kept: Collection[str],
     ) -> Tensor:
         """Update the new tokens x [B, T, D] of steered stream ``name`` (the tail of its source),
-        whose projections are u [B, T, d] and whose factored keys are ``query``.
+        whose projections are u [B, T, d] and whose factored keys are ``query``. ``kept``: the
+        sources that this call adds no tokens to (a session's earlier streams, see :meth:`Memory.whole`).
 
         Queries of one step share one gathered set, so keys and values are built once per
         *unit* (a run of same-step queries, cut into pieces of at most ``L`` queries) and each
@@ -378,9 +402,19 @@ class GATSLayer(nn.Module):
         """
         b = x.shape[0]
         unit, place, unit_steps, length = query_units(query.steps)
+        own = window_ends(sources[name].steps, sources[name].valid, query.steps)  # of each query in its stream
         windows = []
         for m, src in sources.items():
-            idx, ok = gather_windows(src.steps, src.valid, unit_steps, self.modalities[m].context)  # [B, U, n]
+            n = self.modalities[m].context
+            if m in kept and bool((unit_steps >= src.newest()).all()):
+                window = src.whole(n, self.heads)  # every unit sees all of a source this call left alone
+                if bool(window.ok.any()):
+                    windows.append(window)
+                continue
+            if m == name and unit_steps.shape[1] == 1:  # one step of queries: the unit's window is theirs
+                idx, ok = window_slots(own[0][:, :1], own[1], n)
+            else:
+                idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
             if not bool(ok.any()):
                 continue  # no query of this call can see the source (e.g. text before the image)
             if idx.shape[1] > 1 and bool((idx == idx[:, :1]).all() and (ok == ok[:, :1]).all()):
@@ -393,7 +427,7 @@ class GATSLayer(nn.Module):
         src = sources[name]
         n_self = self.modalities[name].context
         rank = torch.cumsum(src.valid.long(), dim=1)[:, -x.shape[1] :] - 1  # of each new token among valid ones
-        recency = window_ends(src.steps, src.valid, query.steps)[0] - 1 - rank
+        recency = own[0] - 1 - rank
         selected = query.valid & (recency < n_self)
 
         h = u + F.embedding(recency.clamp(0, n_self - 1), self.recency[name])  # its backward: ~6x an index's

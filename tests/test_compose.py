@@ -230,6 +230,17 @@ def test_session_caches_are_bounded():
         assert {n: m.kv.shape[1] for n, m in layer_memory.items()} == {"text": 4, "image": 6, "action": 3}
 
 
+def test_a_session_builds_the_window_of_a_stream_it_no_longer_feeds_once():
+    model, _ = three_streams(gats_contexts=(4, 6, 3))
+    session = model.session(batch_size=1)
+    session.step({"text": torch.randint(0, 50, (1, 5))}, steps={"text": torch.arange(5)})
+    windows = []
+    for t in range(5, 9):
+        session.step({"image": torch.randint(0, 40, (1, 4)), "action": torch.randn(1, 2, 16)}, step=t)
+        windows.append([layer["text"].built[4, 2] for layer in session.memory])  # text context 4, 2 heads
+    assert all(w is first for later in windows for w, first in zip(later, windows[0], strict=True))
+
+
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_batch_invariance(side):
     model, _ = three_streams()
