@@ -10,7 +10,7 @@ from PIL import Image
 from gats_mm.agent.actions import BINS
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.evaluate import evaluate_agent
-from gats_mm.agent.policy import Agent, action_model, agent_gats
+from gats_mm.agent.policy import Agent, Rollout, action_model, agent_gats
 from gats_mm.cli import main
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.agent import Episodes, build_agent, train_agent, validation
@@ -187,6 +187,27 @@ def test_evaluation_on_scenes_of_fewer_blocks(trained):
     family = ("block2absolutelocation",)
     result = evaluate_agent(agent, vq, episodes_per_family=1, batch_size=1, families=family, progress=False, blocks=2)
     assert result["blocks"] == 2 and result["expert_mean_success"] == 1.0
+
+
+def test_sampled_evaluation_is_seeded(trained, monkeypatch):
+    agent, _, _ = trained
+    vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    taken, act = [], Rollout.act
+
+    def recording(self, frames, effector=None, generator=None):
+        taken[-1].append(act(self, frames, effector, generator))
+        return taken[-1][-1]
+
+    monkeypatch.setattr(Rollout, "act", recording)
+    results = []
+    for sample in (True, True, False):
+        taken.append([])
+        results.append(evaluate_agent(agent, vq, episodes_per_family=1, batch_size=1, families=("separate_blocks",),
+                                      progress=False, expert=False, sample=sample))  # fmt: skip
+    sampled, again, greedy = (torch.cat(t) for t in taken)
+    assert results[0] == results[1] and results[0]["sample"] and not results[2]["sample"]
+    steps = min(len(sampled), len(greedy))
+    assert torch.equal(sampled, again) and not torch.equal(sampled[:steps], greedy[:steps])
 
 
 def test_cli_evaluates_and_rolls_out_a_trained_agent(trained, tmp_path):

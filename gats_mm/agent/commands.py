@@ -138,6 +138,7 @@ def add_agent_parser(commands) -> None:
     evaluate.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
     evaluate.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
     evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
+    evaluate.add_argument("--sample", action="store_true", help="sample each action from the policy (default: argmax)")
     evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     evaluate.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
 
@@ -222,6 +223,7 @@ def run(args: argparse.Namespace) -> dict | None:
             args.batch_size,
             expert=not args.no_expert,
             blocks=args.blocks,
+            sample=args.sample,
         )
     from gats_mm.agent.rollout import save_rollout
 

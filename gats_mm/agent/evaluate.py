@@ -48,12 +48,14 @@ def run_agent(
     family: str,
     guidance: float,
     observe: Callable[[int, dict[str, torch.Tensor], dict], None] | None = None,
+    generator: torch.Generator | None = None,
 ) -> list[dict]:
     """One batch of episodes, env i from seed ``seeds[i]``: [{success, steps, seed, goal,
     start_scene, scene}] per episode (``scene``: the blocks at its end). ``observe(i, codes,
     info)``, when given, is called at every step for each environment still running, before it
     acts: codes {camera: [frame_tokens]} the agent reads, ``info`` the state it acts in
-    (:mod:`gats_mm.agent.dagger` records them)."""
+    (:mod:`gats_mm.agent.dagger` records them). With a ``generator`` each action is sampled from
+    the policy, else its most likely bins are taken."""
     device = next(agent.parameters()).device
     starts = [env.reset(seed=s, options={"family": family}) for env, s in zip(envs, seeds, strict=True)]
     observations = [obs for obs, _ in starts]
@@ -66,7 +68,8 @@ def run_agent(
         if observe is not None:
             for i in (i for i, d in enumerate(done) if d is None):
                 observe(i, {c: codes[i] for c, codes in frames.items()}, infos[i])
-        bins = rollout.act(frames, proprioception([info["effector"] for info in infos], device)).cpu().numpy()
+        effector = proprioception([info["effector"] for info in infos], device)
+        bins = rollout.act(frames, effector, generator).cpu().numpy()
         for i, env in enumerate(envs):
             if done[i] is None:
                 observations[i], _, terminated, truncated, info = env.step_bins(bins[i])
@@ -115,12 +118,15 @@ def evaluate_agent(
     families: Sequence[str] | None = None,
     progress: bool = True,
     blocks: int = 4,
+    sample: bool = False,
 ) -> dict:
     """Success per family and its mean for ``agent`` (and the expert on the same episodes).
+    ``sample``: draw each action from the policy (seeded by each batch's first episode) instead
+    of taking its most likely bins.
 
     Returns the issue's keys: ``mean_success``, ``per_family``, ``episodes``,
-    ``expert_mean_success`` (None without ``expert``), with ``guidance``, ``seed``, ``split``,
-    ``mean_steps``, ``blocks`` (per scene) and ``expert_per_family``.
+    ``expert_mean_success`` (None without ``expert``), with ``guidance``, ``sample``, ``seed``,
+    ``split``, ``mean_steps``, ``blocks`` (per scene) and ``expert_per_family``.
     """
     if episodes_per_family < 1 or batch_size < 1:
         raise ValueError("--episodes-per-family and --batch-size must be >= 1")
@@ -135,7 +141,10 @@ def evaluate_agent(
             outcomes, baseline = [], []
             for first in range(0, episodes_per_family, len(envs)):
                 seeds = [held_out_seed(seed, i) for i in range(first, min(first + len(envs), episodes_per_family))]
-                batch = run_agent(agent, vq, envs[: len(seeds)], seeds, family, guidance)
+                generator = None
+                if sample:
+                    generator = torch.Generator(next(agent.parameters()).device).manual_seed(seeds[0])
+                batch = run_agent(agent, vq, envs[: len(seeds)], seeds, family, guidance, generator=generator)
                 outcomes += batch
                 if expert:
                     baseline += run_expert(envs[: len(seeds)], seeds, family)
@@ -155,6 +164,7 @@ def evaluate_agent(
         "expert_mean_success": float(np.mean(list(expert_per_family.values()))) if expert else None,
         "expert_per_family": expert_per_family if expert else None,
         "guidance": guidance,
+        "sample": sample,
         "seed": seed,
         "split": EVAL_SPLIT,
         "blocks": blocks,
