@@ -313,10 +313,10 @@ class GATSLayer(nn.Module):
             parts = [p for p in ((memory or {}).get(name), new.get(name)) if p is not None]
             if parts:
                 sources[name] = parts[0].cat(parts[1]) if len(parts) == 2 else parts[0]
-        out = dict(xs)
+        out, kept = dict(xs), set(sources) - set(new)
         for name, x in xs.items():
             if self.modalities[name].steered and x.shape[1] > 0 and name not in unused:
-                out[name] = self._steer(name, x, u[name], new[name], sources, set(sources) - set(new))
+                out[name] = self._steer(name, x, u[name], new[name], sources, kept)
         if memory is None:
             return out, None
         return out, {name: src.last(self.modalities[name].context) for name, src in sources.items()}
