@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from PIL import Image
@@ -11,6 +12,7 @@ from gats_mm.agent.actions import BINS
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.evaluate import evaluate_agent
 from gats_mm.agent.policy import Agent, Rollout, action_model, agent_gats
+from gats_mm.agent.rollout import rollout
 from gats_mm.cli import main
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.agent import Episodes, build_agent, train_agent, validation
@@ -210,6 +212,17 @@ def test_sampled_evaluation_is_seeded(trained, monkeypatch):
     assert torch.equal(sampled, again) and not torch.equal(sampled[:steps], greedy[:steps])
 
 
+def test_a_rollout_samples_its_actions_from_its_seed(trained):
+    agent, _, _ = trained
+    vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    instruction = "push the red moon to the top left corner"
+    runs = [rollout(agent, vq, instruction, seed=0, sample=sample) for sample in (True, True, False)]
+    sampled, again, greedy = (np.stack(run["frames"]) for run in runs)
+    assert np.array_equal(sampled, again)
+    steps = min(len(sampled), len(greedy))
+    assert not np.array_equal(sampled[:steps], greedy[:steps])
+
+
 def test_cli_evaluates_and_rolls_out_a_trained_agent(trained, tmp_path):
     _, out, _ = trained
     report = tmp_path / "eval.json"
@@ -218,10 +231,10 @@ def test_cli_evaluates_and_rolls_out_a_trained_agent(trained, tmp_path):
     assert code == 0
     result = json.loads(report.read_text())
     assert set(result["per_family"]) == set(FAMILIES) and result["episodes"] == 5
-    assert 0 <= result["mean_success"] <= 1 and result["expert_mean_success"] >= 0.6
+    assert 0 <= result["mean_success"] <= 1 and result["expert_mean_success"] >= 0.6 and result["sample"]
     gif = tmp_path / "rollout.gif"
     code = main(["agent", "rollout", "--instruction", "push the red moon to the top left corner", "-o", str(gif),
-                 "--checkpoint", str(out)])  # fmt: skip
+                 "--checkpoint", str(out), "--argmax"])  # fmt: skip
     assert code == 0
     with Image.open(gif) as image:
         assert image.n_frames >= 2 and image.size == (256, 256)

@@ -138,7 +138,7 @@ def add_agent_parser(commands) -> None:
     evaluate.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
     evaluate.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
     evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
-    evaluate.add_argument("--sample", action="store_true", help="sample each action from the policy (default: argmax)")
+    evaluate.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
     evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     evaluate.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
 
@@ -147,7 +147,8 @@ def add_agent_parser(commands) -> None:
     rollout.add_argument("-o", "--out", type=Path, required=True, help="output GIF")
     rollout.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
     rollout.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5)")
-    rollout.add_argument("--seed", type=int, default=0, help="seed of the scene around the named blocks (default 0)")
+    rollout.add_argument("--seed", type=int, default=0, help="seed of the scene and the sampled actions (default 0)")
+    rollout.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
     rollout.add_argument("--scale", type=int, default=4, help="upscale each 64 px frame (default 4)")
     rollout.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
 
@@ -223,10 +224,10 @@ def run(args: argparse.Namespace) -> dict | None:
             args.batch_size,
             expert=not args.no_expert,
             blocks=args.blocks,
-            sample=args.sample,
+            sample=not args.argmax,
         )
     from gats_mm.agent.rollout import save_rollout
 
-    result = save_rollout(agent, vq, args.instruction, args.out, args.guidance, args.seed, args.scale)
+    result = save_rollout(agent, vq, args.instruction, args.out, args.guidance, args.seed, args.scale, not args.argmax)
     print(f"{'success' if result['success'] else 'no success'} after {result['steps']} steps; saved to {args.out}")
     return None

@@ -118,11 +118,11 @@ def evaluate_agent(
     families: Sequence[str] | None = None,
     progress: bool = True,
     blocks: int = 4,
-    sample: bool = False,
+    sample: bool = True,
 ) -> dict:
     """Success per family and its mean for ``agent`` (and the expert on the same episodes).
-    ``sample``: draw each action from the policy (seeded by each batch's first episode) instead
-    of taking its most likely bins.
+    ``sample``: draw each action from the policy π = softmax(l_c + λ (l_c - l_u)) (section 4.2),
+    seeded by each batch's first episode; False takes its most likely bins instead.
 
     Returns the issue's keys: ``mean_success``, ``per_family``, ``episodes``,
     ``expert_mean_success`` (None without ``expert``), with ``guidance``, ``sample``, ``seed``,

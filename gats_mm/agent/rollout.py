@@ -5,7 +5,7 @@ The instruction must be one the world's grammar reads (:func:`gats_mm.world.lang
 parse_instruction`); the scene is drawn from ``seed`` around the blocks it names
 (:meth:`gats_mm.agent.env.TableEnv.reset` with ``options={"instruction": ...}``). The GIF shows
 every camera side by side, one frame per control step (5 Hz), from the first observation to the
-last.
+last. Actions are drawn from the guided policy, seeded by ``seed`` too (``--argmax``: its likeliest bins).
 """
 
 from __future__ import annotations
@@ -22,10 +22,14 @@ from gats_mm.agent.policy import Agent
 from gats_mm.vq import VQTokenizer
 
 
-def rollout(agent: Agent, vq: VQTokenizer, instruction: str, guidance: float = 0.5, seed: int = 0) -> dict:
+def rollout(
+    agent: Agent, vq: VQTokenizer, instruction: str, guidance: float = 0.5, seed: int = 0, sample: bool = True
+) -> dict:
     """Run one episode: {"frames": [uint8 [H, W * cameras, 3]] (first observation included),
-    "success", "steps", "instruction", "family"}."""
+    "success", "steps", "instruction", "family"}. ``sample``: draw each action from the policy
+    (seeded by ``seed``), else take its most likely bins."""
     device = next(agent.parameters()).device
+    generator = torch.Generator(device).manual_seed(seed) if sample else None
     env = TableEnv(cameras=agent.cameras, split=EVAL_SPLIT)
     try:
         obs, info = env.reset(seed=seed, options={"instruction": instruction})
@@ -34,7 +38,7 @@ def rollout(agent: Agent, vq: VQTokenizer, instruction: str, guidance: float = 0
         frames = [np.concatenate([obs[c] for c in agent.cameras], axis=1)]
         while True:
             frames_now = {c: frame_codes(vq, [obs[c]], device) for c in agent.cameras}
-            bins = policy.act(frames_now, proprioception([info["effector"]], device))
+            bins = policy.act(frames_now, proprioception([info["effector"]], device), generator)
             obs, _, terminated, truncated, info = env.step_bins(bins[0].cpu().numpy())
             frames.append(np.concatenate([obs[c] for c in agent.cameras], axis=1))
             if terminated or truncated:
@@ -59,13 +63,14 @@ def save_rollout(
     guidance: float = 0.5,
     seed: int = 0,
     scale: int = 4,
+    sample: bool = True,
 ) -> dict:
     """:func:`rollout`, written to ``out`` as a GIF (frames ``scale`` times larger, nearest
     neighbour), atomically: a failed run leaves no partial file. Returns the rollout without
     its frames."""
     if not 1 <= scale <= 16:
         raise ValueError(f"--scale must lie in 1..16, got {scale}")
-    result = rollout(agent, vq, instruction, guidance, seed)
+    result = rollout(agent, vq, instruction, guidance, seed, sample)
     images = [
         Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in result["frames"]
     ]
