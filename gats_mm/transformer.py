@@ -49,7 +49,7 @@ def rotary(positions: Tensor, head_width: int, base: float = 10000.0) -> tuple[T
 
 
 def apply_rotary(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate the two halves of x: [..., B, H, T, head_width] by the phases of :func:`rotary`."""
+    """Rotate the two halves of x: [B, H, T, head_width] by the phases of :func:`rotary`."""
     x1, x2 = x.float().chunk(2, dim=-1)
     return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).type_as(x)
 
@@ -81,8 +81,8 @@ class SelfAttention(nn.Module):
 
     def forward(self, x: Tensor, ctx: AttentionContext, past: KV | None = None) -> tuple[Tensor, KV]:
         """x: [B, T, D] -> ([B, T, D], (keys, values) [B, H, T_past + T, D / H])."""
-        qkv = rearrange(self.qkv(x), "b t (n h c) -> n b h t c", n=3, h=self.heads)
-        (q, k), v = apply_rotary(qkv[:2], ctx.cos, ctx.sin), qkv[2]  # queries and keys rotated in one go
+        q, k, v = rearrange(self.qkv(x), "b t (n h c) -> n b h t c", n=3, h=self.heads)
+        q, k = apply_rotary(q, ctx.cos, ctx.sin), apply_rotary(k, ctx.cos, ctx.sin)
         if past is not None:
             k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=ctx.allowed)
