@@ -48,8 +48,10 @@ def test_relabelled_states_carry_the_experts_actions(agent, tmp_path):
     (out / "codes-00001.npy").unlink()  # an interrupted call: the same call runs only the missing shard
     other = ["agent", "relabel", "--checkpoint", str(agent), "--episodes", "3", "--out", str(out), "--batch-size", "2"]
     assert main(other) == 2  # another request (the default step limit): refused
+    with pytest.raises(ValueError, match="other demonstrations"):  # the likeliest bins: another request too
+        relabel(agent, out, 3, seed=1, shard_size=2, max_steps=6, progress=False, sample=False)
     relabel(agent, out, 3, seed=1, shard_size=2, max_steps=6, progress=False)
-    again = Demos(out)
+    again = Demos(out)  # the sampled actions are seeded: the missing shard's states come again
     assert np.array_equal(again.codes, folder.codes) and np.array_equal(again.actions, folder.actions)
 
 

@@ -129,6 +129,7 @@ def add_agent_parser(commands) -> None:
     relabel.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
     relabel.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
     relabel.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    relabel.add_argument("--argmax", action="store_true", help="act on the likeliest bins (default: sample the policy)")
 
     evaluate = actions.add_parser("eval", help="success per task family on held-out episodes, with the expert's")
     evaluate.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
@@ -205,7 +206,7 @@ def run(args: argparse.Namespace) -> dict | None:
         from gats_mm.agent.dagger import relabel
 
         relabel(args.checkpoint, args.out, args.episodes, args.seed, args.guidance, args.batch_size, args.blocks,
-                args.vq)  # fmt: skip
+                args.vq, sample=not args.argmax)  # fmt: skip
         print(f"{args.episodes} relabelled episodes in {args.out}")
         return None
     from gats_mm.agent.policy import Agent

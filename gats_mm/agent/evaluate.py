@@ -40,6 +40,12 @@ def proprioception(effector: Sequence[tuple[float, float]], device: torch.device
     return torch.tensor(effector, dtype=torch.float32, device=device)
 
 
+def policy_generator(agent: Agent, seed: int, sample: bool = True) -> torch.Generator | None:
+    """What draws a batch's actions from the policy, seeded by ``seed``; None (the likeliest
+    bins) when not ``sample``."""
+    return torch.Generator(next(agent.parameters()).device).manual_seed(seed) if sample else None
+
+
 def run_agent(
     agent: Agent,
     vq: VQTokenizer,
@@ -141,9 +147,7 @@ def evaluate_agent(
             outcomes, baseline = [], []
             for first in range(0, episodes_per_family, len(envs)):
                 seeds = [held_out_seed(seed, i) for i in range(first, min(first + len(envs), episodes_per_family))]
-                generator = None
-                if sample:
-                    generator = torch.Generator(next(agent.parameters()).device).manual_seed(seeds[0])
+                generator = policy_generator(agent, seeds[0], sample)
                 batch = run_agent(agent, vq, envs[: len(seeds)], seeds, family, guidance, generator=generator)
                 outcomes += batch
                 if expert:

@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from gats_mm.agent.env import CONTROL_HZ, TableEnv
-from gats_mm.agent.evaluate import EVAL_SPLIT, frame_codes, proprioception
+from gats_mm.agent.evaluate import EVAL_SPLIT, frame_codes, policy_generator, proprioception
 from gats_mm.agent.policy import Agent
 from gats_mm.vq import VQTokenizer
 
@@ -29,7 +29,7 @@ def rollout(
     "success", "steps", "instruction", "family"}. ``sample``: draw each action from the policy
     (seeded by ``seed``), else take its most likely bins."""
     device = next(agent.parameters()).device
-    generator = torch.Generator(device).manual_seed(seed) if sample else None
+    generator = policy_generator(agent, seed, sample)
     env = TableEnv(cameras=agent.cameras, split=EVAL_SPLIT)
     try:
         obs, info = env.reset(seed=seed, options={"instruction": instruction})
