@@ -21,15 +21,17 @@ Readings of the paper that it does not spell out (DESIGN.md section 2):
   from every gather of that sample; its own tokens are then outside their windows and unaltered.
 
 Cost. A layer never builds a T x T matrix: windows are found by binary search over each stream's
-steps and gathered, O(T * sum N_m * d). Keys and values of a gathered token depend on its recency
-rank through the layer norm, LN(p(x) + e_j); we expand that layer norm exactly (mean, variance and
-the cross term p(x) . e_j) so the key/value projection runs once per token, not once per
-(query, slot) pair. Queries of one step share one gathered set (a whole image, a whole frame):
-its keys and values are built once and the step's queries attend to them together. A source no
-longer than its window (a caption) is not built per query at all: scores against its tokens and
-against the recency slots are taken apart and combined per slot (:class:`Window`). In a streaming
-session a stream that gets no new tokens keeps its built window (:meth:`Memory.whole`): a caption's
-tokens reuse the image's. Only queries inside their own window finish the block.
+steps and gathered, O(T * sum N_m * d); one step of queries over its own stream without padding
+(a frame's codes, a decoded token) takes that stream's newest tokens by slicing, no search. Keys
+and values of a gathered token depend on its recency rank through the layer norm, LN(p(x) +
+e_j); we expand that layer norm exactly (mean, variance and the cross term p(x) . e_j) so the
+key/value projection runs once per token, not once per (query, slot) pair. Queries of one step
+share one gathered set (a whole image, a whole frame): its keys and values are built once and
+the step's queries attend to them together. A source no longer than its window (a caption) is
+not built per query at all: scores against its tokens and against the recency slots are taken
+apart and combined per slot (:class:`Window`). In a streaming session a stream that gets no new
+tokens keeps its built window (:meth:`Memory.whole`): a caption's tokens reuse the image's. Only
+queries inside their own window finish the block.
 :mod:`gats_mm.reference` computes the same layer the direct, quadratic way.
 """
 
@@ -364,16 +366,16 @@ class GATSLayer(nn.Module):
         ok = torch.cat([w.ok.expand(b, u, -1) for w in windows], dim=2)  # [B, U, N]
         ok = ok | ~ok.any(-1, keepdim=True)  # a unit with no keys holds only padding: keep it finite
         if all(w.kv is not None and w.kv.shape[1] == u for w in windows):
-            k, v = rearrange(
-                torch.cat([w.kv for w in windows], dim=2), "b u n (two h c) -> two b u h n c", two=2, h=self.heads
-            )
+            # views, not einops: a decoded token runs this once per layer, where its parsing shows
+            kv = torch.cat([w.kv for w in windows], dim=2) if len(windows) > 1 else windows[0].kv  # [B, U, N, 2d]
+            k, v = kv.flatten(0, 1).unflatten(-1, (2, self.heads, -1)).permute(2, 0, 3, 1, 4)  # [B U, H, N, c]
             out = attention(
-                rearrange(q, "b u l (h c) -> (b u) h l c", h=self.heads),
-                k.flatten(0, 1),
-                v.flatten(0, 1),
-                rearrange(ok, "b u n -> (b u) 1 1 n"),
+                q.flatten(0, 1).unflatten(-1, (self.heads, -1)).transpose(1, 2),  # [B U, H, L, c]
+                k,
+                v,
+                None if bool(ok.all()) else ok.flatten(0, 1)[:, None, None],  # unmasked runs faster
             )
-            return rearrange(out, "(b u) h l c -> b u l (h c)", b=b)
+            return out.transpose(1, 2).flatten(2).unflatten(0, (b, u))
         q = rearrange(q, "b u l (h c) -> b h u l c", h=self.heads) * (self.width // self.heads) ** -0.5
         scores = torch.cat([w.scores(q) for w in windows], dim=-1)
         weights = scores.masked_fill(~rearrange(ok, "b u n -> b 1 u 1 n"), float("-inf")).softmax(-1)
@@ -400,9 +402,15 @@ class GATSLayer(nn.Module):
         source whose window is the same for every unit is built once for all of them, and one
         that no unit can see is left out.
         """
-        b = x.shape[0]
+        b, t = x.shape[:2]
         unit, place, unit_steps, length = query_units(query.steps)
-        own = window_ends(sources[name].steps, sources[name].valid, query.steps)  # of each query in its stream
+        units, n_self = unit_steps.shape[1], self.modalities[name].context
+        # One step of queries over a stream with no padding or dropped rows (a caption token, a
+        # frame): every query's window is the stream's last n_self tokens, and its recency rank is
+        # the number of newer tokens of its step; no search needed.
+        whole_own = units == 1 and bool(sources[name].valid.all())
+        if not whole_own:
+            own = window_ends(sources[name].steps, sources[name].valid, query.steps)  # of each query in its stream
         windows = []
         for m, src in sources.items():
             n = self.modalities[m].context
@@ -411,7 +419,10 @@ class GATSLayer(nn.Module):
                 if bool(window.ok.any()):
                     windows.append(window)
                 continue
-            if m == name and unit_steps.shape[1] == 1:  # one step of queries: the unit's window is theirs
+            if m == name and whole_own:
+                windows.append(Window.newest(src, n, self.heads))
+                continue
+            if m == name and units == 1:  # one step of queries: the unit's window is theirs
                 idx, ok = window_slots(own[0][:, :1], own[1], n)
             else:
                 idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
@@ -424,18 +435,21 @@ class GATSLayer(nn.Module):
             return x  # nothing gatherable: every query is padding
 
         # Is each query inside its own window, and at which recency rank?
-        src = sources[name]
-        n_self = self.modalities[name].context
-        rank = torch.cumsum(src.valid.long(), dim=1)[:, -x.shape[1] :] - 1  # of each new token among valid ones
-        recency = own[0] - 1 - rank
+        if whole_own:
+            recency = torch.arange(t - 1, -1, -1, device=x.device).expand(b, t)
+        else:
+            rank = torch.cumsum(sources[name].valid.long(), dim=1)[:, -t:] - 1  # of each new token among valid ones
+            recency = own[0] - 1 - rank
         selected = query.valid & (recency < n_self)
 
         h = u + F.embedding(recency.clamp(0, n_self - 1), self.recency[name])  # its backward: ~6x an index's
         q = self.query(self.ln1(h))
-        units = unit_steps.shape[1]
-        order = torch.arange(x.shape[1], device=x.device)
-        if units * length == x.shape[1] and bool((unit * length + place == order).all()):
-            # the units tile the stream in order (one step of queries, or one query per step): a view
+        # Do the units tile the stream in order (one step of queries, or one query per step)? One unit
+        # of all queries always does.
+        tiled = (units == 1 and length == t) or (
+            units * length == t and bool((unit * length + place == torch.arange(t, device=x.device)).all())
+        )
+        if tiled:  # a view
             attended = self._attend(q.view(b, units, length, -1), windows).flatten(1, 2)
         else:
             rows = torch.arange(b, device=x.device)[:, None].expand_as(unit)
@@ -486,6 +500,17 @@ class Window:
             return cls(ok, heads, src=src, idx=idx, scale=scale)
         kv = src.kv.flatten(0, 1).index_select(0, token.flatten()).view(*idx.shape, -1)
         return cls(ok, heads, kv=scale[..., None] * (kv + src.slot))
+
+    @classmethod
+    def newest(cls, src: Memory, n: int, heads: int) -> Window:
+        """The window of a query at or after every token of ``src``, a source with no invalid
+        token: its last min(S, n) tokens, slot j holding token S - 1 - j; built [B, 1, min(S, n), 2d]
+        by slicing, no search or gather (the slots a longer window would add hold no token)."""
+        m = min(src.steps.shape[1], n)
+        tokens = src.kv[:, -m:].flip(1)  # [B, m, 2d], the newest first
+        scale = src.inv_std[:, -m:].flip(1).diagonal(dim1=1, dim2=2)  # [B, m]: token S - 1 - j at slot j
+        kv = scale[..., None] * (tokens + src.slot[:m])
+        return cls(kv.new_ones(kv.shape[0], 1, m, dtype=torch.bool), heads, kv=kv[:, None])
 
     def scores(self, q: Tensor) -> Tensor:
         """q [B, H, U, L, c] (scaled) -> scores [B, H, U, L, n]."""

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from einops import rearrange
 from torch import Tensor, nn
 
 from gats_mm.checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
@@ -31,8 +30,9 @@ KV = tuple[Tensor, Tensor]
 class AttentionContext:
     """Everything a block needs to attend: rotary phases of the queries and which keys they see.
 
-    cos, sin: [B, 1, T_q, head_width / 2]; allowed: [B, 1, T_q, T_k] bool, or None when every
-    query sees every key (attention then runs unmasked, which is faster).
+    cos, sin: [B, 1, T_q, head_width], laid out as :func:`apply_rotary` reads them; allowed:
+    [B, 1, T_q, T_k] bool, or None when every query sees every key (attention then runs
+    unmasked, which is faster).
     """
 
     cos: Tensor
@@ -41,17 +41,22 @@ class AttentionContext:
 
 
 def rotary(positions: Tensor, head_width: int, base: float = 10000.0) -> tuple[Tensor, Tensor]:
-    """Rotary phases for integer positions [B, T]: cos, sin of shape [B, 1, T, head_width / 2]."""
+    """Rotary phases for integer positions [B, T]: cos [B, 1, T, head_width], the half-width
+    phases' cosines twice, and sin, their sines negated then as they are (see :func:`apply_rotary`)."""
     half = head_width // 2
     inv_freq = base ** (-torch.arange(half, device=positions.device, dtype=torch.float32) / half)
     angles = positions.float()[:, None, :, None] * inv_freq
-    return angles.cos(), angles.sin()
+    cos, sin = angles.cos(), angles.sin()
+    return torch.cat([cos, cos], dim=-1), torch.cat([-sin, sin], dim=-1)
 
 
 def apply_rotary(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate the two halves of x: [B, H, T, head_width] by the phases of :func:`rotary`."""
-    x1, x2 = x.float().chunk(2, dim=-1)
-    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).type_as(x)
+    """Rotate the two halves (x1, x2) of x: [B, H, T, head_width] by the phases of :func:`rotary`:
+    (x1 cos - x2 sin, x2 cos + x1 sin), as x * cos + (x2, x1) * (-sin, sin) in four operations
+    (a decoded token runs this twice per block)."""
+    if x.dtype != torch.float32:
+        return apply_rotary(x.float(), cos, sin).type_as(x)
+    return x * cos + x.roll(x.shape[-1] // 2, dims=-1) * sin
 
 
 def block_causal(queries: StreamLayout, keys: StreamLayout, context: int | None) -> Tensor:
@@ -81,12 +86,12 @@ class SelfAttention(nn.Module):
 
     def forward(self, x: Tensor, ctx: AttentionContext, past: KV | None = None) -> tuple[Tensor, KV]:
         """x: [B, T, D] -> ([B, T, D], (keys, values) [B, H, T_past + T, D / H])."""
-        q, k, v = rearrange(self.qkv(x), "b t (n h c) -> n b h t c", n=3, h=self.heads)
+        q, k, v = self.qkv(x).unflatten(-1, (3, self.heads, -1)).permute(2, 0, 3, 1, 4)  # [B, H, T, c] each
         q, k = apply_rotary(q, ctx.cos, ctx.sin), apply_rotary(k, ctx.cos, ctx.sin)
         if past is not None:
             k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=ctx.allowed)
-        return self.out(rearrange(y, "b h t c -> b t (h c)")), (k, v)
+        return self.out(y.transpose(1, 2).flatten(2)), (k, v)
 
 
 class Block(nn.Module):

@@ -127,6 +127,21 @@ def test_shared_and_unseen_windows_match_dense_reference(image_first, text_conte
         assert (fast[n] - dense[n]).abs().max() <= 1e-5, n
 
 
+@pytest.mark.parametrize("length", [3, 6, 9])
+def test_one_step_of_unpadded_queries_matches_dense_reference(length):
+    """A frame's codes (one step, no padding) take the window of their stream's newest tokens
+    without a search (:meth:`gats_mm.gats.Window.newest`): shorter than, as long as and longer
+    than the window of 6, after another stream's tokens."""
+    g = torch.Generator().manual_seed(length)
+    layer = GATSLayer([Modality("text", 12, 4), Modality("image", 8, 6)], 16, 4, 32)
+    randomize_scatter(layer)
+    steps = {"text": torch.arange(4), "image": torch.full((length,), 4)}
+    xs = {"text": torch.randn(2, 4, 12, generator=g), "image": torch.randn(2, length, 8, generator=g)}
+    fast, dense = layer(xs, steps), dense_gats_layer(layer, xs, steps)
+    for n in xs:
+        assert (fast[n] - dense[n]).abs().max() <= 1e-5, n
+
+
 def test_query_outside_its_own_window_is_unaltered():
     # Five tokens of b share one step but b's window holds 2: the first three are not in G.
     layer = GATSLayer([Modality("a", 8, 2), Modality("b", 8, 2)], 8, 2, 16)
