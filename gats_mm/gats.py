@@ -155,11 +155,15 @@ class Memory:
 
     def whole(self, n: int, heads: int) -> Window:
         """The window of a query whose step is at or after :meth:`newest`: the last ``n`` valid
-        tokens, the same for every such query. Built once per memory, so a streaming session builds
-        a stream's window again only when the stream gets new tokens (a caption decoded against an
-        image, an agent's steps against its instruction)."""
+        tokens, the same for every such query; sliced when every token is valid (:meth:`Window.newest`),
+        else found and gathered. Built once per memory, so a streaming session builds a stream's
+        window again only when the stream gets new tokens (a caption decoded against an image, an
+        agent's steps against its instruction)."""
         if (n, heads) not in self.built:
-            self.built[n, heads] = Window.of(self, *gather_windows(self.steps, self.valid, self.newest(), n), heads)
+            if bool(self.valid.all()):
+                self.built[n, heads] = Window.newest(self, n, heads)
+            else:
+                self.built[n, heads] = Window.of(self, *gather_windows(self.steps, self.valid, self.newest(), n), heads)
         return self.built[n, heads]
 
 
@@ -405,27 +409,17 @@ class GATSLayer(nn.Module):
         b, t = x.shape[:2]
         unit, place, unit_steps, length = query_units(query.steps)
         units, n_self = unit_steps.shape[1], self.modalities[name].context
-        # One step of queries over a stream with no padding or dropped rows (a caption token, a
-        # frame): every query's window is the stream's last n_self tokens, and its recency rank is
-        # the number of newer tokens of its step; no search needed.
-        whole_own = units == 1 and bool(sources[name].valid.all())
-        if not whole_own:
-            own = window_ends(sources[name].steps, sources[name].valid, query.steps)  # of each query in its stream
         windows = []
         for m, src in sources.items():
             n = self.modalities[m].context
-            if m in kept and bool((unit_steps >= src.newest()).all()):
-                window = src.whole(n, self.heads)  # every unit sees all of a source this call left alone
+            # Every unit sees all of the source (Memory.whole): one step of queries sees all of its
+            # own stream so far, and any unit at or after a source this call left alone sees it all.
+            if (m == name and units == 1) or (m in kept and bool((unit_steps >= src.newest()).all())):
+                window = src.whole(n, self.heads)
                 if bool(window.ok.any()):
                     windows.append(window)
                 continue
-            if m == name and whole_own:
-                windows.append(Window.newest(src, n, self.heads))
-                continue
-            if m == name and units == 1:  # one step of queries: the unit's window is theirs
-                idx, ok = window_slots(own[0][:, :1], own[1], n)
-            else:
-                idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
+            idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
             if not bool(ok.any()):
                 continue  # no query of this call can see the source (e.g. text before the image)
             if idx.shape[1] > 1 and bool((idx == idx[:, :1]).all() and (ok == ok[:, :1]).all()):
@@ -434,12 +428,15 @@ class GATSLayer(nn.Module):
         if not windows:
             return x  # nothing gatherable: every query is padding
 
-        # Is each query inside its own window, and at which recency rank?
-        if whole_own:
+        # Is each query inside its own window, and at which recency rank? One step of queries over
+        # a stream with no padding or dropped rows (a caption token, a frame): the number of newer
+        # tokens of its step, no search needed.
+        if units == 1 and bool(sources[name].valid.all()):
             recency = torch.arange(t - 1, -1, -1, device=x.device).expand(b, t)
         else:
+            own = window_ends(sources[name].steps, sources[name].valid, query.steps)[0]  # of each query in its stream
             rank = torch.cumsum(sources[name].valid.long(), dim=1)[:, -t:] - 1  # of each new token among valid ones
-            recency = own[0] - 1 - rank
+            recency = own - 1 - rank
         selected = query.valid & (recency < n_self)
 
         h = u + F.embedding(recency.clamp(0, n_self - 1), self.recency[name])  # its backward: ~6x an index's
