@@ -10,7 +10,10 @@ probes (softmax regression on standardised features) are fit on the blocks of th
 the images and scored on the rest: on the nine patches' mean (what one attention read that
 spreads its weight over the block can average), on the centre patch, and on the nine
 concatenated; and, for reference, on the nine VQ codes one-hot. Prints held-out shape accuracy
-per feature (chance: 1 / 6).
+per feature (chance: 1 / 6). The same probes are then scored on the blocks of the six held-out
+colour x shape combinations in ``--test-images`` test-split renders (``world.splits``): no
+training image holds one, so a probe reads them only if the features hold the shape apart from
+the colour.
 """
 
 from __future__ import annotations
@@ -22,9 +25,14 @@ import torch
 import torch.nn.functional as F
 from recency_probe import frame_features
 
+from gats_mm.captioning import encode_images
+from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.text_image import image_codes
 from gats_mm.vit import CODEBOOK, ViT
+from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import SHAPES
+from gats_mm.world.scene import render
+from gats_mm.world.splits import HELDOUT_COMBOS, split_scene
 
 
 def block_patches(scenes: list, grid: int) -> np.ndarray:
@@ -68,6 +76,8 @@ def main() -> None:
     parser.add_argument("--vit", default="checkpoints/tiny/vit", help="the ViT whose vision model is probed")
     parser.add_argument("--images", type=int, default=6000)
     parser.add_argument("--steps", type=int, default=800, help="optimiser steps of each probe")
+    parser.add_argument("--test-images", type=int, default=1000, help="test renders for the held-out combinations")
+    parser.add_argument("--vq", default=str(DEFAULT_VQ), help="the VQ tokenizer that encodes the test renders")
     args = parser.parse_args()
     torch.manual_seed(0)
     codes, scenes = image_codes(args.data)
@@ -77,23 +87,43 @@ def main() -> None:
     blocks = block_patches(scenes, grid)
     fit = blocks[:, 0] < len(scenes) * 5 // 6
     labels = torch.from_numpy(blocks[:, 3])
+    vq = VQTokenizer.from_pretrained(args.vq)
+    test_scenes = [split_scene("test", 0, i, max_blocks=2) for i in range(args.test_images)]
+    test_codes = encode_images(vq, np.stack([render(scene, vq.config.image_size) for scene in test_scenes]), "cpu")
+    test_blocks = block_patches(test_scenes, grid)
+    heldout = torch.tensor([(b.color, b.shape) in HELDOUT_COMBOS for scene in test_scenes for b in scene.blocks])
+    test_labels = torch.from_numpy(test_blocks[:, 3])[heldout]
     print(f"{fit.sum()} blocks to fit the probes on, {(~fit).sum()} held out; {len(SHAPES)} shapes (chance 0.17)")
+    print(f"{int(heldout.sum())} blocks of held-out combinations in {args.test_images} test renders")
     print()
-    print("| features | mean of the 3 x 3 | centre patch | 3 x 3 concatenated |")
-    print("|---|---:|---:|---:|")
+    print("| features | mean of the 3 x 3 | centre patch | 3 x 3 concatenated | held-out combos: mean | concatenated |")
+    print("|---|---:|---:|---:|---:|---:|")
 
-    def row(name: str, patches: torch.Tensor, pooled: bool = True) -> None:
-        cells = [patches.mean(1), patches[:, 4]] if pooled else [None, None]
-        cells.append(patches.flatten(1))
-        scores = [
-            f"{probe(x[fit], labels[fit], x[~fit], labels[~fit], args.steps):.3f}" if x is not None else "-"
-            for x in cells
-        ]
-        print(f"| {name} | " + " | ".join(scores) + " |", flush=True)
+    def row(name: str, patches: torch.Tensor, test: torch.Tensor, pooled: bool = True) -> None:
+        """patches [n_blocks, 9, ...] of the training renders' blocks; test: the test renders'."""
 
-    row("VQ codes, one-hot", F.one_hot(neighbourhood(codes, blocks, grid), CODEBOOK).float(), pooled=False)
+        def score(pool, combos: bool = False) -> str:
+            x = pool(patches)
+            scored, expected = (pool(test[heldout]), test_labels) if combos else (x[~fit], labels[~fit])
+            return f"{probe(x[fit], labels[fit], scored, expected, args.steps):.3f}"
+
+        mean, centre, concatenated = (lambda p: p.mean(1)), (lambda p: p[:, 4]), (lambda p: p.flatten(1))
+        if pooled:
+            cells = [score(mean), score(centre), score(concatenated), score(mean, True), score(concatenated, True)]
+        else:
+            cells = ["-", "-", score(concatenated), "-", score(concatenated, True)]
+        print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+
+    def one_hot(c: torch.Tensor, at: np.ndarray) -> torch.Tensor:
+        return F.one_hot(neighbourhood(c, at, grid), CODEBOOK).float()
+
+    row("VQ codes, one-hot", one_hot(codes, blocks), one_hot(test_codes, test_blocks), pooled=False)
     for depth in range(vision.depth + 1):
-        row(f"vision model after {depth} blocks", neighbourhood(frame_features(vision, codes, depth), blocks, grid))
+        row(
+            f"vision model after {depth} blocks",
+            neighbourhood(frame_features(vision, codes, depth), blocks, grid),
+            neighbourhood(frame_features(vision, test_codes, depth), test_blocks, grid),
+        )
 
 
 if __name__ == "__main__":

@@ -11,7 +11,14 @@ from gats_mm.bimodal import Bimodal, load_model, swap
 from gats_mm.captioning import caption_images, lm_alone, prompt_ids
 from gats_mm.checkpoint import CheckpointError
 from gats_mm.cli import DEFAULT_LM, main
-from gats_mm.evaluate.caption import attribute_f1, exact_rate, read, shape_word_at, teacher_forced_shape
+from gats_mm.evaluate.caption import (
+    attribute_f1,
+    exact_rate,
+    read,
+    shape_hits,
+    shape_word_at,
+    teacher_forced_shape,
+)
 from gats_mm.language_model import next_token_loss
 from gats_mm.maskgit import mask_tokens, maskgit_loss
 from gats_mm.text import tokenize
@@ -20,7 +27,7 @@ from gats_mm.vit import CODEBOOK, MASK_CODE, ViT
 from gats_mm.vq import VQTokenizer
 from gats_mm.world.dataset import build
 from gats_mm.world.description import Block, Scene
-from gats_mm.world.splits import split_scene
+from gats_mm.world.splits import has_heldout, split_scene
 
 CAPTIONS = ["An image of a red cube in the center.", "An image of a blue moon at the top left and a green star."]
 
@@ -188,6 +195,8 @@ def test_teacher_forced_shape_reads_the_shape_word_position():
     assert teacher_forced_shape(Scorer(oracle=True), codes, scenes, seed=0) == 1.0
     no_star = [s for s in scenes if all(b.shape != "star" for b in s.blocks)]
     assert no_star and teacher_forced_shape(Scorer(oracle=False), codes[: len(no_star)], no_star, seed=0) == 0.0
+    hits = shape_hits(Scorer(oracle=False), codes, scenes, seed=0)  # block by block, in the scenes' order
+    assert hits == [[b.shape == "star" for b in s.blocks] for s in scenes] and any(map(any, hits))
 
 
 def test_cli_captions_files_and_refuses_a_vit(tmp_path, capsys):
@@ -220,5 +229,9 @@ def test_caption_and_cycle_evaluations_report_their_keys(vq):
     assert keys <= set(result) and result["n"] == 4
     assert 0.0 <= result["attribute_f1"] <= 1.0 and result["lm_alone_caption"].startswith("An image of")
     assert 0.0 <= result["teacher_forced_shape"] <= 1.0
+    trained, heldout = result["by_combination"]["trained"], result["by_combination"]["heldout"]
+    assert trained["n"] + heldout["n"] == 4 and heldout["n"] == sum(
+        has_heldout(split_scene("test", 0, i, max_blocks=2)) for i in range(4)
+    )
     cycle = evaluate_cycle(model, vq, n=2, iterations=2)
     assert 0.0 <= cycle["cycle_exact"] <= 1.0 and cycle["n"] == 2

@@ -2,12 +2,16 @@
 (``gats-mm eval cycle``).
 
 Held-out renders: scenes ``split_scene("test", seed, i, max_blocks=2)`` (one or two blocks;
-about half hold a colour x shape combination never trained on), rendered by the simulator. A
+more than half hold a colour x shape combination never trained on: 308 of the first 500 at seed
+0), rendered by the simulator. A
 caption is *exact* when it parses (``world.language.parse``) to the scene's summary: the same
 blocks with the same colours, shapes and cells. Attribute F1: for colour, shape and cell, the F1
 of the multiset of values the caption states against the scene's (an unparsable caption states
 none), pooled over all images; ``attribute_f1`` is their mean. The frozen LM alone decodes the
 same prompt without any image: one caption for every scene, the chance level.
+``by_combination`` reports the exact rates again on the renders with only trained combinations
+(``trained``) and on those holding a held-out one (``heldout``), and the teacher-forced shape
+accuracy on the blocks of each kind: the held-out combinations test composition, not reading.
 
 With ``--data`` (a folder from ``gats-mm data import``) the images are the folder's held-out
 part and a caption is exact when it equals the imported caption after the tokenizer's
@@ -34,7 +38,7 @@ from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.language import SHAPE_WORDS, ParseError, article, caption, parse
 from gats_mm.world.scene import render
-from gats_mm.world.splits import has_heldout, split_scene
+from gats_mm.world.splits import HELDOUT_COMBOS, has_heldout, split_scene
 
 ATTRIBUTES = ("color", "shape", "cell")
 
@@ -81,10 +85,17 @@ def shape_word_at(text: str, block: Block) -> int:
     return starts[0]
 
 
-@torch.inference_mode()
 def teacher_forced_shape(model: Bimodal, codes: torch.Tensor, scenes: list[Scene], seed: int) -> float:
     """Teacher-forced shape accuracy (module docstring); codes [len(scenes), N]. Each shape word
     must be one token of the model's tokenizer (ours: the grammar's words are in its vocabulary)."""
+    hits = [hit for row in shape_hits(model, codes, scenes, seed) for hit in row]
+    return sum(hits) / len(hits)
+
+
+@torch.inference_mode()
+def shape_hits(model: Bimodal, codes: torch.Tensor, scenes: list[Scene], seed: int) -> list[list[bool]]:
+    """Per scene, per block: is the block's true shape the likeliest of the six at its shape
+    word, teacher-forced (see :func:`teacher_forced_shape`)?"""
     rng = np.random.default_rng([seed, 2])
     references = [caption(scene, rng) for scene in scenes]
 
@@ -102,14 +113,14 @@ def teacher_forced_shape(model: Bimodal, codes: torch.Tensor, scenes: list[Scene
     for start in range(0, len(scenes), 100):
         text, mask = (t.to(codes.device) for t in model.tokenize(references[start : start + 100]))
         logp += model.caption_logits(codes[start : start + 100], text, mask).log_softmax(-1).unbind()
-    right = total = 0
+    hits = []
     for scene, text, scores in zip(scenes, references, logp, strict=True):
         cuts = [text[: shape_word_at(text, block)] for block in scene.blocks]
+        hits.append([])
         for block, at in zip(scene.blocks, lengths(cuts), strict=True):  # logits at at - 1 predict the word
             chance = {shape: torch.logsumexp(scores[at - 1, ids], 0) for shape, ids in tokens.items()}
-            right += max(chance, key=chance.get) == block.shape
-            total += 1
-    return right / total
+            hits[-1].append(max(chance, key=chance.get) == block.shape)
+    return hits
 
 
 def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 0) -> dict:
@@ -122,18 +133,33 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
     stated = [read(c.text) for c in caption_codes(model, codes)]
     alone = lm_alone(model)
     f1 = attribute_f1(scenes, stated)
+    hits = shape_hits(model, codes, scenes, seed)
 
     def subset(keep) -> float | None:
         chosen = [(s, c) for s, c in zip(scenes, stated, strict=True) if keep(s)]
         return exact_rate([s for s, _ in chosen], [c for _, c in chosen]) if chosen else None
+
+    def shape(heldout: bool) -> float | None:  # over the blocks of one kind of combination
+        chosen = [h for scene, row in zip(scenes, hits, strict=True) for b, h in zip(scene.blocks, row, strict=True)
+                  if ((b.color, b.shape) in HELDOUT_COMBOS) == heldout]  # fmt: skip
+        return sum(chosen) / len(chosen) if chosen else None
+
+    def part(heldout: bool) -> dict:
+        return {
+            "one_block_exact": subset(lambda s: len(s.blocks) == 1 and has_heldout(s) == heldout),
+            "two_block_exact": subset(lambda s: len(s.blocks) == 2 and has_heldout(s) == heldout),
+            "teacher_forced_shape": shape(heldout),
+            "n": sum(has_heldout(s) == heldout for s in scenes),
+        }
 
     return {
         "one_block_exact": subset(lambda s: len(s.blocks) == 1),
         "two_block_exact": subset(lambda s: len(s.blocks) == 2),
         "attribute_f1": sum(f1.values()) / len(f1),
         "per_attribute_f1": f1,
-        "teacher_forced_shape": teacher_forced_shape(model, codes, scenes, seed),
+        "teacher_forced_shape": sum(h for row in hits for h in row) / sum(len(row) for row in hits),
         "heldout_combo_exact": subset(has_heldout),
+        "by_combination": {"trained": part(False), "heldout": part(True)},
         "lm_alone_exact": exact_rate(scenes, [read(alone)] * n),
         "lm_alone_caption": alone,
         "parsed": sum(s is not None for s in stated) / n,
