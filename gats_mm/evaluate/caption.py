@@ -139,9 +139,9 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
         chosen = [(s, c) for s, c in zip(scenes, stated, strict=True) if keep(s)]
         return exact_rate([s for s, _ in chosen], [c for _, c in chosen]) if chosen else None
 
-    def shape(heldout: bool) -> float | None:  # over the blocks of one kind of combination
+    def shape(heldout: bool | None = None) -> float | None:  # over all blocks, or those of one kind of combination
         chosen = [h for scene, row in zip(scenes, hits, strict=True) for b, h in zip(scene.blocks, row, strict=True)
-                  if ((b.color, b.shape) in HELDOUT_COMBOS) == heldout]  # fmt: skip
+                  if heldout is None or ((b.color, b.shape) in HELDOUT_COMBOS) == heldout]  # fmt: skip
         return sum(chosen) / len(chosen) if chosen else None
 
     def part(heldout: bool) -> dict:
@@ -157,7 +157,7 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
         "two_block_exact": subset(lambda s: len(s.blocks) == 2),
         "attribute_f1": sum(f1.values()) / len(f1),
         "per_attribute_f1": f1,
-        "teacher_forced_shape": sum(h for row in hits for h in row) / sum(len(row) for row in hits),
+        "teacher_forced_shape": shape(),
         "heldout_combo_exact": subset(has_heldout),
         "by_combination": {"trained": part(False), "heldout": part(True)},
         "lm_alone_exact": exact_rate(scenes, [read(alone)] * n),
