@@ -32,7 +32,7 @@ from gats_mm.vit import CODEBOOK, ViT
 from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import SHAPES
 from gats_mm.world.scene import render
-from gats_mm.world.splits import HELDOUT_COMBOS, split_scene
+from gats_mm.world.splits import is_heldout, split_scene
 
 
 def block_patches(scenes: list, grid: int) -> np.ndarray:
@@ -91,7 +91,7 @@ def main() -> None:
     test_scenes = [split_scene("test", 0, i, max_blocks=2) for i in range(args.test_images)]
     test_codes = encode_images(vq, np.stack([render(scene, vq.config.image_size) for scene in test_scenes]), "cpu")
     test_blocks = block_patches(test_scenes, grid)
-    heldout = torch.tensor([(b.color, b.shape) in HELDOUT_COMBOS for scene in test_scenes for b in scene.blocks])
+    heldout = torch.tensor([is_heldout(b) for scene in test_scenes for b in scene.blocks])
     test_labels = torch.from_numpy(test_blocks[:, 3])[heldout]
     print(f"{fit.sum()} blocks to fit the probes on, {(~fit).sum()} held out; {len(SHAPES)} shapes (chance 0.17)")
     print(f"{int(heldout.sum())} blocks of held-out combinations in {args.test_images} test renders")

@@ -38,7 +38,7 @@ from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.language import SHAPE_WORDS, ParseError, article, caption, parse
 from gats_mm.world.scene import render
-from gats_mm.world.splits import HELDOUT_COMBOS, has_heldout, split_scene
+from gats_mm.world.splits import has_heldout, is_heldout, split_scene
 
 ATTRIBUTES = ("color", "shape", "cell")
 
@@ -141,7 +141,7 @@ def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 
 
     def shape(heldout: bool | None = None) -> float | None:  # over all blocks, or those of one kind of combination
         chosen = [h for scene, row in zip(scenes, hits, strict=True) for b, h in zip(scene.blocks, row, strict=True)
-                  if heldout is None or ((b.color, b.shape) in HELDOUT_COMBOS) == heldout]  # fmt: skip
+                  if heldout is None or is_heldout(b) == heldout]  # fmt: skip
         return sum(chosen) / len(chosen) if chosen else None
 
     def part(heldout: bool) -> dict:

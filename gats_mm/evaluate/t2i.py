@@ -41,7 +41,7 @@ from gats_mm.world.description import CELLS, COLORS, SHAPES, Scene
 from gats_mm.world.detector import detect
 from gats_mm.world.language import caption
 from gats_mm.world.scene import TABLE_RGB, render
-from gats_mm.world.splits import HELDOUT_COMBOS, split_scene
+from gats_mm.world.splits import has_heldout, split_scene
 
 
 def prompts(n: int, seed: int = 0) -> list[tuple[Scene, str]]:
@@ -77,7 +77,7 @@ def score(pairs: list[tuple[Scene, Scene]]) -> dict:
         blocks = sum(len(t.blocks) for t, _ in selected)
         return sum(shape_hits(t, f) for t, f in selected) / blocks if blocks else None
 
-    heldout = [(t, f) for t, f in pairs if any((b.color, b.shape) in HELDOUT_COMBOS for b in t.blocks)]
+    heldout = [(t, f) for t, f in pairs if has_heldout(t)]
     return {
         "one_block_color_cell": rate([p for p in pairs if len(p[0].blocks) == 1]),
         "two_block_color_cell": rate([p for p in pairs if len(p[0].blocks) == 2]),
@@ -208,7 +208,7 @@ def evaluate_t2i(
         "steps": iterations,
         "n": n,
         "one_block_prompts": sum(len(s.blocks) == 1 for s, _ in cases),
-        "heldout_combo_prompts": sum(any((b.color, b.shape) in HELDOUT_COMBOS for b in s.blocks) for s, _ in cases),
+        "heldout_combo_prompts": sum(has_heldout(s) for s, _ in cases),
         "seed": seed,
     }
     return results

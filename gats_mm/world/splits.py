@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gats_mm.world.description import COLORS, SHAPES, Scene, sample_scene
+from gats_mm.world.description import COLORS, SHAPES, Block, Scene, sample_scene
 
 HELDOUT_COMBOS = frozenset(
     {
@@ -56,5 +56,10 @@ def split_scene(split: str, seed: int, index: int, max_blocks: int = 4) -> Scene
     return sample_scene(rng, n_blocks, ALL_COMBOS)
 
 
+def is_heldout(block: Block) -> bool:
+    """Is the block's colour x shape combination one that training never sees?"""
+    return (block.color, block.shape) in HELDOUT_COMBOS
+
+
 def has_heldout(scene: Scene) -> bool:
-    return any((b.color, b.shape) in HELDOUT_COMBOS for b in scene.blocks)
+    return any(is_heldout(b) for b in scene.blocks)
