@@ -1,9 +1,9 @@
 """Caption decoding speed: our KV-cached Session, the same decoder re-run without a cache, and
 HuggingFace transformers' ``GPT2LMHeadModel.generate`` (section 5.1).
 
-Ours is a :class:`gats_mm.bimodal.Bimodal` with the shipped LM's and vision model's shapes and the
-default bimodal GATS (2 layers, width 128, 16 heads), all randomly initialised: cost does not
-depend on the weights. Per image it feeds the 256 VQ codes as one step, then [BOS] + "An image
+Ours is a :class:`gats_mm.bimodal.Bimodal` with the shipped bimodal model's shapes (its LM, vision
+model and GATS: depth, width, heads, MLP width), all randomly initialised: cost does not depend on
+the weights. Per image it feeds the 256 VQ codes as one step, then [BOS] + "An image
 of", then decodes greedily, running the GATS layers at every token. The reference is GPT-2 with
 the LM's width, depth, heads, MLP width and vocabulary, randomly initialised, ``use_cache=True``,
 greedy, given the same prompt tokens (and no image). Both decode exactly ``--tokens`` new tokens:
@@ -34,13 +34,14 @@ from gats_mm.vit import CODEBOOK, ViT, vit_gats
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def ours(lm_config: dict, vision_config: dict, device: str):
+def ours(lm_config: dict, vision_config: dict, gats_config: dict, device: str):
     """A randomly initialised bimodal model of the shipped shapes that never decodes [EOS]."""
     lm, vision = Transformer(**lm_config), Transformer(**vision_config)
     with torch.no_grad():
         lm.tokens.weight[EOS_ID] = 0
     vit = ViT(lm, vision, vit_gats(lm.width, vision.width))
-    return swap(vit).to(device).eval()
+    shape = {k: gats_config[k] for k in ("depth", "width", "heads", "mlp_width")}
+    return swap(vit, **shape).to(device).eval()
 
 
 def gpt2(lm_config: dict, device: str) -> GPT2LMHeadModel:
@@ -65,8 +66,9 @@ def main() -> None:
     torch.manual_seed(0)
     dev, n = args.device, args.tokens
     lm_config = {k: v for k, v in read_config(ROOT / "checkpoints" / "tiny" / "lm").items() if k != "kind"}
-    vision_config = read_config(ROOT / "checkpoints" / "tiny" / "vit")["vision"]
-    model, reference = ours(lm_config, vision_config, dev), gpt2(lm_config, dev)
+    shipped = read_config(ROOT / "checkpoints" / "tiny" / "bimodal")
+    vision_config, gats_config = shipped["vision"], shipped["gats"]
+    model, reference = ours(lm_config, vision_config, gats_config, dev), gpt2(lm_config, dev)
     prompt = prompt_ids(PROMPT)
 
     rows = []
@@ -100,7 +102,9 @@ def main() -> None:
 
     print(f"Caption decoding, {n} new tokens a caption, greedy, device {dev}, median of {args.repeats}.")
     print(f"LM {lm_config['width']} wide x {lm_config['depth']} blocks, vocabulary {lm_config['vocab_size']}; ours")
-    print("also runs a 256-code image step and 2 GATS layers (width 128) at every token")
+    g = gats_config
+    print(f"also runs a 256-code image step and {g['depth']} GATS layers (width {g['width']}, {g['heads']} heads)")
+    print("at every token")
     print()
     print("| batch | ours, cache tok/s | ours, no cache tok/s | GPT-2 tok/s | cache / no cache | ours / GPT-2 |")
     print("|---:|---:|---:|---:|---:|---:|")

@@ -107,7 +107,8 @@ def closed_loop(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=3000, help="demonstrations (a tenth held out)")
-    parser.add_argument("--steps", type=int, default=3000, help="Adam steps of 256 frames")
+    parser.add_argument("--steps", type=int, default=3000, help="Adam steps")
+    parser.add_argument("--batch-size", type=int, default=256, help="frames a step")
     parser.add_argument("--episodes-per-family", type=int, default=20, help="closed-loop held-out episodes")
     parser.add_argument("--blocks", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
@@ -132,12 +133,12 @@ def main() -> None:
     generator = torch.Generator().manual_seed(args.seed)
     print("\n| step | training loss | held-out loss | held-out exact action |\n|---:|---:|---:|---:|")
     for step in range(1, args.steps + 1):
-        rows = torch.randint(len(train_x), (256,), generator=generator)
+        rows = torch.randint(len(train_x), (args.batch_size,), generator=generator)
         loss = F.cross_entropy(policy(train_x[rows]).view(-1, BINS), train_y[rows].flatten())
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        if step % 500 == 0 or step == args.steps:
+        if step % max(500, args.steps // 8) == 0 or step == args.steps:
             with torch.no_grad():
                 logits = policy(held_x).view(-1, 2, BINS)
                 held_loss = F.cross_entropy(logits.flatten(0, 1), held_y.flatten()).item()
