@@ -159,3 +159,25 @@ def test_training_with_the_finder_lowers_its_loss_and_saves_it(demos, tmp_path):
     fresh.finder = None
     with pytest.raises(ValueError, match="no finder"):
         fresh(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
+
+
+def test_the_finder_reads_positions_in_its_own_bins_and_keeps_them_on_load(demos, tmp_path):
+    small = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}
+    out = tmp_path / "agent"
+    agent = train_agent(demos, out, steps=2, batch_size=4, window=1, context=1, val_episodes=1,
+                        log=tmp_path / "log.jsonl", progress=False, find_weight=1.0, find_goal=True,
+                        find_bins=33, **small)  # fmt: skip
+    assert agent.finder.bins == 33 and agent.bins == 9  # the action keeps its own bins
+    recorded = Demos(demos)
+    b = Episodes(recorded, recorded.episodes[:1], ("top",), 1, agent.tokenize).chunks(4)[0]
+    loaded = Agent.from_pretrained(out)
+    with torch.no_grad():
+        logits, found = loaded(*b[:2], b.frames, b.valid, effector=b.effector, find=True)
+    assert logits.shape[-1] == 9
+    assert found.located.shape[-1] == found.aimed.shape[-1] == 33
+    assert json.loads((out / "config.json").read_text())["find_bins"] == 33
+    with pytest.raises(ValueError, match="not --find-bins 17"):  # an init's finder keeps its bins
+        train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", progress=False,
+                    init=out, find_weight=1.0, find_bins=17)  # fmt: skip
+    with pytest.raises(ValueError, match="--find-bins shapes the finder"):
+        train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", find_bins=33)

@@ -78,6 +78,12 @@ def add_train_parser(train) -> None:
         help="the finder also finds the instruction's second block, the reference (needs --find-weight)",
     )
     stage.add_argument(
+        "--find-bins",
+        type=int,
+        default=None,
+        help="position bins per axis of the finder's read-outs (needs --find-weight; default: the action's 9)",
+    )
+    stage.add_argument(
         "--shares",
         type=float,
         nargs="+",
@@ -186,6 +192,7 @@ def run(args: argparse.Namespace) -> dict | None:
             find_weight=args.find_weight,
             find_goal=args.find_goal,
             find_reference=args.find_reference,
+            find_bins=args.find_bins,
             shares=args.shares,
         )
         print(f"agent saved in {args.out}; log in {args.log}")

@@ -110,6 +110,8 @@ class Finder(nn.Module):
 
     def __init__(self, vision_width: int, action_width: int, bins: int, goal: bool = False, reference: bool = False):
         super().__init__()
+        if bins < 2:
+            raise ValueError(f"the finder's position bins must be >= 2 per axis, got {bins}")
         self.patches = _patch_logits(vision_width)
         self.locate = nn.Linear(action_width, 2 * bins)
         self.aim: nn.Linear | None = None
@@ -119,6 +121,11 @@ class Finder(nn.Module):
             self.add_goal()
         if reference:
             self.add_reference()
+
+    @property
+    def bins(self) -> int:
+        """Position bins per axis of the read-outs."""
+        return self.locate.out_features // 2
 
     def add_goal(self) -> None:
         """Give the finder a fresh goal read-out (``aim``), shaped as ``locate``."""
@@ -132,7 +139,7 @@ class Finder(nn.Module):
     def forward(self, patches: Tensor, states: Tensor) -> Found:
         """patches [B, W, G^2, vision width]: the top camera's activations as the last GATS layer
         gathers them; states [B, W, action width]: the step's mean final action states."""
-        bins = self.locate.out_features // 2
+        bins = self.bins
         found = Found(self.patches(patches).squeeze(-1), self.locate(states).unflatten(-1, (2, bins)))
         if self.aim is not None:
             found = found._replace(aimed=self.aim(states).unflatten(-1, (2, bins)))

@@ -112,7 +112,8 @@ class Agent(ReadsText, nn.Module):
             layer gathers them and from the action stream (:class:`gats_mm.agent.find.Finder`,
             a training aid; acting never runs it). find_goal: the finder also reads where the
             named block is to go (``Finder(goal=True)``); find_reference: it also finds the
-            instruction's second block (``Finder(reference=True)``).
+            instruction's second block (``Finder(reference=True)``). find_bins: the position
+            bins per axis of the finder's read-outs (None: ``bins``, the action's).
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
         language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
             causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
@@ -136,6 +137,7 @@ class Agent(ReadsText, nn.Module):
         find: bool = False,
         find_goal: bool = False,
         find_reference: bool = False,
+        find_bins: int | None = None,
     ):
         super().__init__()
         self.language = check(language)
@@ -151,9 +153,10 @@ class Agent(ReadsText, nn.Module):
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
         if find and FIND_CAMERA not in self.cameras:
             raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
-        if (find_goal or find_reference) and not find:
-            raise ValueError("find_goal and find_reference are read-outs of the finder: build the agent with find=True")
-        self.finder = Finder(vision.width, actor.width, bins, find_goal, find_reference) if find else None
+        if (find_goal or find_reference or find_bins is not None) and not find:
+            raise ValueError("find_goal, find_reference and find_bins shape the finder: build the agent with find=True")
+        position_bins = bins if find_bins is None else find_bins
+        self.finder = Finder(vision.width, actor.width, position_bins, find_goal, find_reference) if find else None
         self.vit_path = Path(vit_path) if vit_path is not None else None
 
     @property
@@ -265,6 +268,7 @@ class Agent(ReadsText, nn.Module):
             "find": self.finder is not None,
             "find_goal": self.finder is not None and self.finder.aim is not None,
             "find_reference": self.finder is not None and self.finder.reference_patches is not None,
+            "find_bins": self.finder.bins if self.finder is not None else None,
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -294,6 +298,7 @@ class Agent(ReadsText, nn.Module):
             config.get("find", False),
             config.get("find_goal", False),
             config.get("find_reference", False),
+            config.get("find_bins"),
         )
         load_weights(_Trained(agent), directory)
         return agent.eval()

@@ -258,6 +258,7 @@ def build_agent(
     find: bool = False,
     find_goal: bool = False,
     find_reference: bool = False,
+    find_bins: int | None = None,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
@@ -265,7 +266,8 @@ def build_agent(
     (:func:`agent_gats` arguments ``gats``; the cameras' recency embeddings start at the vision
     model's patch grid unless ``gats`` says ``frame_grid=None``) from scratch; with ``find``, a
     finder of the named block (:mod:`gats_mm.agent.find`), reading its goal too with ``find_goal``
-    and the reference block with ``find_reference``."""
+    and the reference block with ``find_reference``, its position read-outs in ``find_bins`` bins
+    per axis (None: the action's)."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -290,6 +292,7 @@ def build_agent(
         find=find,
         find_goal=find_goal,
         find_reference=find_reference,
+        find_bins=find_bins,
     )
 
 
@@ -321,6 +324,7 @@ def train_agent(
     find_weight: float = 0.0,
     find_goal: bool = False,
     find_reference: bool = False,
+    find_bins: int | None = None,
     shares: Sequence[float] | None = None,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
@@ -335,13 +339,16 @@ def train_agent(
     ``language`` and ``proprioception`` (an ``init`` without a finder gets a fresh one when
     ``find_weight`` > 0); ``find_weight``: the weight of the finder's loss (module docstring);
     ``find_goal``: the finder also reads where the named block is to go; ``find_reference``: it
-    also finds the instruction's second block; ``log_every``: steps between validations."""
+    also finds the instruction's second block; ``find_bins``: the position bins per axis of the
+    finder's read-outs (None: the action's ``BINS``); ``log_every``: steps between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
         raise ValueError(f"--find-weight must be >= 0, got {find_weight}")
     if (find_goal or find_reference) and not find_weight:
         raise ValueError("--find-goal and --find-reference are read-outs of the finder: give it a --find-weight > 0")
+    if find_bins is not None and (not find_weight or find_bins < 2):
+        raise ValueError(f"--find-bins shapes the finder: give it a --find-weight > 0 and >= 2 bins, got {find_bins}")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
     folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
@@ -371,7 +378,7 @@ def train_agent(
     if init is None:
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
                             proprioception=proprioception, find=find, find_goal=find_goal,
-                            find_reference=find_reference)  # fmt: skip
+                            find_reference=find_reference, find_bins=find_bins)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
@@ -379,7 +386,10 @@ def train_agent(
         if agent.proprioception is not None and recorded.effector is None:
             raise ValueError(f"{init} reads the effector's position, which {demos} does not hold")
         if find and agent.finder is None:
-            agent.finder = Finder(agent.vision.width, agent.actor.width, agent.bins, find_goal, find_reference)
+            bins = agent.bins if find_bins is None else find_bins
+            agent.finder = Finder(agent.vision.width, agent.actor.width, bins, find_goal, find_reference)
+        elif find_bins is not None and agent.finder is not None and agent.finder.bins != find_bins:
+            raise ValueError(f"{init}'s finder reads {agent.finder.bins} position bins, not --find-bins {find_bins}")
         if find_goal and agent.finder.aim is None:
             agent.finder.add_goal()
         if find_reference and agent.finder.reference_patches is None:
