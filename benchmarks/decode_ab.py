@@ -62,12 +62,13 @@ def import_base(rev: str, where: Path):
 def captioner(pkg):
     """caption_speed.py's model in package ``pkg``: random, [EOS] never decoded."""
     lm_config = {k: v for k, v in read_config(ROOT / "checkpoints" / "tiny" / "lm").items() if k != "kind"}
-    vision_config = read_config(ROOT / "checkpoints" / "tiny" / "vit")["vision"]
+    shipped = read_config(ROOT / "checkpoints" / "tiny" / "bimodal")
+    shape = {k: shipped["gats"][k] for k in ("depth", "width", "heads", "mlp_width")}
     torch.manual_seed(0)
-    lm, vision = pkg.transformer.Transformer(**lm_config), pkg.transformer.Transformer(**vision_config)
+    lm, vision = pkg.transformer.Transformer(**lm_config), pkg.transformer.Transformer(**shipped["vision"])
     with torch.no_grad():
         lm.tokens.weight[EOS_ID] = 0
-    return pkg.bimodal.swap(pkg.vit.ViT(lm, vision, pkg.vit.vit_gats(lm.width, vision.width))).eval()
+    return pkg.bimodal.swap(pkg.vit.ViT(lm, vision, pkg.vit.vit_gats(lm.width, vision.width)), **shape).eval()
 
 
 def alternate(calls: dict, rounds: int) -> dict[str, float]:
