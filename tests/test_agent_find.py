@@ -10,7 +10,7 @@ import torch
 
 from gats_mm.agent.demos import Demos, add_positions
 from gats_mm.agent.env import TableEnv
-from gats_mm.agent.find import find_loss, find_target, patch_centres
+from gats_mm.agent.find import Finder, find_loss, find_target, patch_centres
 from gats_mm.agent.policy import Agent
 from gats_mm.agent.tasks import cell_centre, position, relative_target
 from gats_mm.cli import main
@@ -181,3 +181,5 @@ def test_the_finder_reads_positions_in_its_own_bins_and_keeps_them_on_load(demos
                     init=out, find_weight=1.0, find_bins=17)  # fmt: skip
     with pytest.raises(ValueError, match="--find-bins shapes the finder"):
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", find_bins=33)
+    with pytest.raises(ValueError, match="must be >= 2 per axis"):
+        Finder(16, 16, bins=1)

@@ -347,8 +347,8 @@ def train_agent(
         raise ValueError(f"--find-weight must be >= 0, got {find_weight}")
     if (find_goal or find_reference) and not find_weight:
         raise ValueError("--find-goal and --find-reference are read-outs of the finder: give it a --find-weight > 0")
-    if find_bins is not None and (not find_weight or find_bins < 2):
-        raise ValueError(f"--find-bins shapes the finder: give it a --find-weight > 0 and >= 2 bins, got {find_bins}")
+    if find_bins is not None and not find_weight:
+        raise ValueError("--find-bins shapes the finder: give it a --find-weight > 0")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
     folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
