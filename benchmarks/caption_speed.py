@@ -102,9 +102,8 @@ def main() -> None:
 
     print(f"Caption decoding, {n} new tokens a caption, greedy, device {dev}, median of {args.repeats}.")
     print(f"LM {lm_config['width']} wide x {lm_config['depth']} blocks, vocabulary {lm_config['vocab_size']}; ours")
-    g = gats_config
-    print(f"also runs a 256-code image step and {g['depth']} GATS layers (width {g['width']}, {g['heads']} heads)")
-    print("at every token")
+    depth, width, heads = (gats_config[k] for k in ("depth", "width", "heads"))
+    print(f"also runs a 256-code image step and {depth} GATS layers (width {width}, {heads} heads) at every token")
     print()
     print("| batch | ours, cache tok/s | ours, no cache tok/s | GPT-2 tok/s | cache / no cache | ours / GPT-2 |")
     print("|---:|---:|---:|---:|---:|---:|")

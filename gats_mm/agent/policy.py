@@ -155,8 +155,8 @@ class Agent(ReadsText, nn.Module):
             raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
         if (find_goal or find_reference or find_bins is not None) and not find:
             raise ValueError("find_goal, find_reference and find_bins shape the finder: build the agent with find=True")
-        position_bins = bins if find_bins is None else find_bins
-        self.finder = Finder(vision.width, actor.width, position_bins, find_goal, find_reference) if find else None
+        finder_bins = bins if find_bins is None else find_bins
+        self.finder = Finder(vision.width, actor.width, finder_bins, find_goal, find_reference) if find else None
         self.vit_path = Path(vit_path) if vit_path is not None else None
 
     @property
