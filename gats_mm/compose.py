@@ -9,7 +9,7 @@ one) and, per GATS layer and modality, the last N_m gatherable activations.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import fields, replace
 
 import torch
@@ -20,6 +20,9 @@ from gats_mm.streams import StreamLayout, StreamTail, as_batch
 from gats_mm.transformer import KV, AttentionContext
 
 GATHERED = ":gathered"  # key suffix of a stream's activations as the last GATS layer gathers them
+# feed(xs, seen) -> xs: called after the last GATS layer with the streams' activations after it
+# and ``seen``, those the layer gathered (before it); what it returns runs through the blocks above
+Feed = Callable[[dict[str, Tensor], Mapping[str, Tensor]], dict[str, Tensor]]
 
 
 def placement(K: int, L: int, mode: str = "paper") -> list[int]:
@@ -87,6 +90,7 @@ class Composite(nn.Module):
         drop: Mapping[str, Tensor] | None = None,
         outputs: Collection[str] | None = None,
         gathered: Collection[str] = (),
+        feed: Feed | None = None,
     ) -> dict[str, Tensor]:
         """Parallel forward (training).
 
@@ -95,13 +99,14 @@ class Composite(nn.Module):
         True for real tokens; drop: {name: [B] bool}, remove the modality from a sample's gathers;
         outputs: the streams whose final hidden states are wanted (default all; see
         :meth:`interleave`); gathered: streams whose activations as the last GATS layer gathers
-        them are wanted too. Returns {name: final hidden states [B, T_m, D_m]}, zero at padding,
-        and {name + GATHERED: those activations [B, T_m, D_m]} for the ``gathered`` streams.
+        them are wanted too; feed: see :data:`Feed` (the agent's keypoint). Returns {name: final
+        hidden states [B, T_m, D_m]}, zero at padding, and {name + GATHERED: those activations
+        [B, T_m, D_m]} for the ``gathered`` streams.
         """
         _batch_size(inputs, self.components)  # one batch size, known streams
         layouts = layouts_for(inputs, steps, mask)
         contexts = {m: self.components[m].attention_context(lay, lay) for m, lay in layouts.items()}
-        return self.interleave(inputs, layouts, contexts, drop, outputs=outputs, gathered=gathered)[0]
+        return self.interleave(inputs, layouts, contexts, drop, outputs=outputs, gathered=gathered, feed=feed)[0]
 
     def session(
         self,
@@ -109,12 +114,13 @@ class Composite(nn.Module):
         drop: Mapping[str, Tensor] | None = None,
         outputs: Collection[str] | None = None,
         copies: int = 1,
+        feed: Feed | None = None,
     ) -> Session:
-        """A streaming session for ``batch_size`` samples; ``drop`` ({name: [B] bool}) and
-        ``outputs`` (the streams whose final hidden states are wanted) hold for the whole session
-        (e.g. the unconditional half of a classifier-free-guidance batch); ``copies``: see
-        :class:`Session`."""
-        return Session(self, batch_size, drop, outputs, copies)
+        """A streaming session for ``batch_size`` samples; ``drop`` ({name: [B] bool}),
+        ``outputs`` (the streams whose final hidden states are wanted) and ``feed``
+        (:data:`Feed`) hold for the whole session (e.g. the unconditional half of a
+        classifier-free-guidance batch); ``copies``: see :class:`Session`."""
+        return Session(self, batch_size, drop, outputs, copies, feed)
 
     def interleave(
         self,
@@ -127,6 +133,7 @@ class Composite(nn.Module):
         outputs: Collection[str] | None = None,
         copies: int = 1,
         gathered: Collection[str] = (),
+        feed: Feed | None = None,
     ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory] | None]]:
         """Run new tokens of the given streams through components and GATS, block by block.
 
@@ -137,7 +144,7 @@ class Composite(nn.Module):
         ``copies`` > 1 says the batch is that many copies of its first B / copies samples, which
         only GATS can tell apart (by ``drop``): the blocks below each stream's first GATS layer
         then run on the first copy alone, and their keys and values, cached and returned, are the
-        first copy's.
+        first copy's. ``feed`` (:data:`Feed`) runs between the last GATS layer and the blocks above.
 
         Returns the final hidden states of the ``outputs`` streams (and, under name + GATHERED,
         the ``gathered`` streams' activations as the last GATS layer gathers them), the keys and
@@ -161,10 +168,13 @@ class Composite(nn.Module):
                 advance(m, self.positions[m][k])
             last = k == len(self.gats.layers) - 1
             if last:
+                seen = dict(xs)
                 final |= {m + GATHERED: xs[m] for m in gathered}
             unused = () if outputs is None or not last else set(xs) - set(outputs)  # nothing reads them
             xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory is not None else None, unused)
             next_memory.append(layer_memory)
+        if feed is not None:
+            xs = feed(xs, seen)
         for m in xs:
             if outputs is None or m in outputs:
                 advance(m, self.components[m].depth)
@@ -213,11 +223,12 @@ class Session:
         drop: Mapping[str, Tensor] | None = None,
         outputs: Collection[str] | None = None,
         copies: int = 1,
+        feed: Feed | None = None,
     ):
         if copies < 1 or batch_size % copies:
             raise ValueError(f"copies must be >= 1 and divide the batch size {batch_size}, got {copies}")
         self.model = model
-        self.outputs = outputs
+        self.outputs, self.feed = outputs, feed
         self.batch_size, self.copies = batch_size, copies
         self.device = next(model.parameters()).device
         self.drop = {m: torch.as_tensor(d, device=self.device).bool() for m, d in (drop or {}).items()}
@@ -265,7 +276,7 @@ class Session:
             keys[m] = self.keys[m].cat(lay) if m in self.keys else lay
             contexts[m] = self.model.components[m].attention_context(lay, keys[m])
         out, kv, memory = self.model.interleave(
-            inputs, layouts, contexts, self.drop, self.kv, self.memory, self.outputs, self.copies
+            inputs, layouts, contexts, self.drop, self.kv, self.memory, self.outputs, self.copies, feed=self.feed
         )
         if commit:
             for m, lay in layouts.items():

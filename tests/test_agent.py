@@ -21,16 +21,20 @@ from gats_mm.vq import VQTokenizer
 from gats_mm.world.language import FAMILIES
 
 
-def tiny_agent(cameras=("top",), steer_vision=True, seed=0, proprioception=False) -> Agent:
+def tiny_agent(cameras=("top",), steer_vision=True, seed=0, proprioception=False, keypoint=False) -> Agent:
     torch.manual_seed(seed)
     lm = Transformer(vocab_size=64, width=32, depth=2, heads=2)
     vision = Transformer(vocab_size=33, width=32, depth=2, heads=2, context=2, patch_grid=4)
     actor = action_model(width=16, depth=2, heads=2, context=2)
     gats = agent_gats(32, 32, 16, cameras, frame_tokens=16, tokens_per_step=3, steer_vision=steer_vision,
                       depth=2, width=16, heads=2)  # fmt: skip
-    agent = Agent(lm, vision, actor, gats, tokens_per_step=3, head_width=32, proprioception=proprioception)
+    agent = Agent(lm, vision, actor, gats, tokens_per_step=3, head_width=32, proprioception=proprioception,
+                  find=keypoint, keypoint=keypoint)  # fmt: skip
     for p in agent.gats.parameters():  # a trained-looking GATS: scatters are no longer zero
         torch.nn.init.normal_(p, std=0.2)
+    if keypoint:  # and a trained-looking keypoint: its map is no longer zero either
+        for p in (agent.finder.patches.weight, *agent.keypoint.parameters()):
+            torch.nn.init.normal_(p, std=0.2)
     return agent.eval()
 
 
@@ -73,6 +77,25 @@ def test_proprioception_streams_like_the_parallel_forward_and_is_required():
     torch.testing.assert_close(streamed, parallel + 0.5 * (parallel - unconditional), atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="reads proprioception"):
         agent(text, mask, frames, valid)
+
+
+def test_the_keypoint_streams_like_the_parallel_forward_and_moves_the_policy():
+    agent = tiny_agent(keypoint=True)
+    text, mask, frames = episode(agent, steps=4)
+    valid = torch.ones(2, 4, dtype=torch.bool)
+    with torch.no_grad():
+        parallel = agent(text, mask, frames, valid)
+        unconditional = agent(text, mask, frames, valid, torch.ones(2, dtype=torch.bool))
+        weight = agent.keypoint.weight.clone()
+        agent.keypoint.weight.zero_()
+        blind = agent(text, mask, frames, valid)
+        agent.keypoint.weight.copy_(weight)
+    assert (parallel - blind).abs().max() > 1e-3  # the action stream reads the keypoint
+    rollout = agent.rollout(text, mask, guidance=0.5)
+    streamed = torch.stack([rollout.logits({c: f[:, t] for c, f in frames.items()}) for t in range(4)], dim=1)
+    torch.testing.assert_close(streamed, parallel + 0.5 * (parallel - unconditional), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="build the agent with find=True"):
+        tiny_agent().add_keypoint()
 
 
 def test_guidance_zero_is_the_conditional_policy_and_guidance_follows_the_paper():

@@ -10,7 +10,7 @@ import torch
 
 from gats_mm.agent.demos import Demos, add_positions
 from gats_mm.agent.env import TableEnv
-from gats_mm.agent.find import Finder, find_loss, find_target, patch_centres
+from gats_mm.agent.find import Finder, find_loss, find_target, keypoint, patch_centres
 from gats_mm.agent.policy import Agent
 from gats_mm.agent.tasks import cell_centre, position, relative_target
 from gats_mm.cli import main
@@ -34,6 +34,26 @@ def test_a_block_at_the_edge_still_has_its_nearest_patch():
     target = find_target(torch.tensor([[1.3, -1.3], [0.0, 0.0]]), grid=16)
     assert target[0].argmax() == 255 and target[0, 255] == 1.0  # bottom-right patch only
     assert (target[1] > 0).sum() > 1 and patch_centres(16)[0].tolist() == [-15 / 16, 15 / 16]
+
+
+def test_the_keypoint_is_the_marked_blocks_centre_and_not_pulled_towards_another():
+    centres = patch_centres(16)
+    block, other = torch.tensor([-0.4, 0.3]), torch.tensor([0.5, -0.5])
+    logits = torch.zeros(256)
+    logits[find_target(block, 16) > 0] = 6.0  # the marked block
+    logits[find_target(other, 16) > 0] = 5.0  # another, marked less: a third of the softmax's mass
+    logits = logits.clone().requires_grad_(True)
+    where = keypoint(logits)
+    marked = centres[find_target(block, 16) > 0].mean(0)
+    torch.testing.assert_close(where, marked, atol=0.01, rtol=0)  # the patches' centre, about the block's
+    assert (where - block).abs().max() < 0.05
+    plain = logits.softmax(-1) @ centres  # a soft-argmax over every patch lands between the blocks
+    assert (plain - block).abs().max() > 0.2
+    where.sum().backward()
+    assert logits.grad[find_target(block, 16) > 0].abs().sum() > 0  # trained through the block's patches
+    assert logits.grad[find_target(other, 16) > 0].abs().sum() == 0  # and not the other block's
+    batched = keypoint(torch.stack([logits.detach(), logits.detach().roll(1)])[None])  # [..., 256] -> [..., 2]
+    assert batched.shape == (1, 2, 2)
 
 
 def test_the_finder_loss_is_lowest_on_the_named_block_and_skips_what_keep_drops():
@@ -183,3 +203,24 @@ def test_the_finder_reads_positions_in_its_own_bins_and_keeps_them_on_load(demos
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", find_bins=33)
     with pytest.raises(ValueError, match="must be >= 2 per axis"):
         Finder(16, 16, bins=1)
+
+
+def test_training_with_the_keypoint_saves_it_and_an_init_without_it_gets_one(demos, tmp_path):
+    small = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}
+    args = {"steps": 3, "batch_size": 4, "window": 1, "context": 1, "val_episodes": 1, "progress": False}
+    agent = train_agent(demos, tmp_path / "kp", log=tmp_path / "kp.jsonl", find_weight=1.0, keypoint=True, **args,
+                        **small)  # fmt: skip
+    assert agent.keypoint.weight.abs().sum() > 0  # it starts at zero and trains
+    assert json.loads((tmp_path / "kp" / "config.json").read_text())["keypoint"] is True
+    recorded = Demos(demos)
+    b = Episodes(recorded, recorded.episodes[:1], ("top",), 1, agent.tokenize).chunks(4)[0]
+    loaded = Agent.from_pretrained(tmp_path / "kp")
+    with torch.no_grad():
+        assert torch.equal(loaded(*b[:2], b.frames, b.valid, effector=b.effector), agent(*b[:2], b.frames, b.valid,
+                           effector=b.effector))  # fmt: skip
+    train_agent(demos, tmp_path / "plain", log=tmp_path / "plain.jsonl", find_weight=1.0, **args, **small)
+    go_on = train_agent(demos, tmp_path / "go-on", log=tmp_path / "go-on.jsonl", init=tmp_path / "plain",
+                        find_weight=1.0, keypoint=True, **args)  # fmt: skip
+    assert go_on.keypoint is not None and Agent.from_pretrained(tmp_path / "go-on").keypoint is not None
+    with pytest.raises(ValueError, match="--keypoint reads where the finder marks"):
+        train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", keypoint=True)

@@ -84,6 +84,12 @@ def add_train_parser(train) -> None:
         help="position bins per axis of the finder's read-outs (needs --find-weight; default: the action's 9)",
     )
     stage.add_argument(
+        "--keypoint",
+        action="store_true",
+        help="feed the action stream where the finder marks the named block, a soft-argmax of its patches "
+        "(needs --find-weight; not the paper's recipe)",
+    )
+    stage.add_argument(
         "--shares",
         type=float,
         nargs="+",
@@ -193,6 +199,7 @@ def run(args: argparse.Namespace) -> dict | None:
             find_goal=args.find_goal,
             find_reference=args.find_reference,
             find_bins=args.find_bins,
+            keypoint=args.keypoint,
             shares=args.shares,
         )
         print(f"agent saved in {args.out}; log in {args.log}")

@@ -17,6 +17,11 @@ not trained on, where the instruction names one block): patches and position bin
 named block. A training aid, not the paper's recipe: its weight (``train agent --find-weight``)
 is 0 by default.
 
+The keypoint (``train agent --keypoint``) makes the patch read-out part of the policy: where it
+marks the block, a soft-argmax of the patches round the likeliest one (:func:`keypoint`), is fed
+to the action stream (:class:`gats_mm.agent.policy.Agent`). The marked patches locate the block
+far more precisely than the action stream's own read of them (``benchmarks/agent_perception.py``).
+
 Geometry: the top camera is orthographic over the table [-1, 1]^2 (``docs/world.md``); patch
 (r, c) of a G x G frame (row-major, row 0 at y = +1) is centred at x = (2c + 1) / G - 1,
 y = 1 - (2r + 1) / G.
@@ -31,6 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 RADIUS = 0.2  # table units: every block fits in a circle of this radius (docs/world.md)
+KEYPOINT_RADIUS = 0.3  # a block's radius and about one patch (2 / 16) beyond it: docs/agent.md, "The keypoint"
 
 
 def patch_centres(grid: int) -> Tensor:
@@ -65,6 +71,18 @@ def find_loss(logits: Tensor, named: Tensor, keep: Tensor, reduction: str = "mea
     target = find_target(named[keep], round(logits.shape[-1] ** 0.5))
     total = -(target * F.log_softmax(logits[keep].float(), dim=-1)).sum()
     return total if reduction == "sum" else total / max(len(target), 1)
+
+
+def keypoint(logits: Tensor, radius: float = KEYPOINT_RADIUS) -> Tensor:
+    """Where the patch logits [..., G^2] mark their block: [..., 2] table (x, y), the mean of the
+    patch centres weighted by softmax(logits) over the patches within ``radius`` of the likeliest
+    one (a spatial soft-argmax, Levine et al. 2016, kept to one block: the mass the softmax
+    leaves on other blocks would pull a plain soft-argmax towards them). Differentiable in the
+    weights; which patches count is not."""
+    centres = patch_centres(round(logits.shape[-1] ** 0.5)).to(logits.device)  # [G^2, 2]
+    near = (centres[logits.argmax(-1)][..., None, :] - centres).square().sum(-1) < radius**2  # [..., G^2]
+    weights = logits.float().masked_fill(~near, float("-inf")).softmax(-1)
+    return (weights @ centres).to(logits.dtype)
 
 
 def position_bins(named: Tensor, bins: int) -> Tensor:

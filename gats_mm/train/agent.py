@@ -259,6 +259,7 @@ def build_agent(
     find_goal: bool = False,
     find_reference: bool = False,
     find_bins: int | None = None,
+    keypoint: bool = False,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
@@ -267,7 +268,8 @@ def build_agent(
     model's patch grid unless ``gats`` says ``frame_grid=None``) from scratch; with ``find``, a
     finder of the named block (:mod:`gats_mm.agent.find`), reading its goal too with ``find_goal``
     and the reference block with ``find_reference``, its position read-outs in ``find_bins`` bins
-    per axis (None: the action's)."""
+    per axis (None: the action's); with ``keypoint``, the action stream is fed where the finder
+    marks the named block (:class:`gats_mm.agent.policy.Agent`)."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -293,6 +295,7 @@ def build_agent(
         find_goal=find_goal,
         find_reference=find_reference,
         find_bins=find_bins,
+        keypoint=keypoint,
     )
 
 
@@ -325,6 +328,7 @@ def train_agent(
     find_goal: bool = False,
     find_reference: bool = False,
     find_bins: int | None = None,
+    keypoint: bool = False,
     shares: Sequence[float] | None = None,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
@@ -340,7 +344,8 @@ def train_agent(
     ``find_weight`` > 0); ``find_weight``: the weight of the finder's loss (module docstring);
     ``find_goal``: the finder also reads where the named block is to go; ``find_reference``: it
     also finds the instruction's second block; ``find_bins``: the position bins per axis of the
-    finder's read-outs (None: the action's ``BINS``); ``log_every``: steps between validations."""
+    finder's read-outs (None: the action's ``BINS``); ``keypoint``: the action stream is fed where
+    the finder marks the named block (an ``init`` without it gets a fresh one); ``log_every``: steps between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
@@ -349,6 +354,8 @@ def train_agent(
         raise ValueError("--find-goal and --find-reference are read-outs of the finder: give it a --find-weight > 0")
     if find_bins is not None and not find_weight:
         raise ValueError("--find-bins shapes the finder: give it a --find-weight > 0")
+    if keypoint and not find_weight:
+        raise ValueError("--keypoint reads where the finder marks the named block: give it a --find-weight > 0")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
     folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
@@ -378,7 +385,7 @@ def train_agent(
     if init is None:
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
                             proprioception=proprioception, find=find, find_goal=find_goal,
-                            find_reference=find_reference, find_bins=find_bins)  # fmt: skip
+                            find_reference=find_reference, find_bins=find_bins, keypoint=keypoint)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
@@ -394,6 +401,8 @@ def train_agent(
             agent.finder.add_goal()
         if find_reference and agent.finder.reference_patches is None:
             agent.finder.add_reference()
+        if keypoint and agent.keypoint is None:
+            agent.add_keypoint()
         if find:  # the read-outs the checkpoint brings train too
             finder = agent.finder
             check_positions(recorded, demos, True, finder.aim is not None, finder.reference_patches is not None)
