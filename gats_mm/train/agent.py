@@ -345,7 +345,8 @@ def train_agent(
     ``find_goal``: the finder also reads where the named block is to go; ``find_reference``: it
     also finds the instruction's second block; ``find_bins``: the position bins per axis of the
     finder's read-outs (None: the action's ``BINS``); ``keypoint``: the action stream is fed where
-    the finder marks the named block (an ``init`` without it gets a fresh one); ``log_every``: steps between validations."""
+    the finder marks the named block (an ``init`` without it gets a fresh one); ``log_every``:
+    steps between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
