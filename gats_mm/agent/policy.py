@@ -172,7 +172,7 @@ class Agent(ReadsText, nn.Module):
         """Feed the action stream the named block's keypoint through a fresh linear map, zero at
         the start (so it changes nothing until trained), as GATS's read-outs."""
         if self.finder is None:
-            raise ValueError("the keypoint is where the finder's patches mark the block: build the agent with find=True")
+            raise ValueError("the keypoint reads the finder's patches: build the agent with find=True")
         self.keypoint = nn.Linear(2, self.actor.width)
         nn.init.zeros_(self.keypoint.weight)
         nn.init.zeros_(self.keypoint.bias)
