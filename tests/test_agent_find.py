@@ -221,6 +221,16 @@ def test_training_with_the_keypoint_saves_it_and_an_init_without_it_gets_one(dem
     train_agent(demos, tmp_path / "plain", log=tmp_path / "plain.jsonl", find_weight=1.0, **args, **small)
     go_on = train_agent(demos, tmp_path / "go-on", log=tmp_path / "go-on.jsonl", init=tmp_path / "plain",
                         find_weight=1.0, keypoint=True, **args)  # fmt: skip
-    assert go_on.keypoint is not None and Agent.from_pretrained(tmp_path / "go-on").keypoint is not None
+    assert go_on.keypoint is not None and go_on.reference_keypoint is None
+    assert Agent.from_pretrained(tmp_path / "go-on").keypoint is not None
+    both = train_agent(demos, tmp_path / "both", log=tmp_path / "both.jsonl", init=tmp_path / "go-on",
+                       find_weight=1.0, find_reference=True, **args)  # fmt: skip
+    assert both.reference_keypoint.weight.abs().sum() > 0  # a keypoint agent given the reference feeds it too
+    with torch.no_grad():
+        loaded, unfed = Agent.from_pretrained(tmp_path / "both"), Agent.from_pretrained(tmp_path / "both")
+        unfed.reference_keypoint.weight.zero_()
+        logits = loaded(*b[:2], b.frames, b.valid, effector=b.effector)
+        assert torch.equal(logits, both(*b[:2], b.frames, b.valid, effector=b.effector))
+        assert not torch.equal(logits, unfed(*b[:2], b.frames, b.valid, effector=b.effector))
     with pytest.raises(ValueError, match="--keypoint reads where the finder marks"):
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", keypoint=True)

@@ -117,8 +117,9 @@ class Agent(ReadsText, nn.Module):
             bins per axis of the finder's read-outs (None: ``bins``, the action's).
         keypoint: feed the action stream where the finder's patch logits mark the named block
             (:func:`gats_mm.agent.find.keypoint`, a linear map of its (x, y) added to each of the
-            step's action tokens after the last GATS layer): not the paper's recipe, and part of
-            the policy, so acting runs the finder's patch read-out too. Needs ``find``.
+            step's action tokens after the last GATS layer), and, with ``find_reference``, where
+            they mark the reference block (a map of its own): not the paper's recipe, and part of
+            the policy, so acting runs the finder's patch read-outs too. Needs ``find``.
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
         language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
             causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
@@ -164,34 +165,40 @@ class Agent(ReadsText, nn.Module):
         finder_bins = bins if find_bins is None else find_bins
         self.finder = Finder(vision.width, actor.width, finder_bins, find_goal, find_reference) if find else None
         self.keypoint: nn.Linear | None = None
+        self.reference_keypoint: nn.Linear | None = None
         if keypoint:
             self.add_keypoint()
         self.vit_path = Path(vit_path) if vit_path is not None else None
 
     def add_keypoint(self) -> None:
-        """Feed the action stream the named block's keypoint through a fresh linear map, zero at
-        the start (so it changes nothing until trained), as GATS's read-outs."""
+        """Feed the action stream the keypoint of each block the finder marks (the named one, and
+        the reference when it has those read-outs) that it is not fed yet, through fresh linear
+        maps, zero at the start (so they change nothing until trained), as GATS's read-outs."""
         if self.finder is None:
             raise ValueError("the keypoint reads the finder's patches: build the agent with find=True")
-        self.keypoint = nn.Linear(2, self.actor.width)
-        nn.init.zeros_(self.keypoint.weight)
-        nn.init.zeros_(self.keypoint.bias)
+        if self.keypoint is None:
+            self.keypoint = _zero_linear(2, self.actor.width)
+        if self.finder.reference_patches is not None and self.reference_keypoint is None:
+            self.reference_keypoint = _zero_linear(2, self.actor.width)
 
     def feed(self) -> Callable | None:
         """The :data:`gats_mm.compose.Feed` of an agent with a keypoint (None without): each
-        step's keypoint [B, W, 2], from the top camera's activations as the last GATS layer
+        step's keypoints [B, W, 2], from the top camera's activations as the last GATS layer
         gathers them, mapped and added to the step's action tokens."""
         if self.keypoint is None:
             return None
+        maps = [(self.finder.patches, self.keypoint)]
+        if self.reference_keypoint is not None:
+            maps.append((self.finder.reference_patches, self.reference_keypoint))
 
-        def add_keypoint(xs: dict[str, Tensor], seen: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        def add_keypoints(xs: dict[str, Tensor], seen: Mapping[str, Tensor]) -> dict[str, Tensor]:
             if FIND_CAMERA not in seen or ACTION not in xs:
                 return xs  # the instruction's own step
             patches = seen[FIND_CAMERA].unflatten(1, (-1, self.frame_tokens))  # [B, W, G^2, D]
-            where = keypoint(self.finder.patches(patches).squeeze(-1))  # [B, W, 2]
-            return xs | {ACTION: xs[ACTION] + self.keypoint(where).repeat_interleave(self.tokens_per_step, dim=1)}
+            update = sum(embed(keypoint(marks(patches).squeeze(-1))) for marks, embed in maps)  # [B, W, D]
+            return xs | {ACTION: xs[ACTION] + update.repeat_interleave(self.tokens_per_step, dim=1)}
 
-        return add_keypoint
+        return add_keypoints
 
     @property
     def lm(self) -> nn.Module:
@@ -404,4 +411,12 @@ class _Trained(nn.Module):
         super().__init__()
         self.actor, self.gats, self.head = agent.actor, agent.gats, agent.head
         self.inputs, self.proprioception, self.finder = agent.inputs, agent.proprioception, agent.finder
-        self.keypoint = agent.keypoint
+        self.keypoint, self.reference_keypoint = agent.keypoint, agent.reference_keypoint
+
+
+def _zero_linear(width_in: int, width_out: int) -> nn.Linear:
+    """A linear map that starts at zero."""
+    linear = nn.Linear(width_in, width_out)
+    nn.init.zeros_(linear.weight)
+    nn.init.zeros_(linear.bias)
+    return linear

@@ -402,7 +402,7 @@ def train_agent(
             agent.finder.add_goal()
         if find_reference and agent.finder.reference_patches is None:
             agent.finder.add_reference()
-        if keypoint and agent.keypoint is None:
+        if keypoint or agent.keypoint is not None:  # its reference's too, if the finder has just got one
             agent.add_keypoint()
         if find:  # the read-outs the checkpoint brings train too
             finder = agent.finder
