@@ -8,8 +8,11 @@ import pytest
 import torch
 from PIL import Image
 
+from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS
+from gats_mm.agent.commands import PRIVILEGED
 from gats_mm.agent.demos import Demos
+from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import evaluate_agent
 from gats_mm.agent.policy import Agent, Rollout, action_model, agent_gats
 from gats_mm.agent.rollout import rollout
@@ -21,7 +24,9 @@ from gats_mm.vq import VQTokenizer
 from gats_mm.world.language import FAMILIES
 
 
-def tiny_agent(cameras=("top",), steer_vision=True, seed=0, proprioception=False, keypoint=False) -> Agent:
+def tiny_agent(
+    cameras=("top",), steer_vision=True, seed=0, proprioception=False, keypoint=False, privileged=()
+) -> Agent:
     torch.manual_seed(seed)
     lm = Transformer(vocab_size=64, width=32, depth=2, heads=2)
     vision = Transformer(vocab_size=33, width=32, depth=2, heads=2, context=2, patch_grid=4)
@@ -29,7 +34,7 @@ def tiny_agent(cameras=("top",), steer_vision=True, seed=0, proprioception=False
     gats = agent_gats(32, 32, 16, cameras, frame_tokens=16, tokens_per_step=3, steer_vision=steer_vision,
                       depth=2, width=16, heads=2)  # fmt: skip
     agent = Agent(lm, vision, actor, gats, tokens_per_step=3, head_width=32, proprioception=proprioception,
-                  find=keypoint, keypoint=keypoint)  # fmt: skip
+                  find=keypoint, keypoint=keypoint, privileged=privileged)  # fmt: skip
     for p in agent.gats.parameters():  # a trained-looking GATS: scatters are no longer zero
         torch.nn.init.normal_(p, std=0.2)
     if keypoint:  # and a trained-looking keypoint: its map is no longer zero either
@@ -96,6 +101,44 @@ def test_the_keypoint_streams_like_the_parallel_forward_and_moves_the_policy():
     torch.testing.assert_close(streamed, parallel + 0.5 * (parallel - unconditional), atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="build the agent with find=True"):
         tiny_agent().add_keypoint()
+
+
+def test_privileged_state_streams_like_the_parallel_forward_and_moves_the_policy():
+    agent = tiny_agent(privileged=("family", "named"))
+    assert agent.privileged_parts == ("named", "family") and agent.privileged.in_features == 2 + len(FAMILIES)
+    text, mask, frames = episode(agent, steps=4)
+    valid = torch.ones(2, 4, dtype=torch.bool)
+    named = torch.rand(2, 4, 2, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    family = torch.tensor([[0] * 4, [3] * 4])
+    state = told.encode(agent.privileged_parts, named, torch.zeros(2, 4, 2), torch.full((2, 4, 2), torch.nan), family)
+    assert torch.equal(state[1, 0, 2:], torch.eye(len(FAMILIES))[3]) and torch.equal(state[..., :2], named)
+    with torch.no_grad():
+        parallel = agent(text, mask, frames, valid, privileged=state)
+        unconditional = agent(text, mask, frames, valid, torch.ones(2, dtype=torch.bool), privileged=state)
+        blind = agent(text, mask, frames, valid, privileged=torch.zeros_like(state))
+    assert (parallel - blind).abs().max() > 1e-3  # the action model reads what it is told
+    rollout = agent.rollout(text, mask, guidance=0.5)
+    streamed = torch.stack(
+        [rollout.logits({c: f[:, t] for c, f in frames.items()}, privileged=state[:, t]) for t in range(4)], dim=1
+    )
+    torch.testing.assert_close(streamed, parallel + 0.5 * (parallel - unconditional), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="reads privileged"):
+        agent(text, mask, frames, valid)
+    with pytest.raises(ValueError, match="unknown privileged parts"):
+        tiny_agent(privileged=("colour",))
+    assert PRIVILEGED == told.PARTS  # the CLI's choices, kept without importing torch
+
+
+def test_privileged_state_is_read_from_the_simulator_as_the_demonstrations_record_it(demos):
+    recorded = Demos(demos)
+    first = recorded.episodes[0]
+    env = TableEnv(split="train", cameras=())
+    _, info = env.reset(seed=first["seed"], options={"family": first["family"]})
+    state = told.from_infos(told.PARTS, [info])[0]
+    reference = np.nan_to_num(recorded.reference[first["start"]])
+    expected = np.concatenate([recorded.named[first["start"]], recorded.goal[first["start"]], reference])
+    np.testing.assert_allclose(state[:6].numpy(), expected, atol=1e-6)
+    assert FAMILIES[int(state[6:].argmax())] == first["family"] and state[6:].sum() == 1
 
 
 def test_guidance_zero_is_the_conditional_policy_and_guidance_follows_the_paper():
@@ -219,8 +262,8 @@ def test_sampled_evaluation_is_seeded(trained, monkeypatch):
     vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
     taken, act = [], Rollout.act
 
-    def recording(self, frames, effector=None, generator=None):
-        taken[-1].append(act(self, frames, effector, generator))
+    def recording(self, frames, effector=None, generator=None, privileged=None):
+        taken[-1].append(act(self, frames, effector, generator, privileged))
         return taken[-1][-1]
 
     monkeypatch.setattr(Rollout, "act", recording)

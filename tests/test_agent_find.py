@@ -10,12 +10,16 @@ import torch
 
 from gats_mm.agent.demos import Demos, add_positions
 from gats_mm.agent.env import TableEnv
+from gats_mm.agent.evaluate import evaluate_agent
 from gats_mm.agent.find import Finder, find_loss, find_target, keypoint, patch_centres
 from gats_mm.agent.policy import Agent
 from gats_mm.agent.tasks import cell_centre, position, relative_target
 from gats_mm.cli import main
-from gats_mm.train.agent import Episodes, train_agent, validation
+from gats_mm.paths import DEFAULT_VQ
+from gats_mm.train.agent import Episodes, privileged_state, train_agent, validation
+from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
+from gats_mm.world.language import FAMILIES
 from gats_mm.world.scene import render
 
 
@@ -234,3 +238,31 @@ def test_training_with_the_keypoint_saves_it_and_an_init_without_it_gets_one(dem
         assert not torch.equal(logits, unfed(*b[:2], b.frames, b.valid, effector=b.effector))
     with pytest.raises(ValueError, match="--keypoint reads where the finder marks"):
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", keypoint=True)
+
+
+def test_training_told_privileged_state_saves_it_and_acts_on_the_simulators(demos, tmp_path):
+    small = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}
+    args = {"steps": 3, "batch_size": 4, "window": 1, "context": 1, "val_episodes": 1, "progress": False}
+    parts = ("goal", "family")
+    agent = train_agent(demos, tmp_path / "told", log=tmp_path / "told.jsonl", privileged=parts, **args, **small)
+    assert json.loads((tmp_path / "told" / "config.json").read_text())["privileged"] == list(parts)
+    recorded = Demos(demos)
+    b = Episodes(recorded, recorded.episodes[:1], ("top",), 1, agent.tokenize).chunks(4)[0]
+    state = privileged_state(agent, b)
+    assert state.shape == (*b.valid.shape, 2 + len(FAMILIES)) and torch.equal(state[..., :2], b.goal)
+    loaded = Agent.from_pretrained(tmp_path / "told")
+    with torch.no_grad():
+        logits = loaded(*b[:2], b.frames, b.valid, effector=b.effector, privileged=state)
+        assert torch.equal(logits, agent(*b[:2], b.frames, b.valid, effector=b.effector, privileged=state))
+    vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    result = evaluate_agent(loaded, vq, episodes_per_family=1, batch_size=1, families=("block2absolutelocation",),
+                            progress=False, expert=False, blocks=2)  # fmt: skip
+    assert result["episodes"] == 1
+    with pytest.raises(ValueError, match=r"is told \['goal', 'family'\] of the state; --privileged says \[\]"):
+        train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", init=tmp_path / "told", **args)
+    old = tmp_path / "old"
+    shutil.copytree(demos, old)
+    for f in old.glob("goal-*.npy"):
+        f.unlink()
+    with pytest.raises(ValueError, match=r"holds no goal positions.*or train without --privileged"):
+        train_agent(old, tmp_path / "x", log=tmp_path / "x.jsonl", privileged=parts, **args)

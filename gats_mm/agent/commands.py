@@ -13,6 +13,7 @@ from gats_mm.paths import DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
 
 DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Table results)
 CAMERA_CHOICES = ("top", "side")  # gats_mm.world.scene.CAMERAS
+PRIVILEGED = ("named", "goal", "reference", "family")  # gats_mm.agent.privileged.PARTS
 
 
 def add_train_parser(train) -> None:
@@ -88,6 +89,14 @@ def add_train_parser(train) -> None:
         action="store_true",
         help="feed the action stream where the finder marks the named block, a soft-argmax of its patches "
         "(needs --find-weight; not the paper's recipe)",
+    )
+    stage.add_argument(
+        "--privileged",
+        nargs="+",
+        choices=PRIVILEGED,
+        default=(),
+        help="a diagnostic, not the paper's recipe: tell the action model these parts of the simulator's state "
+        "at every step, in training and in eval (gats_mm.agent.privileged)",
     )
     stage.add_argument(
         "--shares",
@@ -198,6 +207,7 @@ def run(args: argparse.Namespace) -> dict | None:
             find_weight=args.find_weight,
             find_goal=args.find_goal,
             find_reference=args.find_reference,
+            privileged=tuple(args.privileged),
             find_bins=args.find_bins,
             keypoint=args.keypoint,
             shares=args.shares,

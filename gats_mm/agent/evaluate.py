@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from gats_mm.agent import expert as scripted
+from gats_mm.agent import privileged as told
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.policy import Agent
 from gats_mm.vq import VQTokenizer
@@ -38,6 +39,12 @@ def frame_codes(vq: VQTokenizer, frames: Sequence[np.ndarray], device: torch.dev
 def proprioception(effector: Sequence[tuple[float, float]], device: torch.device | str = "cpu") -> torch.Tensor:
     """The effector's (x, y) of each environment (``info["effector"]``) -> float [B, 2]."""
     return torch.tensor(effector, dtype=torch.float32, device=device)
+
+
+def privileged_state(agent: Agent, infos: Sequence[dict], device: torch.device | str = "cpu") -> torch.Tensor | None:
+    """What an agent built with ``privileged`` parts is told of each environment's state (``info``)
+    -> float [B, P] (:mod:`gats_mm.agent.privileged`); None for an agent told nothing."""
+    return told.from_infos(agent.privileged_parts, infos, device) if agent.privileged is not None else None
 
 
 def policy_generator(agent: Agent, seed: int, sample: bool = True) -> torch.Generator | None:
@@ -75,7 +82,7 @@ def run_agent(
             for i in (i for i, d in enumerate(done) if d is None):
                 observe(i, {c: codes[i] for c, codes in frames.items()}, infos[i])
         effector = proprioception([info["effector"] for info in infos], device)
-        bins = rollout.act(frames, effector, generator).cpu().numpy()
+        bins = rollout.act(frames, effector, generator, privileged_state(agent, infos, device)).cpu().numpy()
         for i, env in enumerate(envs):
             if done[i] is None:
                 observations[i], _, terminated, truncated, info = env.step_bins(bins[i])

@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS
 from gats_mm.agent.find import Finder, Found, keypoint
 from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
@@ -120,6 +121,9 @@ class Agent(ReadsText, nn.Module):
             step's action tokens after the last GATS layer), and, with ``find_reference``, where
             they mark the reference block (a map of its own): not the paper's recipe, and part of
             the policy, so acting runs the finder's patch read-outs too. Needs ``find``.
+        privileged: parts of the simulator's state (:data:`gats_mm.agent.privileged.PARTS`) a
+            linear map of which is added to every action-input token, as proprioception is: a
+            diagnostic of what perceiving each part is worth (:mod:`gats_mm.agent.privileged`).
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
         language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
             causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
@@ -145,6 +149,7 @@ class Agent(ReadsText, nn.Module):
         find_reference: bool = False,
         find_bins: int | None = None,
         keypoint: bool = False,
+        privileged: Sequence[str] = (),
     ):
         super().__init__()
         self.language = check(language)
@@ -157,6 +162,8 @@ class Agent(ReadsText, nn.Module):
         self.tokens_per_step, self.bins, self.head_width = tokens_per_step, bins, head_width
         self.inputs = nn.Parameter(torch.randn(tokens_per_step, actor.width) * 0.02)
         self.proprioception = nn.Linear(2, actor.width) if proprioception else None
+        self.privileged_parts = told.check(privileged)
+        self.privileged = nn.Linear(told.width(privileged), actor.width) if self.privileged_parts else None
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
         if find and FIND_CAMERA not in self.cameras:
             raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
@@ -216,15 +223,23 @@ class Agent(ReadsText, nn.Module):
     def gats(self) -> GATS:
         return self.model.gats
 
-    def action_inputs(self, batch: int, steps: int, effector: Tensor | None) -> Tensor:
+    def action_inputs(
+        self, batch: int, steps: int, effector: Tensor | None, privileged: Tensor | None = None
+    ) -> Tensor:
         """The action model's inputs [B, steps * tokens_per_step, D]: the learned tokens, plus
-        the proprioception of ``effector`` [B, steps, 2] when the agent reads it."""
+        the proprioception of ``effector`` [B, steps, 2] when the agent reads it, and a map of
+        the ``privileged`` state [B, steps, P] when it is told one."""
         inputs = self.inputs.expand(batch, steps, -1, -1)
-        if self.proprioception is not None:
-            if effector is None or effector.shape != (batch, steps, 2):
-                got = None if effector is None else tuple(effector.shape)
-                raise ValueError(f"this agent reads proprioception: effector must be [{batch}, {steps}, 2], got {got}")
-            inputs = inputs + self.proprioception(effector.to(inputs.dtype))[:, :, None]
+        reads = (("proprioception", self.proprioception, effector), ("privileged", self.privileged, privileged))
+        for name, linear, x in reads:
+            if linear is None:
+                continue
+            if x is None or x.shape != (batch, steps, linear.in_features):
+                got = None if x is None else tuple(x.shape)
+                raise ValueError(
+                    f"this agent reads {name}: it must be [{batch}, {steps}, {linear.in_features}], got {got}"
+                )
+            inputs = inputs + linear(x.to(inputs.dtype))[:, :, None]
         return inputs.flatten(1, 2)
 
     def step_states(self, hidden: Tensor) -> Tensor:
@@ -244,13 +259,15 @@ class Agent(ReadsText, nn.Module):
         drop: Tensor | None = None,
         effector: Tensor | None = None,
         find: bool = False,
+        privileged: Tensor | None = None,
     ) -> Tensor | tuple[Tensor, Found]:
         """Parallel pass over windows of W environment steps (training).
 
         text, text_mask: [B, L] instruction ids and bool; frames: {camera: [B, W, frame_tokens]}
         VQ codes; valid: [B, W] bool, False for padded steps; drop: [B] bool, instruction
         removed from GATS; effector: [B, W, 2] its (x, y) per step (agents with
-        proprioception). Returns action logits [B, W, 2, bins] (garbage at padded steps); with
+        proprioception); privileged: [B, W, P] the told state (agents built with ``privileged``,
+        :func:`gats_mm.agent.privileged.encode`). Returns action logits [B, W, 2, bins] (garbage at padded steps); with
         ``find`` (an agent built with ``find=True``) also the finder's logits
         (:class:`gats_mm.agent.find.Found`).
         """
@@ -260,7 +277,7 @@ class Agent(ReadsText, nn.Module):
         w = valid.shape[1]
         device = text.device
         env_steps = length + torch.arange(w, device=device)
-        inputs: dict[str, Tensor] = {TEXT: text, ACTION: self.action_inputs(b, w, effector)}
+        inputs: dict[str, Tensor] = {TEXT: text, ACTION: self.action_inputs(b, w, effector, privileged)}
         steps = {TEXT: self.text_steps(length, device), ACTION: env_steps.repeat_interleave(self.tokens_per_step)}
         mask = {TEXT: text_mask, ACTION: valid.repeat_interleave(self.tokens_per_step, dim=1)}
         for camera in self.cameras:
@@ -313,6 +330,7 @@ class Agent(ReadsText, nn.Module):
             "find_reference": self.finder is not None and self.finder.reference_patches is not None,
             "find_bins": self.finder.bins if self.finder is not None else None,
             "keypoint": self.keypoint is not None,
+            "privileged": list(self.privileged_parts),
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -344,6 +362,7 @@ class Agent(ReadsText, nn.Module):
             config.get("find_reference", False),
             config.get("find_bins"),
             config.get("keypoint", False),
+            config.get("privileged", ()),
         )
         load_weights(_Trained(agent), directory)
         return agent.eval()
@@ -377,13 +396,18 @@ class Rollout:
         self.next_step = length
 
     @torch.inference_mode()
-    def logits(self, frames: Mapping[str, Tensor], effector: Tensor | None = None) -> Tensor:
+    def logits(
+        self, frames: Mapping[str, Tensor], effector: Tensor | None = None, privileged: Tensor | None = None
+    ) -> Tensor:
         """Feed one environment step: frames {camera: [B, frame_tokens] codes} and, for an agent
-        with proprioception, effector [B, 2] -> the (guided) action logits [B, 2, bins]."""
+        with proprioception, effector [B, 2] (told privileged state, privileged [B, P]) -> the
+        (guided) action logits [B, 2, bins]."""
         agent = self.agent
         inputs = {c: frames[c].repeat(self.repeat, 1) for c in agent.cameras}
-        effector = None if effector is None else effector[:, None].repeat(self.repeat, 1, 1)
-        inputs[ACTION] = agent.action_inputs(self.repeat * self.batch, 1, effector)
+        effector, privileged = (
+            None if x is None else x[:, None].repeat(self.repeat, 1, 1) for x in (effector, privileged)
+        )
+        inputs[ACTION] = agent.action_inputs(self.repeat * self.batch, 1, effector, privileged)
         hidden = self.session.step(inputs, step=self.next_step)[ACTION]
         self.next_step += 1
         logits = agent.action_logits(hidden)[:, 0]
@@ -393,11 +417,15 @@ class Rollout:
         return guided_logits(conditional, unconditional, self.guidance)
 
     def act(
-        self, frames: Mapping[str, Tensor], effector: Tensor | None = None, generator: torch.Generator | None = None
+        self,
+        frames: Mapping[str, Tensor],
+        effector: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        privileged: Tensor | None = None,
     ) -> Tensor:
         """The next action's bins [B, 2] (arguments as :meth:`logits`): the most likely bin per
         axis, or sampled from the policy when a ``generator`` is given."""
-        logits = self.logits(frames, effector)
+        logits = self.logits(frames, effector, privileged)
         if generator is None:
             return logits.argmax(dim=-1)
         probs = logits.softmax(dim=-1).flatten(0, 1)
@@ -411,6 +439,7 @@ class _Trained(nn.Module):
         super().__init__()
         self.actor, self.gats, self.head = agent.actor, agent.gats, agent.head
         self.inputs, self.proprioception, self.finder = agent.inputs, agent.proprioception, agent.finder
+        self.privileged = agent.privileged
         self.keypoint, self.reference_keypoint = agent.keypoint, agent.reference_keypoint
 
 

@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from gats_mm.agent.env import CONTROL_HZ, TableEnv
-from gats_mm.agent.evaluate import EVAL_SPLIT, frame_codes, policy_generator, proprioception
+from gats_mm.agent.evaluate import EVAL_SPLIT, frame_codes, policy_generator, privileged_state, proprioception
 from gats_mm.agent.policy import Agent
 from gats_mm.vq import VQTokenizer
 
@@ -38,7 +38,8 @@ def rollout(
         frames = [np.concatenate([obs[c] for c in agent.cameras], axis=1)]
         while True:
             frames_now = {c: frame_codes(vq, [obs[c]], device) for c in agent.cameras}
-            bins = policy.act(frames_now, proprioception([info["effector"]], device), generator)
+            effector = proprioception([info["effector"]], device)
+            bins = policy.act(frames_now, effector, generator, privileged_state(agent, [info], device))
             obs, _, terminated, truncated, info = env.step_bins(bins[0].cpu().numpy())
             frames.append(np.concatenate([obs[c] for c in agent.cameras], axis=1))
             if terminated or truncated:

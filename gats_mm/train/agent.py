@@ -19,6 +19,9 @@ where it is to go, and with ``find_reference`` the same two for the instruction'
 dropped (the demonstrations must hold the ``named``, ``goal`` and ``reference`` positions these
 need).
 
+With ``privileged`` parts (:mod:`gats_mm.agent.privileged`, a diagnostic) the action model is
+told them at every step, from the demonstrations' recorded positions and episode families.
+
 Several folders train together (``demos`` a list, ``--demos A B``: the expert's demonstrations
 and the agent's relabelled states of :mod:`gats_mm.agent.dagger`, whose episodes are used
 whether the agent succeeded or not); they must hold the same cameras.
@@ -41,6 +44,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.demos import POSITIONS, Demos
 from gats_mm.agent.find import Finder, Found, find_hits, find_loss, locate_loss
@@ -51,12 +55,14 @@ from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
 from gats_mm.vit import ViT
+from gats_mm.world.language import FAMILIES
 
 
 class Windows(NamedTuple):
     """A batch of windows: text, text_mask [B, L]; frames {camera: [B, W, 256]}; actions
     [B, W, 2]; valid [B, W]; drop [B]; effector, named, goal and reference [B, W, 2] (zeros
-    where the demonstrations hold none; reference NaN where the instruction names one block)."""
+    where the demonstrations hold none; reference NaN where the instruction names one block);
+    family [B], the episode's index in FAMILIES."""
 
     text: torch.Tensor
     text_mask: torch.Tensor
@@ -68,6 +74,7 @@ class Windows(NamedTuple):
     named: torch.Tensor
     goal: torch.Tensor
     reference: torch.Tensor
+    family: torch.Tensor
 
     def part(self, rows: slice, device: torch.device) -> Windows:
         """The windows ``rows`` (a rank's share of a global batch) on ``device``."""
@@ -123,6 +130,7 @@ class Episodes:
             torch.from_numpy(valid),
             torch.from_numpy(drop),
             *(torch.from_numpy(array) for array in positions.values()),
+            torch.tensor([FAMILIES.index(self.episodes[e]["family"]) for e, _ in picks]),
         )
 
     def sample(self, rng: np.random.Generator, batch_size: int, drop: float) -> Windows:
@@ -144,6 +152,14 @@ class Episodes:
             self.batch(picks[i : i + batch_size], no_drop[: len(picks[i : i + batch_size])])
             for i in range(0, len(picks), batch_size)
         ]
+
+
+def privileged_state(agent: Agent, b: Windows) -> torch.Tensor | None:
+    """What ``agent`` is told of the windows ``b`` [B, W, P] (None when it is told nothing)."""
+    if agent.privileged is None:
+        return None
+    family = b.family[:, None].expand(b.valid.shape)
+    return told.encode(agent.privileged_parts, b.named, b.goal, b.reference, family)
 
 
 def referenced(b: Windows, keep: torch.Tensor) -> torch.Tensor:
@@ -191,7 +207,15 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
     device = next(agent.parameters()).device
     for b in batches:
         b = b.part(slice(None), device)
-        out = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector, find=find)
+        out = agent(
+            b.text,
+            b.text_mask,
+            b.frames,
+            b.valid,
+            effector=b.effector,
+            find=find,
+            privileged=privileged_state(agent, b),
+        )
         logits, found = out if find else (out, None)
         steps = int(b.valid.sum())
         add("val_loss", agent.loss(logits, b.actions, b.valid, "sum").item(), 2 * steps)  # one term a step and axis
@@ -208,14 +232,16 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
     return {name: total / counts[name] for name, total in totals.items() if counts[name]}
 
 
-def check_positions(recorded: Demos, demos: str, named: bool, goal: bool, reference: bool) -> None:
-    """Refuse to train a finder's read-outs on positions that ``recorded`` (from the folders
-    ``demos``) does not hold."""
+def check_positions(
+    recorded: Demos, demos: str, named: bool, goal: bool, reference: bool, flags: str = "the finder's flags"
+) -> None:
+    """Refuse to train what needs positions (a finder's read-outs, or ``flags``) that ``recorded``
+    (from the folders ``demos``) does not hold."""
     needed = zip(POSITIONS, (named, goal, reference), strict=True)
     lacking = [name for name, need in needed if need and getattr(recorded, name) is None]
     if lacking:
         raise ValueError(f"{demos} holds no {' or '.join(lacking)} positions (recorded by an older version); add "
-                         "them with gats-mm agent add-positions DIR, or train without the finder's flags")  # fmt: skip
+                         f"them with gats-mm agent add-positions DIR, or train without {flags}")  # fmt: skip
 
 
 def split_episodes(recorded: Demos, sizes: Sequence[int], val_episodes: int) -> tuple[list[list[dict]], list[dict]]:
@@ -260,6 +286,7 @@ def build_agent(
     find_reference: bool = False,
     find_bins: int | None = None,
     keypoint: bool = False,
+    privileged: Sequence[str] = (),
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
@@ -269,7 +296,8 @@ def build_agent(
     finder of the named block (:mod:`gats_mm.agent.find`), reading its goal too with ``find_goal``
     and the reference block with ``find_reference``, its position read-outs in ``find_bins`` bins
     per axis (None: the action's); with ``keypoint``, the action stream is fed where the finder
-    marks the named block (:class:`gats_mm.agent.policy.Agent`)."""
+    marks the named block, and with ``privileged`` parts it is told them
+    (:class:`gats_mm.agent.policy.Agent`)."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -296,6 +324,7 @@ def build_agent(
         find_reference=find_reference,
         find_bins=find_bins,
         keypoint=keypoint,
+        privileged=privileged,
     )
 
 
@@ -330,6 +359,7 @@ def train_agent(
     find_bins: int | None = None,
     keypoint: bool = False,
     shares: Sequence[float] | None = None,
+    privileged: Sequence[str] = (),
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
     docstring; ``shares``: the share of training windows drawn from each, by default their
@@ -345,8 +375,9 @@ def train_agent(
     ``find_goal``: the finder also reads where the named block is to go; ``find_reference``: it
     also finds the instruction's second block; ``find_bins``: the position bins per axis of the
     finder's read-outs (None: the action's ``BINS``); ``keypoint``: the action stream is fed where
-    the finder marks the named block (an ``init`` without it gets a fresh one); ``log_every``:
-    steps between validations."""
+    the finder marks the named block (an ``init`` without it gets a fresh one); ``privileged``:
+    parts of the simulator's state the action model is told (:mod:`gats_mm.agent.privileged`; an
+    ``init`` must be told the same); ``log_every``: steps between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
@@ -377,7 +408,9 @@ def train_agent(
         raise ValueError(f"{demos} holds no effector positions (recorded by an older version); record it again "
                          "or train without proprioception")  # fmt: skip
     find = find_weight > 0
+    privileged = told.check(privileged)
     check_positions(recorded, demos, find, find_goal, find_reference)
+    check_positions(recorded, demos, *(part in privileged for part in POSITIONS), flags="--privileged")
     trained_on, held = split_episodes(recorded, [len(part) for part in parts], val_episodes)
     weights = folder_weights(trained_on, shares) if shares is not None else None
     device, rows = distributed.init(), distributed.rows(batch_size)
@@ -386,13 +419,18 @@ def train_agent(
     if init is None:
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
                             proprioception=proprioception, find=find, find_goal=find_goal,
-                            find_reference=find_reference, find_bins=find_bins, keypoint=keypoint)  # fmt: skip
+                            find_reference=find_reference, find_bins=find_bins, keypoint=keypoint,
+                            privileged=privileged)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
             raise ValueError(f"{init} reads cameras {list(agent.cameras)}; training on {list(cameras)}")
         if agent.proprioception is not None and recorded.effector is None:
             raise ValueError(f"{init} reads the effector's position, which {demos} does not hold")
+        if agent.privileged_parts != privileged:
+            raise ValueError(
+                f"{init} is told {list(agent.privileged_parts)} of the state; --privileged says {list(privileged)}"
+            )
         if find and agent.finder is None:
             bins = agent.bins if find_bins is None else find_bins
             agent.finder = Finder(agent.vision.width, agent.actor.width, bins, find_goal, find_reference)
@@ -419,7 +457,7 @@ def train_agent(
 
     def losses(b: Windows) -> dict[str, torch.Tensor]:
         """This rank's part of the global batch's mean losses (:func:`distributed.share`)."""
-        out = agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector, find=find)
+        out = agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector, find, privileged_state(agent, b))
         logits, found = out if find else (out, None)
         parts = {"loss": distributed.share(agent.loss(logits, b.actions, b.valid, "sum"), 2 * b.valid.sum())}
         if find:
