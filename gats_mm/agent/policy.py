@@ -404,10 +404,10 @@ class Rollout:
         (guided) action logits [B, 2, bins]."""
         agent = self.agent
         inputs = {c: frames[c].repeat(self.repeat, 1) for c in agent.cameras}
-        effector, privileged = (
-            None if x is None else x[:, None].repeat(self.repeat, 1, 1) for x in (effector, privileged)
-        )
-        inputs[ACTION] = agent.action_inputs(self.repeat * self.batch, 1, effector, privileged)
+        effector, privileged = (None if x is None else x[:, None] for x in (effector, privileged))
+        # built once and copied: a session checks that its copies are equal, which mapping every copy
+        # need not give to the last bit
+        inputs[ACTION] = agent.action_inputs(self.batch, 1, effector, privileged).repeat(self.repeat, 1, 1)
         hidden = self.session.step(inputs, step=self.next_step)[ACTION]
         self.next_step += 1
         logits = agent.action_logits(hidden)[:, 0]
