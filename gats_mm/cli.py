@@ -119,6 +119,7 @@ def _parser() -> argparse.ArgumentParser:
         help="go on training this bimodal checkpoint: its LM, vision model and GATS (default: the swap, a new GATS)",
     )
     agent_commands.add_train_parser(train)
+    agent_commands.add_goal_parser(train)
 
     generate = commands.add_parser("generate", help="text to image: MaskGIT decoding through GATS, saved as a PNG")
     generate.add_argument("prompt", help='e.g. "An image of a red star in the top left corner."')
@@ -255,7 +256,7 @@ def _load(args: argparse.Namespace, captions: bool = False):
 
 
 def _run(args: argparse.Namespace) -> dict | None:
-    if args.command == "agent" or (args.command == "train" and args.action == "agent"):
+    if args.command == "agent" or (args.command == "train" and args.action in ("agent", "goal")):
         return agent_commands.run(args)
     if args.command == "example":
         from gats_mm.example import run

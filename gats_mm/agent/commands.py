@@ -1,4 +1,4 @@
-"""The agent's commands: ``gats-mm train agent`` and ``gats-mm agent demos|eval|rollout``.
+"""The agent's commands: ``gats-mm train agent|goal`` and ``gats-mm agent demos|eval|rollout``.
 
 The parsers need only argparse and the choice lists; each command imports what it runs.
 """
@@ -118,6 +118,25 @@ def add_train_parser(train) -> None:
     )
 
 
+def add_goal_parser(train) -> None:
+    """``gats-mm train goal``."""
+    stage = train.add_parser(
+        "goal",
+        help="fit a goal estimator for an agent told the goal: its rollouts then estimate the goal from the "
+        "instruction and the first frame (gats_mm.agent.goal; not the paper's recipe)",
+    )
+    stage.add_argument(
+        "--agent", type=Path, required=True, help="agent trained with --privileged goal --find-reference --keypoint"
+    )
+    stage.add_argument("--demos", type=Path, required=True, help="demonstrations folder with recorded positions")
+    stage.add_argument("--out", type=Path, required=True, help="checkpoint folder: the agent with its estimator")
+    stage.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
+    stage.add_argument("--batch-size", type=int, default=256, help="episodes per step (default 256)")
+    stage.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    stage.add_argument("--held-out", type=int, default=500, help="last successful episodes held out (default 500)")
+    stage.add_argument("--json", type=Path, default=None, help="also write the held-out distances to this JSON file")
+
+
 def add_agent_parser(commands) -> None:
     """``gats-mm agent demos|eval|rollout``."""
     agent = commands.add_parser("agent", help="the MuJoCo agent: demonstrations, evaluation, rollouts")
@@ -177,6 +196,12 @@ def add_agent_parser(commands) -> None:
 
 def run(args: argparse.Namespace) -> dict | None:
     """Run a parsed agent command; returns what the CLI prints as JSON (eval), else None."""
+    if args.command == "train" and args.action == "goal":
+        from gats_mm.agent.goal import fit_goal_estimator
+
+        return fit_goal_estimator(
+            args.agent, args.demos, args.out, args.steps, args.batch_size, args.seed, args.held_out
+        )
     if args.command == "train":
         from gats_mm.presets import preset, sized
         from gats_mm.train.agent import train_agent

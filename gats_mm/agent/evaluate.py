@@ -43,8 +43,11 @@ def proprioception(effector: Sequence[tuple[float, float]], device: torch.device
 
 def privileged_state(agent: Agent, infos: Sequence[dict], device: torch.device | str = "cpu") -> torch.Tensor | None:
     """What an agent built with ``privileged`` parts is told of each environment's state (``info``)
-    -> float [B, P] (:mod:`gats_mm.agent.privileged`); None for an agent told nothing."""
-    return told.from_infos(agent.privileged_parts, infos, device) if agent.privileged is not None else None
+    -> float [B, P] (:mod:`gats_mm.agent.privileged`); None for an agent told nothing, and for
+    one with a goal estimator, which its rollout tells instead (:mod:`gats_mm.agent.goal`)."""
+    if agent.privileged is None or agent.goal_estimator is not None:
+        return None
+    return told.from_infos(agent.privileged_parts, infos, device)
 
 
 def policy_generator(agent: Agent, seed: int, sample: bool = True) -> torch.Generator | None:

@@ -1,0 +1,213 @@
+"""Estimating the goal: where the instruction sends the named block (issue 7).
+
+Told the expert's goal point and the named block's position, the agent learns as fast as told
+the whole state; told where the blocks are but not the goal, hardly faster than told nothing
+(``docs/agent.md``, "Told the state"). What the behaviour-cloned agent fails to read is the
+goal: a cell of the table, a direction from where the block started, a side of a second block,
+a touch or a separation, each turned into a point. The :class:`GoalEstimator` computes that
+point from what the agent has: the instruction, as the frozen language model reads it, and
+where the two blocks it names stand at the episode's first step, as the agent's own finder
+marks them (:func:`gats_mm.agent.find.keypoint`). An agent built with it is told that
+estimate, held for the episode, where a privileged agent is told the simulator's goal
+(:meth:`gats_mm.agent.policy.Agent.estimate_goal`, :class:`gats_mm.agent.policy.Rollout`).
+
+A module of our own, not the paper's recipe: it is trained apart from the policy, by regression
+on the demonstrations (:func:`train_goal`), with the simulator's positions at the first step as
+inputs (``Demos.named``, ``Demos.reference``) and the expert's goal there as target
+(``Demos.goal``, :func:`gats_mm.agent.expert.goal_point`). The expert's goal moves little
+within an episode: the cell and the side of a reference block that stays put do not move, a
+direction is taken from the start, and a separation's target moves along the push.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+FREQUENCIES = (1.0, 2.0, 4.0, 8.0)  # of the positions' Fourier features, in cycles per table width (2)
+
+
+def pooled(states: Tensor, mask: Tensor) -> Tensor:
+    """The instruction's language-model states [B, L, D] and mask [B, L] -> [B, 2D]: their mean
+    over the real tokens beside the last real token's (a causal model's summary)."""
+    weights = mask.to(states.dtype)[..., None]
+    mean = (states * weights).sum(1) / weights.sum(1).clamp(min=1)
+    last = states[torch.arange(len(states), device=states.device), mask.long().cumsum(1).argmax(1)]
+    return torch.cat([mean, last], dim=-1)
+
+
+def geometry(named: Tensor, reference: Tensor) -> Tensor:
+    """The two blocks' positions [B, 2] each -> features [B, 4 (2 len(FREQUENCIES) + 1) + 5]:
+    both positions with their Fourier features, their difference, and the difference's
+    length and direction (what touching, sides and separating are made of)."""
+    difference = named - reference
+    length = difference.norm(dim=-1, keepdim=True)
+    points = torch.cat([named, reference], dim=-1)
+    angles = math.pi * points[..., None] * points.new_tensor(FREQUENCIES)
+    return torch.cat(
+        [
+            points,
+            difference,
+            angles.sin().flatten(-2),
+            angles.cos().flatten(-2),
+            length,
+            difference / length.clamp(min=1e-3),
+        ],
+        dim=-1,
+    )
+
+
+class GoalEstimator(nn.Module):
+    """(instruction, named block, reference block) -> the goal point (x, y) on the table.
+
+    Args:
+        text_width: the language model's width D. width: the hidden width of the MLP.
+    """
+
+    def __init__(self, text_width: int, width: int = 256):
+        super().__init__()
+        self.text_width, self.width = text_width, width
+        features = geometry(torch.zeros(1, 2), torch.ones(1, 2)).shape[-1]
+        self.text = nn.Linear(2 * text_width, width)
+        self.mlp = nn.Sequential(
+            nn.Linear(width + features, width), nn.GELU(), nn.Linear(width, width), nn.GELU(), nn.Linear(width, 2)
+        )
+
+    @property
+    def config(self) -> dict:
+        return {"text_width": self.text_width, "width": self.width}
+
+    def forward(self, text_states: Tensor, text_mask: Tensor, named: Tensor, reference: Tensor) -> Tensor:
+        """text_states [B, L, D] (the frozen LM's final states over the instruction), text_mask
+        [B, L]; named, reference [B, 2] where the blocks the instruction names stand (a reference
+        is read and ignored where the instruction names one block) -> goal [B, 2]."""
+        text = nn.functional.gelu(self.text(pooled(text_states, text_mask)))
+        return self.mlp(torch.cat([text, geometry(named, reference)], dim=-1))
+
+
+class Starts:
+    """The first step of each of ``episodes`` of a :class:`gats_mm.agent.demos.Demos`, as
+    :func:`train_goal` learns from it: ``texts`` (the instructions), ``families``, ``codes``
+    int64 [E, cameras, frame_tokens] the first frames, and float [E, 2] the ``effector``, the
+    recorded ``named`` block, ``reference`` block (NaN where there is none) and expert's ``goal``."""
+
+    def __init__(self, demos, episodes: Sequence[dict]):
+        if demos.goal is None:
+            raise ValueError("the goal estimator learns from recorded positions; run `gats-mm agent add-positions`")
+        rows = np.array([e["start"] for e in episodes])
+        self.texts = [e["instruction"] for e in episodes]
+        self.families = [e["family"] for e in episodes]
+        self.codes = torch.from_numpy(np.asarray(demos.codes[rows], dtype=np.int64))
+        positions = (demos.effector, demos.named, demos.reference, demos.goal)
+        self.effector, self.named, self.reference, self.goal = (torch.from_numpy(a[rows]) for a in positions)
+
+
+@torch.no_grad()
+def read_instructions(agent, texts: Sequence[str], batch_size: int = 256) -> tuple[Tensor, Tensor]:
+    """The frozen LM's final states over ``texts``: [E, L, D] and mask [E, L], padded to the longest."""
+    ids, mask = agent.tokenize(list(texts))
+    steps = agent.text_steps(ids.shape[1], "cpu")
+    states = [
+        agent.lm(ids[i : i + batch_size], steps, mask[i : i + batch_size]) for i in range(0, len(ids), batch_size)
+    ]
+    return torch.cat(states), mask
+
+
+def stand_ins(reference: Tensor, generator: torch.Generator) -> Tensor:
+    """A reference [E, 2] with NaN rows (one-block instructions) replaced by uniform points of
+    the table: at acting time the finder marks some block even there, so the estimator learns to
+    ignore it from the instruction, not from a missing value."""
+    drawn = torch.rand(reference.shape, generator=generator) * 2 - 1
+    return torch.where(reference.isnan(), drawn, reference)
+
+
+def train_goal(
+    agent, starts: Starts, steps: int = 3000, batch_size: int = 256, lr: float = 1e-3, noise: float = 0.02,
+    seed: int = 0, width: int = 256,
+) -> GoalEstimator:  # fmt: skip
+    """Give ``agent`` a fresh goal estimator (:meth:`gats_mm.agent.policy.Agent.add_goal_estimator`)
+    and fit it to ``starts``: Adam on the squared distance to the expert's goal, ``lr``
+    cosine-decayed over ``steps``, the positions jittered by Gaussian ``noise`` (table units;
+    the finder's keypoints are about that far off, ``docs/agent.md``)."""
+    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
+    agent.add_goal_estimator(width)
+    estimator = agent.goal_estimator.train()
+    states, mask = read_instructions(agent, starts.texts)
+    optimizer = torch.optim.Adam(estimator.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
+    for _ in range(steps):
+        rows = torch.randint(len(states), (batch_size,), generator=generator)
+        named = starts.named[rows] + noise * torch.randn(batch_size, 2, generator=generator)
+        reference = stand_ins(starts.reference[rows], generator) + noise * torch.randn(
+            batch_size, 2, generator=generator
+        )
+        loss = (estimator(states[rows], mask[rows], named, reference) - starts.goal[rows]).square().sum(-1).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+    return estimator.eval()
+
+
+@torch.no_grad()
+def goal_errors(agent, starts: Starts, cameras: Sequence[str], perceived: bool, batch_size: int = 64) -> Tensor:
+    """Distances [E] from the agent's estimated goals to the expert's at the first steps of
+    ``starts`` (recorded with ``cameras``): from the recorded positions, or, ``perceived``, from
+    the first frames as acting estimates them (:meth:`gats_mm.agent.policy.Agent.estimate_goal`)."""
+    states, mask = read_instructions(agent, starts.texts)
+    estimates = []
+    for i in range(0, len(states), batch_size):
+        rows = slice(i, i + batch_size)
+        if perceived:
+            ids, ids_mask = agent.tokenize(starts.texts[rows])
+            frames = {c: starts.codes[rows, cameras.index(c)] for c in agent.cameras}
+            effector = starts.effector[rows] if agent.proprioception is not None else None
+            estimates.append(agent.estimate_goal(ids, ids_mask, frames, effector))
+        else:
+            reference = torch.nan_to_num(starts.reference[rows], nan=0.0)
+            estimates.append(agent.goal_estimator(states[rows], mask[rows], starts.named[rows], reference))
+    return (torch.cat(estimates) - starts.goal).norm(dim=-1)
+
+
+def summarize(errors: Tensor, families: Sequence[str]) -> dict:
+    """Distances [E] -> their ``median``, ``mean`` and share ``within_0.1`` (well inside every
+    family's tolerance), over all and ``per_family``, and the number of ``episodes``."""
+
+    def stats(e: Tensor) -> dict:
+        return {"median": e.median().item(), "mean": e.mean().item(), "within_0.1": (e < 0.1).float().mean().item()}
+
+    per_family = {f: stats(errors[[g == f for g in families]]) for f in sorted(set(families))}
+    return stats(errors) | {"per_family": per_family, "episodes": len(errors)}
+
+
+def fit_goal_estimator(
+    checkpoint: str | Path, demos: str | Path, out: str | Path, steps: int = 3000, batch_size: int = 256,
+    seed: int = 0, held_out: int = 500,
+) -> dict:  # fmt: skip
+    """``gats-mm train goal``: load the agent at ``checkpoint`` (told the goal, with both
+    keypoints), fit a goal estimator on the first steps of ``demos``'s successful episodes but the
+    last ``held_out``, save the agent with it at ``out`` and return the held-out distances
+    (:func:`summarize`) from the recorded positions (``recorded``) and from the first frames as
+    acting perceives them (``perceived``), with the settings."""
+    from gats_mm.agent.demos import Demos
+    from gats_mm.agent.policy import Agent
+    from gats_mm.train.agent import split_episodes
+
+    agent = Agent.from_pretrained(checkpoint)
+    recorded = Demos(demos)
+    (trained_on,), held = split_episodes(recorded, [len(recorded)], held_out)
+    train_goal(agent, Starts(recorded, trained_on), steps, batch_size, seed=seed)
+    held = Starts(recorded, held)
+    report = {
+        name: summarize(goal_errors(agent, held, recorded.cameras, perceived), held.families)
+        for name, perceived in (("recorded", False), ("perceived", True))
+    }
+    agent.save_pretrained(out)
+    return report | {"checkpoint": str(checkpoint), "demos": str(demos), "steps": steps, "batch_size": batch_size,
+                     "seed": seed, "trained_on": len(trained_on)}  # fmt: skip

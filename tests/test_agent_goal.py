@@ -1,0 +1,100 @@
+"""The goal estimator (gats_mm.agent.goal): fitted to the demonstrations' first steps, saved with
+the agent, and told to the policy in a rollout in place of the simulator's goal."""
+
+import json
+
+import pytest
+import torch
+
+from gats_mm.agent.demos import Demos
+from gats_mm.agent.evaluate import evaluate_agent, privileged_state
+from gats_mm.agent.goal import Starts, geometry, goal_errors, pooled, stand_ins, train_goal
+from gats_mm.agent.policy import Agent
+from gats_mm.cli import main
+from gats_mm.paths import DEFAULT_VQ
+from gats_mm.train.agent import train_agent
+from gats_mm.vq import VQTokenizer
+
+SMALL = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}
+ARGS = {"steps": 2, "batch_size": 4, "window": 1, "context": 1, "val_episodes": 1, "progress": False}
+
+
+@pytest.fixture(scope="module")
+def told(demos, tmp_path_factory):
+    """An agent told the goal, with both blocks' keypoints, saved; its folder."""
+    out = tmp_path_factory.mktemp("told") / "agent"
+    train_agent(demos, out, log=out.parent / "log.jsonl", privileged=("goal",), find_weight=1.0, find_reference=True,
+                keypoint=True, **ARGS, **SMALL)  # fmt: skip
+    return out
+
+
+def test_the_instruction_summary_and_the_geometry_have_their_shapes():
+    states = torch.arange(2 * 3 * 2, dtype=torch.float32).view(2, 3, 2)
+    mask = torch.tensor([[True, True, False], [True, True, True]])
+    summary = pooled(states, mask)
+    assert torch.equal(summary[0], torch.cat([states[0, :2].mean(0), states[0, 1]]))
+    assert torch.equal(summary[1], torch.cat([states[1].mean(0), states[1, 2]]))
+    features = geometry(torch.tensor([[0.5, 0.0]]), torch.tensor([[0.0, 0.0]]))
+    assert torch.equal(features[0, :6], torch.tensor([0.5, 0.0, 0.0, 0.0, 0.5, 0.0]))
+    assert torch.equal(features[0, -3:], torch.tensor([0.5, 1.0, 0.0]))  # the difference's length and direction
+    drawn = stand_ins(torch.tensor([[float("nan")] * 2, [0.25, -0.5]]), torch.Generator().manual_seed(0))
+    assert drawn.isfinite().all() and drawn[0].abs().max() <= 1 and torch.equal(drawn[1], torch.tensor([0.25, -0.5]))
+
+
+def test_fitting_the_estimator_brings_its_goals_to_the_experts(demos, told):
+    agent, recorded = Agent.from_pretrained(told), Demos(demos)
+    starts = Starts(recorded, recorded.episodes)
+    agent.add_goal_estimator(32)
+    before = goal_errors(agent, starts, recorded.cameras, perceived=False).mean()
+    train_goal(agent, starts, steps=150, batch_size=16, noise=0.0, width=32)
+    after = goal_errors(agent, starts, recorded.cameras, perceived=False).mean()
+    assert after < 0.5 * before  # fitted on these four first steps: it learns them, no more is claimed
+    assert goal_errors(agent, starts, recorded.cameras, perceived=True).shape == (len(starts.texts),)
+
+
+def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, told, tmp_path):
+    agent = Agent.from_pretrained(told)
+    with pytest.raises(ValueError, match="no goal estimator"):
+        agent.estimate_goal(*agent.tokenize(["push the red star left"]), {"top": torch.zeros(1, 256, dtype=torch.long)})
+    recorded = Demos(demos)
+    train_goal(agent, Starts(recorded, recorded.episodes), steps=2, batch_size=4, width=32)
+    agent.save_pretrained(tmp_path / "estimating")
+    loaded = Agent.from_pretrained(tmp_path / "estimating")
+    assert json.loads((tmp_path / "estimating" / "config.json").read_text())["goal_width"] == 32
+    assert privileged_state(loaded, [{}]) is None  # the rollout tells it, not the simulator
+    text, mask = agent.tokenize([e["instruction"] for e in recorded.episodes[:2]])
+    rows = [e["start"] for e in recorded.episodes[:2]]
+    frames = [{"top": torch.from_numpy(recorded.codes[[r + t for r in rows], 0].astype("int64"))} for t in range(3)]
+    effector = [torch.from_numpy(recorded.effector[[r + t for r in rows]]) for t in range(3)]
+    goal = loaded.estimate_goal(text, mask, frames[0], effector[0])
+    assert torch.equal(goal, agent.estimate_goal(text, mask, frames[0], effector[0]))
+    estimating, told_it = loaded.rollout(text, mask), loaded.rollout(text, mask)
+    for f, e in zip(frames, effector, strict=True):
+        assert torch.equal(estimating.logits(f, e), told_it.logits(f, e, privileged=goal))
+    assert torch.equal(estimating.goal, goal)  # held from the first step
+    vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    result = evaluate_agent(loaded, vq, episodes_per_family=1, batch_size=1, families=("block2block",),
+                            progress=False, expert=False, blocks=2)  # fmt: skip
+    assert result["episodes"] == 1
+
+
+def test_only_an_agent_told_the_goal_with_both_keypoints_takes_an_estimator(demos, tmp_path):
+    plain = train_agent(demos, tmp_path / "plain", log=tmp_path / "plain.jsonl", find_weight=1.0, keypoint=True,
+                        privileged=("goal",), **ARGS, **SMALL)  # fmt: skip
+    with pytest.raises(ValueError, match="a goal estimator stands in for the told goal"):
+        plain.add_goal_estimator()
+
+
+def test_train_goal_fits_saves_and_reports_the_held_out_distances(demos, told, tmp_path, capsys):
+    out = tmp_path / "estimating"
+    code = main(["train", "goal", "--agent", str(told), "--demos", str(demos), "--out", str(out), "--steps", "2",
+                 "--held-out", "1", "--json", str(tmp_path / "goal.json")])  # fmt: skip
+    assert code in (0, None)
+    report = json.loads((tmp_path / "goal.json").read_text())
+    assert report["recorded"]["episodes"] == report["perceived"]["episodes"] == 1
+    assert report["trained_on"] == sum(e["success"] for e in Demos(demos).episodes) - 1 and set(
+        report["perceived"]
+    ) >= {"median", "mean", "within_0.1", "per_family"}
+    assert Agent.from_pretrained(out).goal_estimator is not None
+    code = main(["train", "goal", "--agent", str(out.parent / "nothing"), "--demos", str(demos), "--out", str(out)])
+    assert code not in (0, None) and "nothing" in capsys.readouterr().err
