@@ -41,9 +41,18 @@ def test_the_instruction_summary_and_the_geometry_have_their_shapes():
     assert drawn.isfinite().all() and drawn[0].abs().max() <= 1 and torch.equal(drawn[1], torch.tensor([0.25, -0.5]))
 
 
+def test_drawn_starts_are_the_demonstrations_first_steps(demos):
+    recorded = Demos(demos)
+    drawn, first = Starts.drawn(len(recorded), seed=0), Starts.recorded(recorded, recorded.episodes)
+    assert drawn.texts == first.texts and drawn.families == first.families
+    for name in ("named", "reference", "goal"):
+        assert torch.allclose(getattr(drawn, name), getattr(first, name), equal_nan=True), name
+    assert drawn.codes is None and first.codes.shape == (len(recorded), 1, 256)
+
+
 def test_fitting_the_estimator_brings_its_goals_to_the_experts(demos, told):
     agent, recorded = Agent.from_pretrained(told), Demos(demos)
-    starts = Starts(recorded, recorded.episodes)
+    starts = Starts.recorded(recorded, recorded.episodes)
     agent.add_goal_estimator(32)
     before = goal_errors(agent, starts, recorded.cameras, perceived=False).mean()
     train_goal(agent, starts, steps=150, batch_size=16, noise=0.0, width=32)
@@ -57,7 +66,7 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
     with pytest.raises(ValueError, match="no goal estimator"):
         agent.estimate_goal(*agent.tokenize(["push the red star left"]), {"top": torch.zeros(1, 256, dtype=torch.long)})
     recorded = Demos(demos)
-    train_goal(agent, Starts(recorded, recorded.episodes), steps=2, batch_size=4, width=32)
+    train_goal(agent, Starts.recorded(recorded, recorded.episodes), steps=2, batch_size=4, width=32)
     agent.save_pretrained(tmp_path / "estimating")
     loaded = Agent.from_pretrained(tmp_path / "estimating")
     assert json.loads((tmp_path / "estimating" / "config.json").read_text())["goal_width"] == 32
@@ -88,13 +97,11 @@ def test_only_an_agent_told_the_goal_with_both_keypoints_takes_an_estimator(demo
 def test_train_goal_fits_saves_and_reports_the_held_out_distances(demos, told, tmp_path, capsys):
     out = tmp_path / "estimating"
     code = main(["train", "goal", "--agent", str(told), "--demos", str(demos), "--out", str(out), "--steps", "2",
-                 "--held-out", "1", "--json", str(tmp_path / "goal.json")])  # fmt: skip
+                 "--starts", "8", "--held-out", "1", "--json", str(tmp_path / "goal.json")])  # fmt: skip
     assert code in (0, None)
     report = json.loads((tmp_path / "goal.json").read_text())
     assert report["recorded"]["episodes"] == report["perceived"]["episodes"] == 1
-    assert report["trained_on"] == sum(e["success"] for e in Demos(demos).episodes) - 1 and set(
-        report["perceived"]
-    ) >= {"median", "mean", "within_0.1", "per_family"}
+    assert report["starts"] == 8 and set(report["perceived"]) >= {"median", "mean", "within_0.1", "per_family"}
     assert Agent.from_pretrained(out).goal_estimator is not None
     code = main(["train", "goal", "--agent", str(out.parent / "nothing"), "--demos", str(demos), "--out", str(out)])
     assert code not in (0, None) and "nothing" in capsys.readouterr().err

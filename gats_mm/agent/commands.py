@@ -128,12 +128,21 @@ def add_goal_parser(train) -> None:
     stage.add_argument(
         "--agent", type=Path, required=True, help="agent trained with --privileged goal --find-reference --keypoint"
     )
-    stage.add_argument("--demos", type=Path, required=True, help="demonstrations folder with recorded positions")
+    stage.add_argument(
+        "--demos", type=Path, required=True, help="demonstrations folder with recorded positions, to check it on"
+    )
     stage.add_argument("--out", type=Path, required=True, help="checkpoint folder: the agent with its estimator")
-    stage.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
-    stage.add_argument("--batch-size", type=int, default=256, help="episodes per step (default 256)")
-    stage.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    stage.add_argument("--held-out", type=int, default=500, help="last successful episodes held out (default 500)")
+    stage.add_argument(
+        "--starts", type=int, default=100_000, help="training-split episode starts to fit on (default 100000)"
+    )
+    stage.add_argument("--steps", type=int, default=10000, help="optimiser steps (default 10000)")
+    stage.add_argument("--batch-size", type=int, default=256, help="starts per step (default 256)")
+    stage.add_argument(
+        "--seed", type=int, default=1, help="seed of the starts and the fit (default 1; demonstrations use 0)"
+    )
+    stage.add_argument(
+        "--held-out", type=int, default=500, help="check on the first steps of --demos' last N successful episodes"
+    )
     stage.add_argument("--json", type=Path, default=None, help="also write the held-out distances to this JSON file")
 
 
@@ -200,7 +209,7 @@ def run(args: argparse.Namespace) -> dict | None:
         from gats_mm.agent.goal import fit_goal_estimator
 
         return fit_goal_estimator(
-            args.agent, args.demos, args.out, args.steps, args.batch_size, args.seed, args.held_out
+            args.agent, args.demos, args.out, args.starts, args.steps, args.batch_size, args.seed, args.held_out
         )
     if args.command == "train":
         from gats_mm.presets import preset, sized

@@ -11,12 +11,14 @@ marks them (:func:`gats_mm.agent.find.keypoint`). An agent built with it is told
 estimate, held for the episode, where a privileged agent is told the simulator's goal
 (:meth:`gats_mm.agent.policy.Agent.estimate_goal`, :class:`gats_mm.agent.policy.Rollout`).
 
-A module of our own, not the paper's recipe: it is trained apart from the policy, by regression
-on the demonstrations (:func:`train_goal`), with the simulator's positions at the first step as
-inputs (``Demos.named``, ``Demos.reference``) and the expert's goal there as target
-(``Demos.goal``, :func:`gats_mm.agent.expert.goal_point`). The expert's goal moves little
-within an episode: the cell and the side of a reference block that stays put do not move, a
-direction is taken from the start, and a separation's target moves along the push.
+A module of our own, not the paper's recipe, trained apart from the policy by regression
+(:func:`train_goal`): inputs the simulator's positions of the two blocks at the first step,
+target the expert's goal there (:func:`gats_mm.agent.demos.positions_of`). Its training starts
+are drawn from the training split's episodes, as many as wanted, since a start costs a reset of
+the physics and no frame (:meth:`Starts.drawn`); it is checked on a demonstrations folder's
+first frames, through the finder (:func:`goal_errors`). The expert's goal moves little within an
+episode: a cell, and the side of a reference block that stays put, do not move, a direction is
+taken from the start, and a separation's target moves along the push.
 """
 
 from __future__ import annotations
@@ -82,40 +84,64 @@ class GoalEstimator(nn.Module):
     def config(self) -> dict:
         return {"text_width": self.text_width, "width": self.width}
 
-    def forward(self, text_states: Tensor, text_mask: Tensor, named: Tensor, reference: Tensor) -> Tensor:
-        """text_states [B, L, D] (the frozen LM's final states over the instruction), text_mask
-        [B, L]; named, reference [B, 2] where the blocks the instruction names stand (a reference
-        is read and ignored where the instruction names one block) -> goal [B, 2]."""
-        text = nn.functional.gelu(self.text(pooled(text_states, text_mask)))
+    def forward(self, summary: Tensor, named: Tensor, reference: Tensor) -> Tensor:
+        """summary [B, 2D]: :func:`pooled` over the frozen LM's final states over the instruction;
+        named, reference [B, 2] where the blocks the instruction names stand (a reference is read
+        and ignored where the instruction names one block) -> goal [B, 2]."""
+        text = nn.functional.gelu(self.text(summary))
         return self.mlp(torch.cat([text, geometry(named, reference)], dim=-1))
 
 
 class Starts:
-    """The first step of each of ``episodes`` of a :class:`gats_mm.agent.demos.Demos`, as
-    :func:`train_goal` learns from it: ``texts`` (the instructions), ``families``, ``codes``
-    int64 [E, cameras, frame_tokens] the first frames, and float [E, 2] the ``effector``, the
-    recorded ``named`` block, ``reference`` block (NaN where there is none) and expert's ``goal``."""
+    """Episodes' first steps, as :func:`train_goal` learns from them: ``texts`` (the
+    instructions), ``families``, and float [E, 2] the ``named`` block, the ``reference`` block
+    (NaN where there is none) and the expert's ``goal``; from a demonstrations folder also
+    ``codes`` int64 [E, cameras, frame_tokens] the first frames and the ``effector`` [E, 2]."""
 
-    def __init__(self, demos, episodes: Sequence[dict]):
+    def __init__(self, texts, families, named, reference, goal, codes=None, effector=None):
+        self.texts, self.families = list(texts), list(families)
+        self.named, self.reference, self.goal = named, reference, goal
+        self.codes, self.effector = codes, effector
+
+    @classmethod
+    def recorded(cls, demos, episodes: Sequence[dict]) -> Starts:
+        """The first steps of ``episodes`` of a :class:`gats_mm.agent.demos.Demos`."""
         if demos.goal is None:
-            raise ValueError("the goal estimator learns from recorded positions; run `gats-mm agent add-positions`")
+            raise ValueError("the goal estimator is checked on recorded positions; run `gats-mm agent add-positions`")
         rows = np.array([e["start"] for e in episodes])
-        self.texts = [e["instruction"] for e in episodes]
-        self.families = [e["family"] for e in episodes]
-        self.codes = torch.from_numpy(np.asarray(demos.codes[rows], dtype=np.int64))
-        positions = (demos.effector, demos.named, demos.reference, demos.goal)
-        self.effector, self.named, self.reference, self.goal = (torch.from_numpy(a[rows]) for a in positions)
+        named, reference, goal, effector = (torch.from_numpy(a[rows]) for a in (demos.named, demos.reference,
+                                            demos.goal, demos.effector))  # fmt: skip
+        codes = torch.from_numpy(np.asarray(demos.codes[rows], dtype=np.int64))
+        return cls([e["instruction"] for e in episodes], [e["family"] for e in episodes], named, reference, goal,
+                   codes, effector)  # fmt: skip
+
+    @classmethod
+    def drawn(cls, n: int, seed: int, blocks: int = 4) -> Starts:
+        """The first steps of ``n`` training-split episodes, the families taking turns, as
+        ``gats-mm agent demos`` would start them with ``seed`` (no frames rendered)."""
+        from gats_mm.agent.demos import episode_seed, positions_of
+        from gats_mm.agent.env import TableEnv
+        from gats_mm.world.language import FAMILIES
+
+        env = TableEnv(blocks=blocks, cameras=(), split="train")
+        texts, families, rows = [], [], []
+        for i in range(n):
+            _, info = env.reset(seed=episode_seed(seed, i), options={"family": FAMILIES[i % len(FAMILIES)]})
+            texts.append(info["instruction"])
+            families.append(info["family"])
+            rows.append(positions_of(info))
+        named, goal, reference = (torch.tensor(np.asarray(a, dtype=np.float32)) for a in zip(*rows, strict=True))
+        return cls(texts, families, named, reference, goal)
 
 
 @torch.no_grad()
-def read_instructions(agent, texts: Sequence[str], batch_size: int = 256) -> tuple[Tensor, Tensor]:
-    """The frozen LM's final states over ``texts``: [E, L, D] and mask [E, L], padded to the longest."""
-    ids, mask = agent.tokenize(list(texts))
-    steps = agent.text_steps(ids.shape[1], "cpu")
-    states = [
-        agent.lm(ids[i : i + batch_size], steps, mask[i : i + batch_size]) for i in range(0, len(ids), batch_size)
-    ]
-    return torch.cat(states), mask
+def read_instructions(agent, texts: Sequence[str], batch_size: int = 256) -> Tensor:
+    """The frozen LM's summaries of ``texts`` (:func:`pooled`): [E, 2D]."""
+    summaries = []
+    for i in range(0, len(texts), batch_size):
+        ids, mask = agent.tokenize(list(texts[i : i + batch_size]))
+        summaries.append(pooled(agent.lm(ids, agent.text_steps(ids.shape[1], ids.device), mask), mask))
+    return torch.cat(summaries)
 
 
 def stand_ins(reference: Tensor, generator: torch.Generator) -> Tensor:
@@ -127,7 +153,7 @@ def stand_ins(reference: Tensor, generator: torch.Generator) -> Tensor:
 
 
 def train_goal(
-    agent, starts: Starts, steps: int = 3000, batch_size: int = 256, lr: float = 1e-3, noise: float = 0.02,
+    agent, starts: Starts, steps: int = 10000, batch_size: int = 256, lr: float = 1e-3, noise: float = 0.02,
     seed: int = 0, width: int = 256,
 ) -> GoalEstimator:  # fmt: skip
     """Give ``agent`` a fresh goal estimator (:meth:`gats_mm.agent.policy.Agent.add_goal_estimator`)
@@ -138,16 +164,14 @@ def train_goal(
     generator = torch.Generator().manual_seed(seed)
     agent.add_goal_estimator(width)
     estimator = agent.goal_estimator.train()
-    states, mask = read_instructions(agent, starts.texts)
+    summaries = read_instructions(agent, starts.texts)
     optimizer = torch.optim.Adam(estimator.parameters(), lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
     for _ in range(steps):
-        rows = torch.randint(len(states), (batch_size,), generator=generator)
-        named = starts.named[rows] + noise * torch.randn(batch_size, 2, generator=generator)
-        reference = stand_ins(starts.reference[rows], generator) + noise * torch.randn(
-            batch_size, 2, generator=generator
-        )
-        loss = (estimator(states[rows], mask[rows], named, reference) - starts.goal[rows]).square().sum(-1).mean()
+        rows = torch.randint(len(summaries), (batch_size,), generator=generator)
+        named, reference = starts.named[rows], stand_ins(starts.reference[rows], generator)
+        named, reference = (x + noise * torch.randn(x.shape, generator=generator) for x in (named, reference))
+        loss = (estimator(summaries[rows], named, reference) - starts.goal[rows]).square().sum(-1).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -158,20 +182,20 @@ def train_goal(
 @torch.no_grad()
 def goal_errors(agent, starts: Starts, cameras: Sequence[str], perceived: bool, batch_size: int = 64) -> Tensor:
     """Distances [E] from the agent's estimated goals to the expert's at the first steps of
-    ``starts`` (recorded with ``cameras``): from the recorded positions, or, ``perceived``, from
-    the first frames as acting estimates them (:meth:`gats_mm.agent.policy.Agent.estimate_goal`)."""
-    states, mask = read_instructions(agent, starts.texts)
+    ``starts``: from their recorded positions, or, ``perceived``, from their first frames
+    (recorded with ``cameras``) as acting estimates them (:meth:`gats_mm.agent.policy.Agent.estimate_goal`)."""
     estimates = []
-    for i in range(0, len(states), batch_size):
+    for i in range(0, len(starts.texts), batch_size):
         rows = slice(i, i + batch_size)
         if perceived:
-            ids, ids_mask = agent.tokenize(starts.texts[rows])
+            ids, mask = agent.tokenize(starts.texts[rows])
             frames = {c: starts.codes[rows, cameras.index(c)] for c in agent.cameras}
             effector = starts.effector[rows] if agent.proprioception is not None else None
-            estimates.append(agent.estimate_goal(ids, ids_mask, frames, effector))
+            estimates.append(agent.estimate_goal(ids, mask, frames, effector))
         else:
             reference = torch.nan_to_num(starts.reference[rows], nan=0.0)
-            estimates.append(agent.goal_estimator(states[rows], mask[rows], starts.named[rows], reference))
+            summary = read_instructions(agent, starts.texts[rows])
+            estimates.append(agent.goal_estimator(summary, starts.named[rows], reference))
     return (torch.cat(estimates) - starts.goal).norm(dim=-1)
 
 
@@ -187,27 +211,26 @@ def summarize(errors: Tensor, families: Sequence[str]) -> dict:
 
 
 def fit_goal_estimator(
-    checkpoint: str | Path, demos: str | Path, out: str | Path, steps: int = 3000, batch_size: int = 256,
-    seed: int = 0, held_out: int = 500,
+    checkpoint: str | Path, demos: str | Path, out: str | Path, starts: int = 100_000, steps: int = 10000,
+    batch_size: int = 256, seed: int = 1, held_out: int = 500,
 ) -> dict:  # fmt: skip
     """``gats-mm train goal``: load the agent at ``checkpoint`` (told the goal, with both
-    keypoints), fit a goal estimator on the first steps of ``demos``'s successful episodes but the
-    last ``held_out``, save the agent with it at ``out`` and return the held-out distances
-    (:func:`summarize`) from the recorded positions (``recorded``) and from the first frames as
-    acting perceives them (``perceived``), with the settings."""
+    keypoints), fit a goal estimator on ``starts`` first steps drawn with ``seed``
+    (:meth:`Starts.drawn`; the demonstrations are recorded with seed 0), save the agent with it
+    at ``out`` and return its distances on the first steps of the last ``held_out`` successful
+    episodes of ``demos`` (:func:`summarize`): from their recorded positions (``recorded``) and
+    from their first frames as acting perceives them (``perceived``); with the settings."""
     from gats_mm.agent.demos import Demos
     from gats_mm.agent.policy import Agent
-    from gats_mm.train.agent import split_episodes
 
     agent = Agent.from_pretrained(checkpoint)
     recorded = Demos(demos)
-    (trained_on,), held = split_episodes(recorded, [len(recorded)], held_out)
-    train_goal(agent, Starts(recorded, trained_on), steps, batch_size, seed=seed)
-    held = Starts(recorded, held)
+    held = Starts.recorded(recorded, [e for e in recorded.episodes if e["success"]][-held_out:])
+    train_goal(agent, Starts.drawn(starts, seed, recorded.request["blocks"]), steps, batch_size, seed=seed)
     report = {
         name: summarize(goal_errors(agent, held, recorded.cameras, perceived), held.families)
         for name, perceived in (("recorded", False), ("perceived", True))
     }
     agent.save_pretrained(out)
-    return report | {"checkpoint": str(checkpoint), "demos": str(demos), "steps": steps, "batch_size": batch_size,
-                     "seed": seed, "trained_on": len(trained_on)}  # fmt: skip
+    settings = {"checkpoint": str(checkpoint), "demos": str(demos), "starts": starts, "steps": steps, "seed": seed}
+    return report | settings | {"batch_size": batch_size}

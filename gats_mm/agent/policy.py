@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS
 from gats_mm.agent.find import Finder, Found, keypoint
-from gats_mm.agent.goal import GoalEstimator
+from gats_mm.agent.goal import GoalEstimator, pooled
 from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
 from gats_mm.compose import GATHERED, Composite, Feed
 from gats_mm.gats import GATS, Modality
@@ -225,9 +225,9 @@ class Agent(ReadsText, nn.Module):
         centre = torch.zeros(b, 1, 2, device=text.device)
         effector = None if effector is None else effector[:, None]
         _, found = self.forward(text, text_mask, one, valid, effector=effector, find=True, privileged=centre)
-        states = self.lm(text, self.text_steps(length, text.device), text_mask)
+        summary = pooled(self.lm(text, self.text_steps(length, text.device), text_mask), text_mask)
         named, reference = keypoint(found.patches[:, 0]), keypoint(found.reference_patches[:, 0])
-        return self.goal_estimator(states, text_mask, named, reference)
+        return self.goal_estimator(summary, named, reference)
 
     def feed(self) -> Feed | None:
         """The :data:`gats_mm.compose.Feed` of an agent with a keypoint (None without): each
