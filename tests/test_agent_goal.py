@@ -19,12 +19,14 @@ SMALL = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "
 ARGS = {"steps": 2, "batch_size": 4, "window": 1, "context": 1, "val_episodes": 1, "progress": False}
 
 
-@pytest.fixture(scope="module")
-def told(demos, tmp_path_factory):
-    """An agent told the goal, with both blocks' keypoints, saved; its folder."""
+@pytest.fixture(scope="module", params=["goal", "named goal"])
+def told(demos, tmp_path_factory, request):
+    """An agent told the goal (with both blocks' keypoints) or the named block and the goal (with
+    the reference block's read-outs), saved; its folder."""
     out = tmp_path_factory.mktemp("told") / "agent"
-    train_agent(demos, out, log=out.parent / "log.jsonl", privileged=("goal",), find_weight=1.0, find_reference=True,
-                keypoint=True, **ARGS, **SMALL)  # fmt: skip
+    parts = tuple(request.param.split())
+    train_agent(demos, out, log=out.parent / "log.jsonl", privileged=parts, find_weight=1.0, find_reference=True,
+                keypoint=parts == ("goal",), **ARGS, **SMALL)  # fmt: skip
     return out
 
 
@@ -75,11 +77,15 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
     rows = [e["start"] for e in recorded.episodes[:2]]
     frames = [{"top": torch.from_numpy(recorded.codes[[r + t for r in rows], 0].astype("int64"))} for t in range(3)]
     effector = [torch.from_numpy(recorded.effector[[r + t for r in rows]]) for t in range(3)]
-    goal = loaded.estimate_goal(text, mask, frames[0], effector[0])
-    assert torch.equal(goal, agent.estimate_goal(text, mask, frames[0], effector[0]))
+    goal, named = loaded.estimate_goal(text, mask, frames[0], effector[0])
+    assert torch.equal(goal, agent.estimate_goal(text, mask, frames[0], effector[0])[0])
     estimating, told_it = loaded.rollout(text, mask), loaded.rollout(text, mask)
     for f, e in zip(frames, effector, strict=True):
-        assert torch.equal(estimating.logits(f, e), told_it.logits(f, e, privileged=goal))
+        state = goal
+        if loaded.privileged_parts == ("named", "goal"):  # marked in this frame, told the last mark meanwhile
+            named = loaded.perceive(text, mask, f, e, torch.cat([named, goal], dim=-1))[0]
+            state = torch.cat([named, goal], dim=-1)
+        assert torch.equal(estimating.logits(f, e), told_it.logits(f, e, privileged=state))
     assert torch.equal(estimating.goal, goal)  # held from the first step
     vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
     result = evaluate_agent(loaded, vq, episodes_per_family=1, batch_size=1, families=("block2block",),
@@ -88,10 +94,12 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
 
 
 def test_only_an_agent_told_the_goal_with_both_keypoints_takes_an_estimator(demos, tmp_path):
-    plain = train_agent(demos, tmp_path / "plain", log=tmp_path / "plain.jsonl", find_weight=1.0, keypoint=True,
-                        privileged=("goal",), **ARGS, **SMALL)  # fmt: skip
-    with pytest.raises(ValueError, match="a goal estimator stands in for the told goal"):
-        plain.add_goal_estimator()
+    for name, options in {"no-reference": {"find_weight": 1.0, "privileged": ("goal",)},
+                          "no-goal": {"find_weight": 1.0, "find_reference": True, "privileged": ("named",)},
+                          "no-finder": {"privileged": ("goal",)}}.items():  # fmt: skip
+        plain = train_agent(demos, tmp_path / name, log=tmp_path / f"{name}.jsonl", **options, **ARGS, **SMALL)
+        with pytest.raises(ValueError, match="a goal estimator stands in for the told goal"):
+            plain.add_goal_estimator()
 
 
 def test_train_goal_fits_saves_and_reports_the_held_out_distances(demos, told, tmp_path, capsys):

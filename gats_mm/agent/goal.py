@@ -191,7 +191,7 @@ def goal_errors(agent, starts: Starts, cameras: Sequence[str], perceived: bool, 
             ids, mask = agent.tokenize(starts.texts[rows])
             frames = {c: starts.codes[rows, cameras.index(c)] for c in agent.cameras}
             effector = starts.effector[rows] if agent.proprioception is not None else None
-            estimates.append(agent.estimate_goal(ids, mask, frames, effector))
+            estimates.append(agent.estimate_goal(ids, mask, frames, effector)[0])
         else:
             reference = torch.nan_to_num(starts.reference[rows], nan=0.0)
             summary = read_instructions(agent, starts.texts[rows])

@@ -196,38 +196,56 @@ class Agent(ReadsText, nn.Module):
             self.reference_keypoint = _zero_linear(2, self.actor.width)
 
     def add_goal_estimator(self, width: int = 256) -> None:
-        """Give the agent a fresh :class:`gats_mm.agent.goal.GoalEstimator`: a rollout then tells
-        it the goal the estimator computes from the instruction and the finder's keypoints at the
-        first step (:meth:`estimate_goal`) where a privileged agent is told the simulator's. So it
-        needs an agent told the goal alone (``privileged=("goal",)``) with keypoints of both
-        blocks (``keypoint`` and ``find_reference``)."""
-        if self.privileged_parts != ("goal",) or self.reference_keypoint is None:
+        """Give the agent a fresh :class:`gats_mm.agent.goal.GoalEstimator`. A rollout then tells
+        it, where a privileged agent is told the simulator's, the goal the estimator computes at
+        the first step (:meth:`estimate_goal`) and, if it is told the named block, where its
+        finder marks that block at each step (:meth:`perceive`). So it needs an agent told the
+        goal, or the named block and the goal, with the reference block's read-outs."""
+        reads_reference = self.finder is not None and self.finder.reference_patches is not None
+        if self.privileged_parts not in (("goal",), ("named", "goal")) or not reads_reference:
             raise ValueError(
-                "a goal estimator stands in for the told goal: build the agent with privileged=('goal',), "
-                "keypoint=True and find_reference=True"
+                "a goal estimator stands in for the told goal: build the agent with privileged=('goal',) or "
+                "('named', 'goal') and a finder with find_reference=True"
             )
         self.goal_estimator = GoalEstimator(self.gats.modalities[TEXT].width, width)
 
     @torch.no_grad()
-    def estimate_goal(
-        self, text: Tensor, text_mask: Tensor, frames: Mapping[str, Tensor], effector: Tensor | None = None
-    ) -> Tensor:
-        """The goal estimator's point for episodes at their first step: text, text_mask [B, L];
-        frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with proprioception) -> goal
-        [B, 2]. One parallel pass over that step,
-        told the table's centre as goal, gives the keypoints where the finder marks the two
-        blocks; the estimator reads them with the LM's states over the instruction."""
-        if self.goal_estimator is None:
-            raise ValueError("this agent has no goal estimator (train one with `gats-mm train goal`)")
-        b, length = text.shape
+    def perceive(
+        self,
+        text: Tensor,
+        text_mask: Tensor,
+        frames: Mapping[str, Tensor],
+        effector: Tensor | None = None,
+        privileged: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        """Where the finder marks the named block and (with reference read-outs; else None) the
+        reference block in one step's frames, from that step alone: text, text_mask [B, L];
+        frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with proprioception);
+        privileged [B, P] what the agent is told meanwhile -> keypoints [B, 2]
+        (:func:`gats_mm.agent.find.keypoint`), from one parallel pass over that step."""
+        b = text.shape[0]
         one = {c: frames[c][:, None] for c in self.cameras}
         valid = torch.ones(b, 1, dtype=torch.bool, device=text.device)
-        centre = torch.zeros(b, 1, 2, device=text.device)
-        effector = None if effector is None else effector[:, None]
-        _, found = self.forward(text, text_mask, one, valid, effector=effector, find=True, privileged=centre)
-        summary = pooled(self.lm(text, self.text_steps(length, text.device), text_mask), text_mask)
-        named, reference = keypoint(found.patches[:, 0]), keypoint(found.reference_patches[:, 0])
-        return self.goal_estimator(summary, named, reference)
+        effector, privileged = (None if x is None else x[:, None] for x in (effector, privileged))
+        _, found = self.forward(text, text_mask, one, valid, effector=effector, find=True, privileged=privileged)
+        reference = None if found.reference_patches is None else keypoint(found.reference_patches[:, 0])
+        return keypoint(found.patches[:, 0]), reference
+
+    @torch.no_grad()
+    def estimate_goal(
+        self, text: Tensor, text_mask: Tensor, frames: Mapping[str, Tensor], effector: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """The goal estimator's point for episodes at their first step: text, text_mask [B, L];
+        frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with proprioception) -> goal
+        [B, 2], and the named block's keypoint [B, 2] it read. The estimator reads the LM's
+        states over the instruction and the two blocks where the finder marks them
+        (:meth:`perceive`), the agent told zeros meanwhile (the table's centre)."""
+        if self.goal_estimator is None:
+            raise ValueError("this agent has no goal estimator (train one with `gats-mm train goal`)")
+        zeros = torch.zeros(text.shape[0], self.privileged.in_features, device=text.device)
+        named, reference = self.perceive(text, text_mask, frames, effector, zeros)
+        summary = pooled(self.lm(text, self.text_steps(text.shape[1], text.device), text_mask), text_mask)
+        return self.goal_estimator(summary, named, reference), named
 
     def feed(self) -> Feed | None:
         """The :data:`gats_mm.compose.Feed` of an agent with a keypoint (None without): each
@@ -420,8 +438,10 @@ class Rollout:
     With ``guidance`` λ != 0 the batch is doubled, the second half with the instruction dropped,
     and the policy is softmax(l_c + λ (l_c - l_u)); λ = 0 is the conditional policy alone.
 
-    An agent with a goal estimator, not told a goal, is told at every step the one its estimator
-    computes at the first (:meth:`Agent.estimate_goal`), kept in ``goal`` [B, 2].
+    An agent with a goal estimator, not told its state, is told at every step the goal its
+    estimator computes at the first (:meth:`Agent.estimate_goal`), kept in ``goal`` [B, 2], and,
+    if it reads the named block, where its finder marks it in this step's frame, told the last
+    step's mark meanwhile (:meth:`Agent.perceive`), kept in ``named`` [B, 2].
     """
 
     def __init__(self, agent: Agent, text: Tensor, text_mask: Tensor, guidance: float = 0.5):
@@ -442,6 +462,7 @@ class Rollout:
         self.next_step = length
         self.text, self.text_mask = text, text_mask
         self.goal: Tensor | None = None
+        self.named: Tensor | None = None
 
     @torch.inference_mode()
     def logits(
@@ -452,9 +473,7 @@ class Rollout:
         (guided) action logits [B, 2, bins]."""
         agent = self.agent
         if privileged is None and agent.goal_estimator is not None:
-            if self.goal is None:
-                self.goal = agent.estimate_goal(self.text, self.text_mask, frames, effector)
-            privileged = self.goal
+            privileged = self.estimated_state(frames, effector)
         inputs = {c: frames[c].repeat(self.repeat, 1) for c in agent.cameras}
         effector, privileged = (None if x is None else x[:, None] for x in (effector, privileged))
         # built once and copied: a session checks that its copies are equal, which mapping every copy
@@ -467,6 +486,18 @@ class Rollout:
             return logits
         conditional, unconditional = logits.chunk(2)
         return guided_logits(conditional, unconditional, self.guidance)
+
+    def estimated_state(self, frames: Mapping[str, Tensor], effector: Tensor | None) -> Tensor:
+        """What an agent with a goal estimator is told at this step, in place of the simulator's
+        state: [B, P], the goal or the named block and the goal (:class:`Rollout`)."""
+        agent = self.agent
+        if self.goal is None:
+            self.goal, self.named = agent.estimate_goal(self.text, self.text_mask, frames, effector)
+        if agent.privileged_parts == ("goal",):
+            return self.goal
+        told_now = torch.cat([self.named, self.goal], dim=-1)  # the last step's mark (at the first, the estimate's)
+        self.named = agent.perceive(self.text, self.text_mask, frames, effector, told_now)[0]
+        return torch.cat([self.named, self.goal], dim=-1)
 
     def act(
         self,
