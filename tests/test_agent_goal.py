@@ -12,7 +12,8 @@ from gats_mm.agent.goal import Starts, geometry, goal_errors, pooled, stand_ins,
 from gats_mm.agent.policy import Agent
 from gats_mm.cli import main
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import train_agent
+from gats_mm.train.agent import Episodes, train_agent
+from gats_mm.train.agent import privileged_state as windows_state
 from gats_mm.vq import VQTokenizer
 
 SMALL = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}
@@ -77,14 +78,13 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
     rows = [e["start"] for e in recorded.episodes[:2]]
     frames = [{"top": torch.from_numpy(recorded.codes[[r + t for r in rows], 0].astype("int64"))} for t in range(3)]
     effector = [torch.from_numpy(recorded.effector[[r + t for r in rows]]) for t in range(3)]
-    goal, named = loaded.estimate_goal(text, mask, frames[0], effector[0])
+    goal, _ = loaded.estimate_goal(text, mask, frames[0], effector[0])
     assert torch.equal(goal, agent.estimate_goal(text, mask, frames[0], effector[0])[0])
     estimating, told_it = loaded.rollout(text, mask), loaded.rollout(text, mask)
     for f, e in zip(frames, effector, strict=True):
         state = goal
-        if loaded.privileged_parts == ("named", "goal"):  # marked in this frame, told the last mark meanwhile
-            named = loaded.perceive(text, mask, f, e, torch.cat([named, goal], dim=-1))[0]
-            state = torch.cat([named, goal], dim=-1)
+        if loaded.privileged_parts == ("named", "goal"):  # marked in this step's frame
+            state = torch.cat([loaded.perceive(text, mask, f, e)[0], goal], dim=-1)
         assert torch.equal(estimating.logits(f, e), told_it.logits(f, e, privileged=state))
     assert torch.equal(estimating.goal, goal)  # held from the first step
     vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
@@ -113,3 +113,15 @@ def test_train_goal_fits_saves_and_reports_the_held_out_distances(demos, told, t
     assert Agent.from_pretrained(out).goal_estimator is not None
     code = main(["train", "goal", "--agent", str(out.parent / "nothing"), "--demos", str(demos), "--out", str(out)])
     assert code not in (0, None) and "nothing" in capsys.readouterr().err
+
+
+def test_untold_windows_are_told_zeros_and_the_drop_needs_a_told_state(demos, tmp_path):
+    recorded = Demos(demos)
+    agent = train_agent(demos, tmp_path / "drop", log=tmp_path / "drop.jsonl", privileged=("named", "goal"),
+                        privileged_drop=0.5, **ARGS, **SMALL)  # fmt: skip
+    b = Episodes(recorded, recorded.episodes[:2], ("top",), 1, agent.tokenize).chunks(2)[0]
+    told_all = windows_state(agent, b)
+    state = windows_state(agent, b._replace(untold=torch.tensor([True, False])))
+    assert (state[0] == 0).all() and torch.equal(state[1], told_all[1]) and (told_all[0] != 0).any()
+    with pytest.raises(ValueError, match="--privileged-drop must lie in"):
+        train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", privileged_drop=0.3, **ARGS)

@@ -99,6 +99,13 @@ def add_train_parser(train) -> None:
         "at every step, in training and in eval (gats_mm.agent.privileged)",
     )
     stage.add_argument(
+        "--privileged-drop",
+        type=float,
+        default=0.0,
+        help="probability that a training window is told zeros in place of --privileged, so that the finder "
+        "also marks the blocks from the frame alone, as `gats-mm train goal`'s rollouts need (default 0)",
+    )
+    stage.add_argument(
         "--shares",
         type=float,
         nargs="+",
@@ -242,6 +249,7 @@ def run(args: argparse.Namespace) -> dict | None:
             find_goal=args.find_goal,
             find_reference=args.find_reference,
             privileged=tuple(args.privileged),
+            privileged_drop=args.privileged_drop,
             find_bins=args.find_bins,
             keypoint=args.keypoint,
             shares=args.shares,

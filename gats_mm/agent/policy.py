@@ -211,23 +211,19 @@ class Agent(ReadsText, nn.Module):
 
     @torch.no_grad()
     def perceive(
-        self,
-        text: Tensor,
-        text_mask: Tensor,
-        frames: Mapping[str, Tensor],
-        effector: Tensor | None = None,
-        privileged: Tensor | None = None,
+        self, text: Tensor, text_mask: Tensor, frames: Mapping[str, Tensor], effector: Tensor | None = None
     ) -> tuple[Tensor, Tensor | None]:
         """Where the finder marks the named block and (with reference read-outs; else None) the
-        reference block in one step's frames, from that step alone: text, text_mask [B, L];
-        frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with proprioception);
-        privileged [B, P] what the agent is told meanwhile -> keypoints [B, 2]
-        (:func:`gats_mm.agent.find.keypoint`), from one parallel pass over that step."""
+        reference block in one step's frames, from that step alone, the agent told zeros in place
+        of any privileged state (as ``train_agent``'s ``privileged_drop`` windows are): text,
+        text_mask [B, L]; frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with
+        proprioception) -> keypoints [B, 2] (:func:`gats_mm.agent.find.keypoint`)."""
         b = text.shape[0]
         one = {c: frames[c][:, None] for c in self.cameras}
         valid = torch.ones(b, 1, dtype=torch.bool, device=text.device)
-        effector, privileged = (None if x is None else x[:, None] for x in (effector, privileged))
-        _, found = self.forward(text, text_mask, one, valid, effector=effector, find=True, privileged=privileged)
+        effector = None if effector is None else effector[:, None]
+        zeros = None if self.privileged is None else torch.zeros(b, 1, self.privileged.in_features, device=text.device)
+        _, found = self.forward(text, text_mask, one, valid, effector=effector, find=True, privileged=zeros)
         reference = None if found.reference_patches is None else keypoint(found.reference_patches[:, 0])
         return keypoint(found.patches[:, 0]), reference
 
@@ -239,11 +235,10 @@ class Agent(ReadsText, nn.Module):
         frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with proprioception) -> goal
         [B, 2], and the named block's keypoint [B, 2] it read. The estimator reads the LM's
         states over the instruction and the two blocks where the finder marks them
-        (:meth:`perceive`), the agent told zeros meanwhile (the table's centre)."""
+        (:meth:`perceive`)."""
         if self.goal_estimator is None:
             raise ValueError("this agent has no goal estimator (train one with `gats-mm train goal`)")
-        zeros = torch.zeros(text.shape[0], self.privileged.in_features, device=text.device)
-        named, reference = self.perceive(text, text_mask, frames, effector, zeros)
+        named, reference = self.perceive(text, text_mask, frames, effector)
         summary = pooled(self.lm(text, self.text_steps(text.shape[1], text.device), text_mask), text_mask)
         return self.goal_estimator(summary, named, reference), named
 
@@ -440,8 +435,8 @@ class Rollout:
 
     An agent with a goal estimator, not told its state, is told at every step the goal its
     estimator computes at the first (:meth:`Agent.estimate_goal`), kept in ``goal`` [B, 2], and,
-    if it reads the named block, where its finder marks it in this step's frame, told the last
-    step's mark meanwhile (:meth:`Agent.perceive`), kept in ``named`` [B, 2].
+    if it is told the named block, where its finder marks that block in this step's frame
+    (:meth:`Agent.perceive`).
     """
 
     def __init__(self, agent: Agent, text: Tensor, text_mask: Tensor, guidance: float = 0.5):
@@ -462,7 +457,6 @@ class Rollout:
         self.next_step = length
         self.text, self.text_mask = text, text_mask
         self.goal: Tensor | None = None
-        self.named: Tensor | None = None
 
     @torch.inference_mode()
     def logits(
@@ -492,12 +486,12 @@ class Rollout:
         state: [B, P], the goal or the named block and the goal (:class:`Rollout`)."""
         agent = self.agent
         if self.goal is None:
-            self.goal, self.named = agent.estimate_goal(self.text, self.text_mask, frames, effector)
+            self.goal, named = agent.estimate_goal(self.text, self.text_mask, frames, effector)
+        elif agent.privileged_parts == ("named", "goal"):
+            named = agent.perceive(self.text, self.text_mask, frames, effector)[0]
         if agent.privileged_parts == ("goal",):
             return self.goal
-        told_now = torch.cat([self.named, self.goal], dim=-1)  # the last step's mark (at the first, the estimate's)
-        self.named = agent.perceive(self.text, self.text_mask, frames, effector, told_now)[0]
-        return torch.cat([self.named, self.goal], dim=-1)
+        return torch.cat([named, self.goal], dim=-1)
 
     def act(
         self,

@@ -62,7 +62,8 @@ class Windows(NamedTuple):
     """A batch of windows: text, text_mask [B, L]; frames {camera: [B, W, 256]}; actions
     [B, W, 2]; valid [B, W]; drop [B]; effector, named, goal and reference [B, W, 2] (zeros
     where the demonstrations hold none; reference NaN where the instruction names one block);
-    family [B], the episode's index in FAMILIES."""
+    family [B], the episode's index in FAMILIES; untold [B] bool, windows told zeros in place of
+    the privileged state (None: none)."""
 
     text: torch.Tensor
     text_mask: torch.Tensor
@@ -75,11 +76,13 @@ class Windows(NamedTuple):
     goal: torch.Tensor
     reference: torch.Tensor
     family: torch.Tensor
+    untold: torch.Tensor | None = None
 
     def part(self, rows: slice, device: torch.device) -> Windows:
         """The windows ``rows`` (a rank's share of a global batch) on ``device``."""
         return Windows(*(
-            {k: v[rows].to(device) for k, v in field.items()} if isinstance(field, dict) else field[rows].to(device)
+            {k: v[rows].to(device) for k, v in field.items()} if isinstance(field, dict)
+            else None if field is None else field[rows].to(device)
             for field in self
         ))  # fmt: skip
 
@@ -155,11 +158,13 @@ class Episodes:
 
 
 def privileged_state(agent: Agent, b: Windows) -> torch.Tensor | None:
-    """What ``agent`` is told of the windows ``b`` [B, W, P] (None when it is told nothing)."""
+    """What ``agent`` is told of the windows ``b`` [B, W, P] (None when it is told nothing;
+    zeros for the windows ``b.untold`` marks)."""
     if agent.privileged is None:
         return None
     family = b.family[:, None].expand(b.valid.shape)
-    return told.encode(agent.privileged_parts, b.named, b.goal, b.reference, family)
+    state = told.encode(agent.privileged_parts, b.named, b.goal, b.reference, family)
+    return state if b.untold is None else state.masked_fill(b.untold[:, None, None], 0.0)
 
 
 def referenced(b: Windows, keep: torch.Tensor) -> torch.Tensor:
@@ -287,6 +292,7 @@ def build_agent(
     find_bins: int | None = None,
     keypoint: bool = False,
     privileged: Sequence[str] = (),
+    privileged_drop: float = 0.0,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
@@ -360,6 +366,7 @@ def train_agent(
     keypoint: bool = False,
     shares: Sequence[float] | None = None,
     privileged: Sequence[str] = (),
+    privileged_drop: float = 0.0,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
     docstring; ``shares``: the share of training windows drawn from each, by default their
@@ -377,7 +384,10 @@ def train_agent(
     finder's read-outs (None: the action's ``BINS``); ``keypoint``: the action stream is fed where
     the finder marks the named block (an ``init`` without it gets a fresh one); ``privileged``:
     parts of the simulator's state the action model is told (:mod:`gats_mm.agent.privileged`; an
-    ``init`` must be told the same); ``log_every``: steps between validations."""
+    ``init`` must be told the same); ``privileged_drop``: the probability that a training window
+    is told zeros in place of that state, so that the finder also learns to mark the blocks in
+    the frame alone, as a goal-estimating rollout asks of it (:meth:`Agent.perceive`; validation
+    is always told); ``log_every``: steps between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
@@ -390,6 +400,8 @@ def train_agent(
         raise ValueError("--keypoint reads where the finder marks the named block: give it a --find-weight > 0")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
+    if not 0 <= privileged_drop <= 1 or (privileged_drop and not privileged):
+        raise ValueError(f"--privileged-drop must lie in [0, 1] and needs --privileged, got {privileged_drop}")
     folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
     if not folders:
         raise ValueError("--demos: name at least one demonstrations folder")
@@ -467,7 +479,10 @@ def train_agent(
 
     objective = distributed.wrap(agent, losses, unused=True)
     for step in run:
-        parts = objective(train.sample(rng, batch_size, instruction_drop).part(rows, device))
+        b = train.sample(rng, batch_size, instruction_drop)
+        if privileged_drop:
+            b = b._replace(untold=torch.from_numpy(rng.random(batch_size) < privileged_drop))
+        parts = objective(b.part(rows, device))
         aids = sum(value for name, value in parts.items() if name != "loss")
         norm = optimizer_step(parts["loss"] + find_weight * aids, optimizer, schedule, step)
         validate = (
