@@ -6,7 +6,9 @@ shipped ViT: the tiny LM and vision model, an action model of width 64 and depth
 GATS of width 64) with a frame context of ``--context`` (the paper's 4 by default; the shipped
 agent's is 1), freshly initialised: cost does not depend on the trained weights. Per control step a
 rollout feeds one frame (256 VQ codes) per camera, the effector's position and 8 action tokens,
-with the instruction cached; classifier-free guidance (λ = 0.5) doubles the batch. Rendering is excluded; the VQ
+with the instruction cached; classifier-free guidance (λ = 0.5) doubles the batch. ``--checkpoint``
+times a trained agent instead: one told its state by its own perception (``gats-mm train goal``)
+also runs the finder over each frame before the step. Rendering is excluded; the VQ
 encoding of the frame is timed separately (a camera frame must be encoded every step).
 
 Columns: steps/s (the inverse of the median step latency over all ``--steps``), the median
@@ -23,6 +25,7 @@ import statistics
 import torch
 from timing import processor, time_ms
 
+from gats_mm.agent.policy import Agent
 from gats_mm.train.agent import build_agent
 from gats_mm.vq import VQTokenizer
 
@@ -34,11 +37,20 @@ def main() -> None:
     parser.add_argument("--guidance", type=float, nargs="+", default=[0.5, 0.0])
     parser.add_argument("--context", type=int, default=4, help="frames the vision and action models see")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        help="time this trained agent instead, at its own context (a goal-estimating agent's perception included)",
+    )
     args = parser.parse_args()
     if args.steps < 210:
         parser.error("--steps must be >= 210 (the step-200 window)")
     torch.manual_seed(0)
-    agent = build_agent(context=args.context).to(args.device).eval()
+    if args.checkpoint is None:
+        agent = build_agent(context=args.context).to(args.device).eval()
+    else:
+        agent = Agent.from_pretrained(args.checkpoint).to(args.device)
+        args.context = agent.vision.context
     vq = VQTokenizer.from_pretrained().to(args.device)
     threads = torch.get_num_threads()
     print(f"device {args.device} ({processor(args.device)}), torch threads {threads}, context {args.context}")
