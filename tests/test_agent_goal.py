@@ -100,6 +100,9 @@ def test_only_an_agent_told_the_goal_with_both_keypoints_takes_an_estimator(demo
         plain = train_agent(demos, tmp_path / name, log=tmp_path / f"{name}.jsonl", **options, **ARGS, **SMALL)
         with pytest.raises(ValueError, match="a goal estimator stands in for the told goal"):
             plain.add_goal_estimator()
+    code = main(["train", "goal", "--agent", str(tmp_path / "no-finder"), "--demos", str(demos), "--out",
+                 str(tmp_path / "x")])  # fmt: skip
+    assert code not in (0, None) and not (tmp_path / "x").exists()
 
 
 def test_train_goal_fits_saves_and_reports_the_held_out_distances(demos, told, tmp_path, capsys):

@@ -224,6 +224,7 @@ def fit_goal_estimator(
     from gats_mm.agent.policy import Agent
 
     agent = Agent.from_pretrained(checkpoint)
+    agent.add_goal_estimator()  # refuses an agent it cannot stand in for, before the starts are drawn
     recorded = Demos(demos)
     held = Starts.recorded(recorded, [e for e in recorded.episodes if e["success"]][-held_out:])
     train_goal(agent, Starts.drawn(starts, seed, recorded.request["blocks"]), steps, batch_size, seed=seed)
