@@ -133,7 +133,11 @@ def add_goal_parser(train) -> None:
         "instruction and the first frame (gats_mm.agent.goal; not the paper's recipe)",
     )
     stage.add_argument(
-        "--agent", type=Path, required=True, help="agent trained with --privileged goal --find-reference --keypoint"
+        "--agent",
+        type=Path,
+        required=True,
+        help="agent trained with --find-reference and --privileged named goal (with --privileged-drop), "
+        "or --privileged goal --keypoint",
     )
     stage.add_argument(
         "--demos", type=Path, required=True, help="demonstrations folder with recorded positions, to check it on"

@@ -73,16 +73,12 @@ class GoalEstimator(nn.Module):
 
     def __init__(self, text_width: int, width: int = 256):
         super().__init__()
-        self.text_width, self.width = text_width, width
+        self.width = width
         features = geometry(torch.zeros(1, 2), torch.ones(1, 2)).shape[-1]
         self.text = nn.Linear(2 * text_width, width)
         self.mlp = nn.Sequential(
             nn.Linear(width + features, width), nn.GELU(), nn.Linear(width, width), nn.GELU(), nn.Linear(width, 2)
         )
-
-    @property
-    def config(self) -> dict:
-        return {"text_width": self.text_width, "width": self.width}
 
     def forward(self, summary: Tensor, named: Tensor, reference: Tensor) -> Tensor:
         """summary [B, 2D]: :func:`pooled` over the frozen LM's final states over the instruction;
@@ -214,15 +210,18 @@ def fit_goal_estimator(
     checkpoint: str | Path, demos: str | Path, out: str | Path, starts: int = 100_000, steps: int = 10000,
     batch_size: int = 256, seed: int = 1, held_out: int = 500,
 ) -> dict:  # fmt: skip
-    """``gats-mm train goal``: load the agent at ``checkpoint`` (told the goal, with both
-    keypoints), fit a goal estimator on ``starts`` first steps drawn with ``seed``
-    (:meth:`Starts.drawn`; the demonstrations are recorded with seed 0), save the agent with it
-    at ``out`` and return its distances on the first steps of the last ``held_out`` successful
-    episodes of ``demos`` (:func:`summarize`): from their recorded positions (``recorded``) and
-    from their first frames as acting perceives them (``perceived``); with the settings."""
+    """``gats-mm train goal``: load the agent at ``checkpoint`` (told the goal, or the named block
+    and the goal, with the reference block's read-outs), fit a goal estimator on ``starts``
+    first steps drawn with ``seed`` (:meth:`Starts.drawn`; the demonstrations are recorded with
+    seed 0), save the agent with it at ``out``, and return its distances on the first steps of
+    the last ``held_out`` successful episodes of ``demos`` (:func:`summarize`): from their
+    recorded positions (``recorded``) and from their first frames as acting perceives them
+    (``perceived``); with the settings."""
     from gats_mm.agent.demos import Demos
     from gats_mm.agent.policy import Agent
 
+    if min(starts, steps, batch_size, held_out) < 1:
+        raise ValueError("--starts, --steps, --batch-size and --held-out must be >= 1")
     agent = Agent.from_pretrained(checkpoint)
     agent.add_goal_estimator()  # refuses an agent it cannot stand in for, before the starts are drawn
     recorded = Demos(demos)

@@ -292,7 +292,6 @@ def build_agent(
     find_bins: int | None = None,
     keypoint: bool = False,
     privileged: Sequence[str] = (),
-    privileged_drop: float = 0.0,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
