@@ -132,12 +132,9 @@ class Starts:
 
 @torch.no_grad()
 def read_instructions(agent, texts: Sequence[str], batch_size: int = 256) -> Tensor:
-    """The frozen LM's summaries of ``texts`` (:func:`pooled`): [E, 2D]."""
-    summaries = []
-    for i in range(0, len(texts), batch_size):
-        ids, mask = agent.tokenize(list(texts[i : i + batch_size]))
-        summaries.append(pooled(agent.lm(ids, agent.text_steps(ids.shape[1], ids.device), mask), mask))
-    return torch.cat(summaries)
+    """The frozen LM's summaries of ``texts`` (:meth:`gats_mm.agent.policy.Agent.instruction_summary`): [E, 2D]."""
+    batches = (agent.tokenize(list(texts[i : i + batch_size])) for i in range(0, len(texts), batch_size))
+    return torch.cat([agent.instruction_summary(ids, mask) for ids, mask in batches])
 
 
 def stand_ins(reference: Tensor, generator: torch.Generator) -> Tensor:

@@ -239,8 +239,13 @@ class Agent(ReadsText, nn.Module):
         if self.goal_estimator is None:
             raise ValueError("this agent has no goal estimator (train one with `gats-mm train goal`)")
         named, reference = self.perceive(text, text_mask, frames, effector)
-        summary = pooled(self.lm(text, self.text_steps(text.shape[1], text.device), text_mask), text_mask)
-        return self.goal_estimator(summary, named, reference), named
+        return self.goal_estimator(self.instruction_summary(text, text_mask), named, reference), named
+
+    @torch.no_grad()
+    def instruction_summary(self, text: Tensor, text_mask: Tensor) -> Tensor:
+        """The frozen LM's summary of instructions, as the goal estimator reads it: text,
+        text_mask [B, L] -> [B, 2D] (:func:`gats_mm.agent.goal.pooled`)."""
+        return pooled(self.lm(text, self.text_steps(text.shape[1], text.device), text_mask), text_mask)
 
     def feed(self) -> Feed | None:
         """The :data:`gats_mm.compose.Feed` of an agent with a keypoint (None without): each
