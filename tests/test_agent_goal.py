@@ -12,7 +12,7 @@ from gats_mm.agent.goal import Starts, geometry, goal_errors, pooled, stand_ins,
 from gats_mm.agent.policy import Agent
 from gats_mm.cli import main
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import Episodes, train_agent
+from gats_mm.train.agent import Episodes, loss_steps, train_agent
 from gats_mm.train.agent import privileged_state as windows_state
 from gats_mm.vq import VQTokenizer
 
@@ -128,3 +128,21 @@ def test_untold_windows_are_told_zeros_and_the_drop_needs_a_told_state(demos, tm
     assert (state[0] == 0).all() and torch.equal(state[1], told_all[1]) and (told_all[0] != 0).any()
     with pytest.raises(ValueError, match="--privileged-drop must lie in"):
         train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", privileged_drop=0.3, **ARGS)
+
+
+def test_the_perception_split_trains_the_policy_told_and_the_finder_untold(demos, tmp_path):
+    log = tmp_path / "split.jsonl"
+    agent = train_agent(demos, tmp_path / "split", log=log, privileged=("named", "goal"), privileged_drop=0.5,
+                        perception_split=True, find_weight=1.0, find_reference=True, **ARGS, **SMALL)  # fmt: skip
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    assert any("val_untold_find_hit" in row and "val_find_hit" in row for row in rows)
+    recorded = Demos(demos)
+    b = Episodes(recorded, recorded.episodes[:3], ("top",), 1, agent.tokenize).chunks(3)[0]
+    b = b._replace(untold=torch.tensor([True, False, False]), drop=torch.tensor([False, False, True]))
+    acts, finds = loss_steps(b, perception_split=True)
+    assert acts[:, 0].tolist() == [False, True, True] and finds[:, 0].tolist() == [True, False, False]
+    acts, finds = loss_steps(b)
+    assert acts[:, 0].tolist() == [True, True, True] and finds[:, 0].tolist() == [True, True, False]
+    with pytest.raises(ValueError, match="--perception-split shares the windows"):
+        train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", privileged=("named", "goal"),
+                    perception_split=True, find_weight=1.0, **ARGS)  # fmt: skip

@@ -106,6 +106,11 @@ def add_train_parser(train) -> None:
         "also marks the blocks from the frame alone, as `gats-mm train goal`'s rollouts need (default 0)",
     )
     stage.add_argument(
+        "--perception-split",
+        action="store_true",
+        help="the windows --privileged-drop tells zeros train the finder alone, the told ones the policy alone",
+    )
+    stage.add_argument(
         "--shares",
         type=float,
         nargs="+",
@@ -254,6 +259,7 @@ def run(args: argparse.Namespace) -> dict | None:
             find_reference=args.find_reference,
             privileged=tuple(args.privileged),
             privileged_drop=args.privileged_drop,
+            perception_split=args.perception_split,
             find_bins=args.find_bins,
             keypoint=args.keypoint,
             shares=args.shares,

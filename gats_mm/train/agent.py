@@ -167,6 +167,16 @@ def privileged_state(agent: Agent, b: Windows) -> torch.Tensor | None:
     return state if b.untold is None else state.masked_fill(b.untold[:, None, None], 0.0)
 
 
+def loss_steps(b: Windows, perception_split: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """The steps [B, W] bool that the action loss and the finder's losses count: every valid
+    step, and those whose instruction was not dropped; with ``perception_split``, of those only
+    the told windows' for the action and only the untold windows' (``b.untold``) for the finder."""
+    acts, finds = b.valid, b.valid & ~b.drop[:, None]
+    if not perception_split:
+        return acts, finds
+    return acts & ~b.untold[:, None], finds & b.untold[:, None]
+
+
 def referenced(b: Windows, keep: torch.Tensor) -> torch.Tensor:
     """The steps of ``keep`` [B, W] whose instruction names a reference block (its position finite)."""
     return keep & b.reference.isfinite().all(-1)
@@ -196,12 +206,15 @@ def finder_losses(found: Found, b: Windows, keep: torch.Tensor) -> dict[str, tup
 
 
 @torch.no_grad()
-def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict[str, float]:
+def validation(agent: Agent, batches: list[Windows], find: bool = False, untold: bool = False) -> dict[str, float]:
     """Mean loss per step and exact-action accuracy (both bins right) over held-out windows;
     with ``find``, also the finder's losses (:func:`finder_losses`, prefixed ``val_``, each a mean
     per step over the steps it covers) and how often its likeliest patch lies on the named block
     (``val_find_hit``; :func:`gats_mm.agent.find.find_hits`) and on the reference block
-    (``val_reference_find_hit``, over the steps whose instruction names one)."""
+    (``val_reference_find_hit``, over the steps whose instruction names one). All of these are
+    measured told the privileged state, if the agent is told one; with ``untold`` the finder's
+    hits are measured again told zeros, as :meth:`Agent.perceive` runs it
+    (``val_untold_find_hit``, ``val_untold_reference_find_hit``)."""
     agent.eval()
     totals: dict[str, float] = {}
     counts: dict[str, int] = {}
@@ -229,12 +242,23 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False) -> dict
             continue
         for name, (total, count) in finder_losses(found, b, b.valid).items():
             add("val_" + name, total.item(), int(count))
-        add("val_find_hit", find_hits(found.patches, b.named, b.valid).item(), steps)
-        if found.reference_patches is not None:
-            two = referenced(b, b.valid)
-            add("val_reference_find_hit", find_hits(found.reference_patches, b.reference, two).item(), int(two.sum()))
+        add_hits(add, "val_", found, b)
+        if untold:
+            state = privileged_state(agent, b._replace(untold=torch.ones_like(b.valid[:, 0])))
+            _, found = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector, find=True, privileged=state)
+            add_hits(add, "val_untold_", found, b)
     agent.train()
     return {name: total / counts[name] for name, total in totals.items() if counts[name]}
+
+
+def add_hits(add: Callable[[str, float, int], None], prefix: str, found: Found, b: Windows) -> None:
+    """Count how often the finder's likeliest patch lies on the named block (``find_hit``) and on
+    the reference block (``reference_find_hit``, over the steps whose instruction names one) into
+    ``add(prefix + name, hits, steps)``."""
+    add(prefix + "find_hit", find_hits(found.patches, b.named, b.valid).item(), int(b.valid.sum()))
+    if found.reference_patches is not None:
+        two = referenced(b, b.valid)
+        add(prefix + "reference_find_hit", find_hits(found.reference_patches, b.reference, two).item(), int(two.sum()))
 
 
 def check_positions(
@@ -366,6 +390,7 @@ def train_agent(
     shares: Sequence[float] | None = None,
     privileged: Sequence[str] = (),
     privileged_drop: float = 0.0,
+    perception_split: bool = False,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
     docstring; ``shares``: the share of training windows drawn from each, by default their
@@ -386,7 +411,11 @@ def train_agent(
     ``init`` must be told the same); ``privileged_drop``: the probability that a training window
     is told zeros in place of that state, so that the finder also learns to mark the blocks in
     the frame alone, as a goal-estimating rollout asks of it (:meth:`Agent.perceive`; validation
-    is always told); ``log_every``: steps between validations."""
+    is always told, and the finder's hits are measured untold too); ``perception_split``: the
+    windows told zeros train the finder alone and the told ones the policy alone (the action loss
+    counts only told windows, the finder's losses only untold ones), so that the policy never
+    learns to act blind and the finder never learns to read the told state back; ``log_every``:
+    steps between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
@@ -401,6 +430,9 @@ def train_agent(
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
     if not 0 <= privileged_drop <= 1 or (privileged_drop and not privileged):
         raise ValueError(f"--privileged-drop must lie in [0, 1] and needs --privileged, got {privileged_drop}")
+    if perception_split and not (0 < privileged_drop < 1 and find_weight):
+        raise ValueError("--perception-split shares the windows between policy and finder: it needs a "
+                         "--privileged-drop in (0, 1) and a --find-weight > 0")  # fmt: skip
     folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
     if not folders:
         raise ValueError("--demos: name at least one demonstrations folder")
@@ -470,9 +502,10 @@ def train_agent(
         """This rank's part of the global batch's mean losses (:func:`distributed.share`)."""
         out = agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector, find, privileged_state(agent, b))
         logits, found = out if find else (out, None)
-        parts = {"loss": distributed.share(agent.loss(logits, b.actions, b.valid, "sum"), 2 * b.valid.sum())}
+        acts, finds = loss_steps(b, perception_split)
+        parts = {"loss": distributed.share(agent.loss(logits, b.actions, acts, "sum"), 2 * acts.sum())}
         if find:
-            aids = finder_losses(found, b, b.valid & ~b.drop[:, None])
+            aids = finder_losses(found, b, finds)
             parts |= {name: distributed.share(total, count) for name, (total, count) in aids.items()}
         return parts
 
@@ -485,7 +518,7 @@ def train_agent(
         aids = sum(value for name, value in parts.items() if name != "loss")
         norm = optimizer_step(parts["loss"] + find_weight * aids, optimizer, schedule, step)
         validate = (
-            functools.partial(validation, agent, held_out, find)
+            functools.partial(validation, agent, held_out, find, find and privileged_drop > 0)
             if held_out and (step % log_every == 0 or step == steps)
             else None
         )
