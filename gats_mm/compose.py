@@ -115,12 +115,14 @@ class Composite(nn.Module):
         outputs: Collection[str] | None = None,
         copies: int = 1,
         feed: Feed | None = None,
+        gathered: Collection[str] = (),
     ) -> Session:
         """A streaming session for ``batch_size`` samples; ``drop`` ({name: [B] bool}),
-        ``outputs`` (the streams whose final hidden states are wanted) and ``feed``
-        (:data:`Feed`) hold for the whole session (e.g. the unconditional half of a
+        ``outputs`` (the streams whose final hidden states are wanted), ``gathered`` (those
+        whose activations as the last GATS layer gathers them are wanted, as in :meth:`forward`)
+        and ``feed`` (:data:`Feed`) hold for the whole session (e.g. the unconditional half of a
         classifier-free-guidance batch); ``copies``: see :class:`Session`."""
-        return Session(self, batch_size, drop, outputs, copies, feed)
+        return Session(self, batch_size, drop, outputs, copies, feed, gathered)
 
     def interleave(
         self,
@@ -169,7 +171,7 @@ class Composite(nn.Module):
             last = k == len(self.gats.layers) - 1
             if last:
                 seen = dict(xs)
-                final |= {m + GATHERED: xs[m] for m in gathered}
+                final |= {m + GATHERED: xs[m] for m in gathered if m in xs}
             unused = () if outputs is None or not last else set(xs) - set(outputs)  # nothing reads them
             xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory is not None else None, unused)
             next_memory.append(layer_memory)
@@ -224,11 +226,12 @@ class Session:
         outputs: Collection[str] | None = None,
         copies: int = 1,
         feed: Feed | None = None,
+        gathered: Collection[str] = (),
     ):
         if copies < 1 or batch_size % copies:
             raise ValueError(f"copies must be >= 1 and divide the batch size {batch_size}, got {copies}")
         self.model = model
-        self.outputs, self.feed = outputs, feed
+        self.outputs, self.feed, self.gathered = outputs, feed, tuple(gathered)
         self.batch_size, self.copies = batch_size, copies
         self.device = next(model.parameters()).device
         self.drop = {m: torch.as_tensor(d, device=self.device).bool() for m, d in (drop or {}).items()}
@@ -251,7 +254,8 @@ class Session:
     ) -> dict[str, Tensor]:
         """Feed new tokens: inputs {name: ids [B, n_m] or embeddings [B, n_m, D_m]}, all at
         ``step``, or at ``steps`` ({name: [n_m] or [B, n_m]}) for a chunk of several steps.
-        Returns {name: final hidden states [B, n_m, D_m]} of the session's ``outputs`` streams."""
+        Returns {name: final hidden states [B, n_m, D_m]} of the session's ``outputs`` streams
+        and {name + GATHERED: activations [B, n_m, D_m]} of its ``gathered`` streams fed here."""
         if (step is None) == (steps is None):
             raise ValueError("give exactly one of step= (all tokens at one step) or steps= (per stream)")
         if not inputs:
@@ -276,7 +280,16 @@ class Session:
             keys[m] = self.keys[m].cat(lay) if m in self.keys else lay
             contexts[m] = self.model.components[m].attention_context(lay, keys[m])
         out, kv, memory = self.model.interleave(
-            inputs, layouts, contexts, self.drop, self.kv, self.memory, self.outputs, self.copies, feed=self.feed
+            inputs,
+            layouts,
+            contexts,
+            self.drop,
+            self.kv,
+            self.memory,
+            self.outputs,
+            self.copies,
+            self.gathered,
+            self.feed,
         )
         if commit:
             for m, lay in layouts.items():

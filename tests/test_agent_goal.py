@@ -8,6 +8,7 @@ import torch
 
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.evaluate import evaluate_agent, privileged_state
+from gats_mm.agent.find import keypoint
 from gats_mm.agent.goal import Starts, geometry, goal_errors, pooled, stand_ins, train_goal
 from gats_mm.agent.policy import Agent
 from gats_mm.cli import main
@@ -80,12 +81,22 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
     effector = [torch.from_numpy(recorded.effector[[r + t for r in rows]]) for t in range(3)]
     goal, _ = loaded.estimate_goal(text, mask, frames[0], effector[0])
     assert torch.equal(goal, agent.estimate_goal(text, mask, frames[0], effector[0])[0])
+    # perceiving through a session holding the instruction marks what a one-step parallel pass does
+    one = {"top": frames[1]["top"][:, None]}
+    zeros = torch.zeros(2, 1, loaded.privileged.in_features)
+    _, found = loaded(text, mask, one, torch.ones(2, 1, dtype=torch.bool), effector=effector[1][:, None], find=True,
+                      privileged=zeros)  # fmt: skip
+    named, reference = loaded.perceive(text, mask, frames[1], effector[1])
+    assert torch.allclose(named, keypoint(found.patches[:, 0]), atol=1e-5)
+    assert torch.allclose(reference, keypoint(found.reference_patches[:, 0]), atol=1e-5)
     estimating, told_it = loaded.rollout(text, mask), loaded.rollout(text, mask)
     for f, e in zip(frames, effector, strict=True):
         state = goal
         if loaded.privileged_parts == ("named", "goal"):  # marked in this step's frame
             state = torch.cat([loaded.perceive(text, mask, f, e)[0], goal], dim=-1)
         assert torch.equal(estimating.logits(f, e), told_it.logits(f, e, privileged=state))
+        if loaded.privileged_parts == ("named", "goal"):
+            assert torch.equal(estimating.named, state[:, :2])
     assert torch.equal(estimating.goal, goal)  # held from the first step
     vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
     result = evaluate_agent(loaded, vq, episodes_per_family=1, batch_size=1, families=("block2block",),

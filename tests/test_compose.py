@@ -356,3 +356,17 @@ def test_gathered_activations_are_what_the_last_gats_layer_reads():
     first, last = model.gats.layers  # the first layer's steering is in them, the last layer's not
     assert first.readout["image"].weight.grad.abs().sum() > 0
     assert all(p.grad is None for p in last.parameters())
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_session_returns_the_gathered_activations_of_the_parallel_forward(seed):
+    model, inputs, steps = _random_episode(seed)
+    parallel = model(inputs, steps, outputs=(), gathered=("image",))
+    assert set(parallel) == {"image" + GATHERED}
+    session = model.session(batch_size=2, outputs=(), gathered=("image",))
+    assert session.step({"text": inputs["text"]}, steps={"text": steps["text"]}) == {}  # no image fed
+    pieces = []
+    for t in sorted(set(torch.cat([steps["image"], steps["action"]]).tolist())):
+        fed = {n: inputs[n][:, steps[n] == t] for n in ("image", "action") if (steps[n] == t).any()}
+        pieces += list(session.step(fed, step=t).values())
+    assert (torch.cat(pieces, dim=1) - parallel["image" + GATHERED]).abs().max() <= 1e-5

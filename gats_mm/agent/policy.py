@@ -217,15 +217,9 @@ class Agent(ReadsText, nn.Module):
         reference block in one step's frames, from that step alone, the agent told zeros in place
         of any privileged state (as ``train_agent``'s ``privileged_drop`` windows are): text,
         text_mask [B, L]; frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with
-        proprioception) -> keypoints [B, 2] (:func:`gats_mm.agent.find.keypoint`)."""
-        b = text.shape[0]
-        one = {c: frames[c][:, None] for c in self.cameras}
-        valid = torch.ones(b, 1, dtype=torch.bool, device=text.device)
-        effector = None if effector is None else effector[:, None]
-        zeros = None if self.privileged is None else torch.zeros(b, 1, self.privileged.in_features, device=text.device)
-        _, found = self.forward(text, text_mask, one, valid, effector=effector, find=True, privileged=zeros)
-        reference = None if found.reference_patches is None else keypoint(found.reference_patches[:, 0])
-        return keypoint(found.patches[:, 0]), reference
+        proprioception) -> keypoints [B, 2] (:func:`gats_mm.agent.find.keypoint`). A rollout keeps
+        its instruction cached for this (:class:`Perception`)."""
+        return Perception(self, text, text_mask).marks(frames, effector)
 
     @torch.no_grad()
     def estimate_goal(
@@ -236,10 +230,19 @@ class Agent(ReadsText, nn.Module):
         [B, 2], and the named block's keypoint [B, 2] it read. The estimator reads the LM's
         states over the instruction and the two blocks where the finder marks them
         (:meth:`perceive`)."""
+        self._estimator()
+        named, reference = self.perceive(text, text_mask, frames, effector)
+        return self.goal_from(text, text_mask, named, reference), named
+
+    def goal_from(self, text: Tensor, text_mask: Tensor, named: Tensor, reference: Tensor) -> Tensor:
+        """The goal estimator's point [B, 2] for instructions text, text_mask [B, L] and the
+        named and reference blocks' keypoints [B, 2]."""
+        return self._estimator()(self.instruction_summary(text, text_mask), named, reference)
+
+    def _estimator(self) -> GoalEstimator:
         if self.goal_estimator is None:
             raise ValueError("this agent has no goal estimator (train one with `gats-mm train goal`)")
-        named, reference = self.perceive(text, text_mask, frames, effector)
-        return self.goal_estimator(self.instruction_summary(text, text_mask), named, reference), named
+        return self.goal_estimator
 
     @torch.no_grad()
     def instruction_summary(self, text: Tensor, text_mask: Tensor) -> Tensor:
@@ -429,6 +432,44 @@ class Agent(ReadsText, nn.Module):
         return agent.eval()
 
 
+class Perception:
+    """The finder's marks of one step's frames (:meth:`Agent.perceive`) through a
+    :class:`gats_mm.compose.Session` that holds the instructions: they run through the LM once,
+    then each :meth:`marks` evaluates one step, its frames and action tokens told zeros in place
+    of any privileged state, at the step after the instruction and without keeping it, so that
+    each mark comes from its step alone, as in a one-step window of training. The session stops
+    at the last GATS layer, where the finder reads the top camera; the streams' blocks above it
+    do not run."""
+
+    def __init__(self, agent: Agent, text: Tensor, text_mask: Tensor):
+        if agent.finder is None:
+            raise ValueError("perceiving reads the finder's marks: this agent has no finder")
+        self.agent, self.batch, self.device = agent, text.shape[0], text.device
+        self.session = agent.model.session(self.batch, outputs=(), gathered=(FIND_CAMERA,))
+        with torch.inference_mode():
+            self.session.step(
+                {TEXT: text}, steps={TEXT: agent.text_steps(text.shape[1], text.device)}, mask={TEXT: text_mask}
+            )
+        self.step = text.shape[1]
+
+    @torch.inference_mode()
+    def marks(self, frames: Mapping[str, Tensor], effector: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with proprioception) ->
+        the keypoints [B, 2] of the named block and (with reference read-outs; else None) of the
+        reference block (:func:`gats_mm.agent.find.keypoint`)."""
+        agent, b = self.agent, self.batch
+        inputs: dict[str, Tensor] = {c: frames[c] for c in agent.cameras}
+        zeros = None if agent.privileged is None else torch.zeros(b, 1, agent.privileged.in_features, device=self.device)
+        effector = None if effector is None else effector[:, None]
+        inputs[ACTION] = agent.action_inputs(b, 1, effector, zeros)
+        patches = self.session.step(inputs, step=self.step, commit=False)[FIND_CAMERA + GATHERED]
+        finder = agent.finder
+        named = keypoint(finder.patches(patches).squeeze(-1))
+        if finder.reference_patches is None:
+            return named, None
+        return named, keypoint(finder.reference_patches(patches).squeeze(-1))
+
+
 class Rollout:
     """The agent acting step by step through a :class:`gats_mm.compose.Session` (section 4.2):
     the instruction runs through the LM once, then each :meth:`act` feeds one frame per camera
@@ -441,7 +482,8 @@ class Rollout:
     An agent with a goal estimator, not told its state, is told at every step the goal its
     estimator computes at the first (:meth:`Agent.estimate_goal`), kept in ``goal`` [B, 2], and,
     if it is told the named block, where its finder marks that block in this step's frame
-    (:meth:`Agent.perceive`).
+    (:meth:`Agent.perceive`), kept in ``named`` [B, 2]: a second session, ``perception``
+    (:class:`Perception`), holds the instruction for that.
     """
 
     def __init__(self, agent: Agent, text: Tensor, text_mask: Tensor, guidance: float = 0.5):
@@ -461,7 +503,9 @@ class Rollout:
             )
         self.next_step = length
         self.text, self.text_mask = text, text_mask
+        self.perception = Perception(agent, text, text_mask) if agent.goal_estimator is not None else None
         self.goal: Tensor | None = None
+        self.named: Tensor | None = None
 
     @torch.inference_mode()
     def logits(
@@ -471,7 +515,7 @@ class Rollout:
         with proprioception, effector [B, 2] (told privileged state, privileged [B, P]) -> the
         (guided) action logits [B, 2, bins]."""
         agent = self.agent
-        if privileged is None and agent.goal_estimator is not None:
+        if privileged is None and self.perception is not None:
             privileged = self.estimated_state(frames, effector)
         inputs = {c: frames[c].repeat(self.repeat, 1) for c in agent.cameras}
         effector, privileged = (None if x is None else x[:, None] for x in (effector, privileged))
@@ -491,12 +535,13 @@ class Rollout:
         state: [B, P], the goal or the named block and the goal (:class:`Rollout`)."""
         agent = self.agent
         if self.goal is None:
-            self.goal, named = agent.estimate_goal(self.text, self.text_mask, frames, effector)
+            self.named, reference = self.perception.marks(frames, effector)
+            self.goal = agent.goal_from(self.text, self.text_mask, self.named, reference)
         elif agent.privileged_parts == ("named", "goal"):
-            named = agent.perceive(self.text, self.text_mask, frames, effector)[0]
+            self.named = self.perception.marks(frames, effector)[0]
         if agent.privileged_parts == ("goal",):
             return self.goal
-        return torch.cat([named, self.goal], dim=-1)
+        return torch.cat([self.named, self.goal], dim=-1)
 
     def act(
         self,
