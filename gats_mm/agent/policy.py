@@ -459,7 +459,8 @@ class Perception:
         reference block (:func:`gats_mm.agent.find.keypoint`)."""
         agent, b = self.agent, self.batch
         inputs: dict[str, Tensor] = {c: frames[c] for c in agent.cameras}
-        zeros = None if agent.privileged is None else torch.zeros(b, 1, agent.privileged.in_features, device=self.device)
+        told = agent.privileged
+        zeros = None if told is None else torch.zeros(b, 1, told.in_features, device=self.device)
         effector = None if effector is None else effector[:, None]
         inputs[ACTION] = agent.action_inputs(b, 1, effector, zeros)
         patches = self.session.step(inputs, step=self.step, commit=False)[FIND_CAMERA + GATHERED]
