@@ -20,7 +20,9 @@ dropped (the demonstrations must hold the ``named``, ``goal`` and ``reference`` 
 need).
 
 With ``privileged`` parts (:mod:`gats_mm.agent.privileged`, a diagnostic) the action model is
-told them at every step, from the demonstrations' recorded positions and episode families.
+told them at every step, from the demonstrations' recorded positions and episode families; a
+``privileged_drop`` share of the windows is told zeros instead, and with ``perception_split``
+those windows train only the finder and the told ones only the policy.
 
 Several folders train together (``demos`` a list, ``--demos A B``: the expert's demonstrations
 and the agent's relabelled states of :mod:`gats_mm.agent.dagger`, whose episodes are used
