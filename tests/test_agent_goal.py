@@ -6,11 +6,12 @@ import json
 import pytest
 import torch
 
-from gats_mm.agent.demos import Demos
+from gats_mm.agent import evaluate as evaluation
+from gats_mm.agent.demos import Demos, positions_of
 from gats_mm.agent.evaluate import evaluate_agent, privileged_state
 from gats_mm.agent.find import keypoint
 from gats_mm.agent.goal import Starts, geometry, goal_errors, pooled, stand_ins, train_goal
-from gats_mm.agent.policy import Agent
+from gats_mm.agent.policy import Agent, Perception
 from gats_mm.cli import main
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.agent import Episodes, loss_steps, train_agent
@@ -102,6 +103,34 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
     result = evaluate_agent(loaded, vq, episodes_per_family=1, batch_size=1, families=("block2block",),
                             progress=False, expert=False, blocks=2)  # fmt: skip
     assert result["episodes"] == 1
+    if loaded.privileged_parts == ("goal",):  # told no mark of the named block
+        assert result["named_marked"] is None and result["named_marked_per_family"] is None
+    else:
+        assert 0 <= result["named_marked"] <= 1 and set(result["named_marked_per_family"]) == {"block2block"}
+
+
+@pytest.mark.parametrize("offset, marked", [(0.0, 1.0), (0.19, 1.0), (0.21, 0.0)])
+def test_the_evaluation_counts_the_steps_whose_mark_lies_on_the_named_block(demos, tmp_path, monkeypatch, offset,
+                                                                            marked):  # fmt: skip
+    agent = train_agent(demos, tmp_path / "agent", log=tmp_path / "log.jsonl", privileged=("named", "goal"),
+                        find_weight=1.0, find_reference=True, privileged_drop=0.5, **ARGS, **SMALL)  # fmt: skip
+    recorded = Demos(demos)
+    train_goal(agent, Starts.recorded(recorded, recorded.episodes), steps=2, batch_size=4, width=32)
+    infos = []
+
+    def simulator(agent, now, device="cpu"):  # what the agent acts in: its estimator tells it the state
+        infos[:] = now
+
+    def marks(self, frames, effector=None):  # the simulator's named block, moved by offset along x
+        named = torch.tensor([positions_of(info)[0] for info in infos]) + torch.tensor([offset, 0.0])
+        return named, named
+
+    monkeypatch.setattr(evaluation, "privileged_state", simulator)
+    monkeypatch.setattr(Perception, "marks", marks)
+    vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    result = evaluate_agent(agent, vq, episodes_per_family=2, batch_size=2, families=("separate_blocks",),
+                            progress=False, expert=False, blocks=2)  # fmt: skip
+    assert result["named_marked"] == marked and result["named_marked_per_family"] == {"separate_blocks": marked}
 
 
 def test_only_an_agent_told_the_goal_with_both_keypoints_takes_an_estimator(demos, tmp_path):

@@ -18,7 +18,9 @@ from tqdm import tqdm
 
 from gats_mm.agent import expert as scripted
 from gats_mm.agent import privileged as told
+from gats_mm.agent.demos import positions_of
 from gats_mm.agent.env import TableEnv
+from gats_mm.agent.find import RADIUS
 from gats_mm.agent.policy import Agent
 from gats_mm.vq import VQTokenizer
 
@@ -67,7 +69,10 @@ def run_agent(
     generator: torch.Generator | None = None,
 ) -> list[dict]:
     """One batch of episodes, env i from seed ``seeds[i]``: [{success, steps, seed, goal,
-    start_scene, scene}] per episode (``scene``: the blocks at its end). ``observe(i, codes,
+    start_scene, scene, marked}] per episode (``scene``: the blocks at its end; ``marked``: at
+    how many of its steps the named block's position the rollout perceived and told the policy,
+    ``Rollout.named``, lay on the block, within ``RADIUS`` of its centre in the simulator;
+    None for an agent that perceives no named block). ``observe(i, codes,
     info)``, when given, is called at every step for each environment still running, before it
     acts: codes {camera: [frame_tokens]} the agent reads, ``info`` the state it acts in
     (:mod:`gats_mm.agent.dagger` records them). With a ``generator`` each action is sampled from
@@ -79,6 +84,8 @@ def run_agent(
     text, mask = agent.tokenize([info["instruction"] for info in infos])
     rollout = agent.rollout(text.to(device), mask.to(device), guidance)
     done = [None] * len(observations)
+    marked = [0] * len(observations)
+    perceives = rollout.perception is not None and "named" in agent.privileged_parts
     while not all(done):
         frames = {c: frame_codes(vq, [o[c] for o in observations], device) for c in agent.cameras}
         if observe is not None:
@@ -86,13 +93,17 @@ def run_agent(
                 observe(i, {c: codes[i] for c, codes in frames.items()}, infos[i])
         effector = proprioception([info["effector"] for info in infos], device)
         bins = rollout.act(frames, effector, generator, privileged_state(agent, infos, device)).cpu().numpy()
+        perceived = rollout.named.cpu().numpy() if perceives else None
         for i, env in enumerate(envs):
             if done[i] is None:
+                if perceives:
+                    marked[i] += bool(np.hypot(*(perceived[i] - positions_of(infos[i])[0])) < RADIUS)
                 observations[i], _, terminated, truncated, info = env.step_bins(bins[i])
                 infos[i] = info
                 if terminated or truncated:
                     done[i] = {"success": bool(info["success"]), "steps": info["step"], "seed": info["seed"]}
                     done[i] |= {key: info[key] for key in ("goal", "start_scene", "scene")}
+                    done[i]["marked"] = marked[i] if perceives else None
     return done
 
 
@@ -142,7 +153,10 @@ def evaluate_agent(
 
     Returns the issue's keys: ``mean_success``, ``per_family``, ``episodes``,
     ``expert_mean_success`` (None without ``expert``), with ``guidance``, ``sample``, ``seed``,
-    ``split``, ``mean_steps``, ``blocks`` (per scene) and ``expert_per_family``.
+    ``split``, ``mean_steps``, ``blocks`` (per scene), ``expert_per_family`` and, for an agent
+    that perceives the named block at every step, ``named_marked`` (the fraction of all
+    episodes' steps at which its mark lay on the block, :func:`run_agent`) and
+    ``named_marked_per_family`` (else None).
     """
     if episodes_per_family < 1 or batch_size < 1:
         raise ValueError("--episodes-per-family and --batch-size must be >= 1")
@@ -150,7 +164,7 @@ def evaluate_agent(
     count = min(batch_size, episodes_per_family)
     envs = [TableEnv(blocks=blocks, cameras=agent.cameras, split=EVAL_SPLIT) for _ in range(count)]
     families = tuple(families or envs[0].families)
-    per_family, expert_per_family, steps = {}, {}, []
+    per_family, expert_per_family, steps, marked = {}, {}, [], {}
     bar = tqdm(total=len(families) * episodes_per_family, unit="episode", disable=not progress)
     try:
         for family in families:
@@ -164,6 +178,8 @@ def evaluate_agent(
                     baseline += run_expert(envs[: len(seeds)], seeds, family)
                 bar.update(len(seeds))
             per_family[family] = _rate(outcomes)
+            if outcomes[0]["marked"] is not None:
+                marked[family] = (sum(o["marked"] for o in outcomes), sum(o["steps"] for o in outcomes))
             steps += [o["steps"] for o in outcomes]
             if expert:
                 expert_per_family[family] = _rate(baseline)
@@ -183,6 +199,8 @@ def evaluate_agent(
         "split": EVAL_SPLIT,
         "blocks": blocks,
         "mean_steps": float(np.mean(steps)),
+        "named_marked": sum(h for h, _ in marked.values()) / sum(n for _, n in marked.values()) if marked else None,
+        "named_marked_per_family": {f: h / n for f, (h, n) in marked.items()} if marked else None,
     }
 
 
