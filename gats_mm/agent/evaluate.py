@@ -85,7 +85,6 @@ def run_agent(
     rollout = agent.rollout(text.to(device), mask.to(device), guidance)
     done = [None] * len(observations)
     marked = [0] * len(observations)
-    perceives = rollout.perception is not None and "named" in agent.privileged_parts
     while not all(done):
         frames = {c: frame_codes(vq, [o[c] for o in observations], device) for c in agent.cameras}
         if observe is not None:
@@ -93,17 +92,17 @@ def run_agent(
                 observe(i, {c: codes[i] for c, codes in frames.items()}, infos[i])
         effector = proprioception([info["effector"] for info in infos], device)
         bins = rollout.act(frames, effector, generator, privileged_state(agent, infos, device)).cpu().numpy()
-        perceived = rollout.named.cpu().numpy() if perceives else None
+        perceived = None if rollout.named is None else rollout.named.cpu().numpy()
         for i, env in enumerate(envs):
             if done[i] is None:
-                if perceives:
+                if perceived is not None:
                     marked[i] += bool(np.hypot(*(perceived[i] - positions_of(infos[i])[0])) < RADIUS)
                 observations[i], _, terminated, truncated, info = env.step_bins(bins[i])
                 infos[i] = info
                 if terminated or truncated:
                     done[i] = {"success": bool(info["success"]), "steps": info["step"], "seed": info["seed"]}
                     done[i] |= {key: info[key] for key in ("goal", "start_scene", "scene")}
-                    done[i]["marked"] = marked[i] if perceives else None
+                    done[i]["marked"] = marked[i] if perceived is not None else None
     return done
 
 

@@ -535,14 +535,16 @@ class Rollout:
         """What an agent with a goal estimator is told at this step, in place of the simulator's
         state: [B, P], the goal or the named block and the goal (:class:`Rollout`)."""
         agent = self.agent
+        tells_named = agent.privileged_parts == ("named", "goal")
         if self.goal is None:
-            self.named, reference = self.perception.marks(frames, effector)
-            self.goal = agent.goal_from(self.text, self.text_mask, self.named, reference)
-        elif agent.privileged_parts == ("named", "goal"):
-            self.named = self.perception.marks(frames, effector)[0]
-        if agent.privileged_parts == ("goal",):
+            named, reference = self.perception.marks(frames, effector)
+            self.goal = agent.goal_from(self.text, self.text_mask, named, reference)
+        elif tells_named:
+            named = self.perception.marks(frames, effector)[0]
+        if not tells_named:
             return self.goal
-        return torch.cat([self.named, self.goal], dim=-1)
+        self.named = named
+        return torch.cat([named, self.goal], dim=-1)
 
     def act(
         self,
