@@ -166,7 +166,7 @@ def test_untold_windows_are_told_zeros_and_the_drop_needs_a_told_state(demos, tm
     told_all = windows_state(agent, b)
     state = windows_state(agent, b._replace(untold=torch.tensor([True, False])))
     assert (state[0] == 0).all() and torch.equal(state[1], told_all[1]) and (told_all[0] != 0).any()
-    with pytest.raises(ValueError, match="--privileged-drop must lie in"):
+    with pytest.raises(ValueError, match="--privileged-drop: one probability"):
         train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", privileged_drop=0.3, **ARGS)
 
 

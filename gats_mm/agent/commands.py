@@ -1,4 +1,4 @@
-"""The agent's commands: ``gats-mm train agent|goal`` and ``gats-mm agent demos|eval|rollout``.
+"""The agent's commands: ``gats-mm train agent|goal`` and ``gats-mm agent demos|views|relabel|eval|rollout``.
 
 The parsers need only argparse and the choice lists; each command imports what it runs.
 """
@@ -101,9 +101,11 @@ def add_train_parser(train) -> None:
     stage.add_argument(
         "--privileged-drop",
         type=float,
+        nargs="+",
         default=0.0,
         help="probability that a training window is told zeros in place of --privileged, so that the finder "
-        "also marks the blocks from the frame alone, as `gats-mm train goal`'s rollouts need (default 0)",
+        "also marks the blocks from the frame alone, as `gats-mm train goal`'s rollouts need; one, or one per "
+        "--demos folder (default 0)",
     )
     stage.add_argument(
         "--perception-split",
@@ -163,7 +165,7 @@ def add_goal_parser(train) -> None:
 
 
 def add_agent_parser(commands) -> None:
-    """``gats-mm agent demos|eval|rollout``."""
+    """``gats-mm agent demos|views|add-positions|relabel|eval|rollout``."""
     agent = commands.add_parser("agent", help="the MuJoCo agent: demonstrations, evaluation, rollouts")
     actions = agent.add_subparsers(dest="action", metavar="ACTION", required=True)
     demos = actions.add_parser("demos", help="record scripted-expert demonstrations (parallel, resumable)")
@@ -174,6 +176,20 @@ def add_agent_parser(commands) -> None:
     demos.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=["top"], help="default: top")
     demos.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     demos.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+
+    views = actions.add_parser(
+        "views",
+        help="record frames whose effector is placed apart from the named block, for the finder "
+        "(gats_mm.agent.views; parallel, resumable)",
+    )
+    views.add_argument("--episodes", type=int, required=True, help="expert episodes to take views of")
+    views.add_argument("--per-episode", type=int, default=4, help="views of each episode (default 4)")
+    views.add_argument("--out", type=Path, required=True, help="views folder (the demonstrations' format)")
+    views.add_argument("--seed", type=int, default=2, help="seed of the episode stream (default 2)")
+    views.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
+    views.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=["top"], help="default: top")
+    views.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    views.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
 
     positions = actions.add_parser(
         "add-positions",
@@ -271,6 +287,13 @@ def run(args: argparse.Namespace) -> dict | None:
 
         record(args.out, args.episodes, args.seed, args.blocks, args.workers, vq=args.vq, cameras=tuple(args.cameras))
         print(f"{args.episodes} demonstrations in {args.out}")
+        return None
+    if args.action == "views":
+        from gats_mm.agent.views import record
+
+        record(args.out, args.episodes, args.per_episode, args.seed, args.blocks, args.workers, vq=args.vq,
+               cameras=tuple(args.cameras))  # fmt: skip
+        print(f"{args.episodes * args.per_episode} views in {args.out}")
         return None
     if args.action == "add-positions":
         from gats_mm.agent.demos import add_positions

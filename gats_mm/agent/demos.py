@@ -87,7 +87,7 @@ def record(
     jobs = [(out, k, start, stop, request, str(vq)) for k, start, stop in shards if not shard_done(out, k)]
     done = episodes - sum(stop - start for _, _, start, stop, _, _ in jobs)
     with tqdm(total=episodes, initial=done, unit="episode", disable=not progress) as bar:
-        _run_shards(_record_shard, jobs, workers, bar)
+        run_shards(_record_shard, jobs, workers, bar)
     return out
 
 
@@ -196,11 +196,11 @@ def add_positions(directory: str | Path, workers: int | None = None, progress: b
             rows = slice(episodes[0]["start"], episodes[-1]["start"] + episodes[-1]["length"])
             jobs.append((directory, k, demos.request, episodes, demos.actions[rows], demos.effector[rows]))
     with tqdm(total=len(jobs), unit="shard", disable=not progress) as bar:
-        _run_shards(_replay_shard, jobs, workers, bar)
+        run_shards(_replay_shard, jobs, workers, bar)
     return directory
 
 
-def _run_shards(work, jobs: list, workers: int | None, bar: tqdm) -> None:
+def run_shards(work, jobs: list, workers: int | None, bar: tqdm) -> None:
     """``work(job)`` for every job, in this process (``workers`` 1, or one job) or in spawned
     worker processes (EGL contexts do not survive fork) of one torch thread each; each call's
     count advances ``bar``."""

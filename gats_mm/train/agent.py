@@ -25,8 +25,9 @@ told them at every step, from the demonstrations' recorded positions and episode
 those windows train only the finder and the told ones only the policy.
 
 Several folders train together (``demos`` a list, ``--demos A B``: the expert's demonstrations
-and the agent's relabelled states of :mod:`gats_mm.agent.dagger`, whose episodes are used
-whether the agent succeeded or not); they must hold the same cameras.
+and the agent's relabelled states of :mod:`gats_mm.agent.dagger`, or the views of
+:mod:`gats_mm.agent.views`, whose episodes are used whether the agent succeeded or not); they
+must hold the same cameras. Each folder can have its own ``privileged_drop``.
 
 Validation: the last ``val_episodes`` successful demonstrations of the first folder are held
 out (never trained on); every ``log_every`` steps their loss and the fraction of steps whose two
@@ -100,10 +101,11 @@ class Episodes:
         window: int,
         tokenize: Callable,
         weights: np.ndarray | None = None,
+        untold: np.ndarray | None = None,
     ):
         if not episodes:
             raise ValueError("no successful demonstrations to train on")
-        self.demos, self.episodes, self.window, self.weights = demos, episodes, window, weights
+        self.demos, self.episodes, self.window, self.weights, self.untold = demos, episodes, window, weights, untold
         self.camera_index = [demos.cameras.index(c) for c in cameras]
         self.cameras = cameras
         self.tokenize = tokenize  # texts -> ids, mask (the agent's language model's tokenizer)
@@ -140,14 +142,19 @@ class Episodes:
 
     def sample(self, rng: np.random.Generator, batch_size: int, drop: float) -> Windows:
         """``batch_size`` windows, each ending at a uniformly drawn step of an episode drawn
-        uniformly, or with probabilities ``weights`` [episodes] when given."""
+        uniformly, or with probabilities ``weights`` [episodes] when given; the instruction dropped
+        with probability ``drop``, and with ``untold`` [episodes] given, each window told zeros
+        with its episode's probability (``Windows.untold``)."""
         picks = []
         n = len(self.episodes)
         drawn = rng.integers(n, size=batch_size) if self.weights is None else rng.choice(n, batch_size, p=self.weights)
         for e in drawn:
             last = int(rng.integers(self.episodes[e]["length"]))
             picks.append((int(e), max(0, last - self.window + 1)))
-        return self.batch(picks, rng.random(batch_size) < drop)
+        b = self.batch(picks, rng.random(batch_size) < drop)
+        if self.untold is None:
+            return b
+        return b._replace(untold=torch.from_numpy(rng.random(batch_size) < self.untold[drawn]))
 
     def chunks(self, batch_size: int) -> list[Windows]:
         """Every step of every episode once, in consecutive windows (validation)."""
@@ -391,7 +398,7 @@ def train_agent(
     keypoint: bool = False,
     shares: Sequence[float] | None = None,
     privileged: Sequence[str] = (),
-    privileged_drop: float = 0.0,
+    privileged_drop: float | Sequence[float] = 0.0,
     perception_split: bool = False,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
@@ -413,11 +420,12 @@ def train_agent(
     ``init`` must be told the same); ``privileged_drop``: the probability that a training window
     is told zeros in place of that state, so that the finder also learns to mark the blocks in
     the frame alone, as a goal-estimating rollout asks of it (:meth:`Agent.perceive`; validation
-    is always told, and the finder's hits are measured untold too); ``perception_split``: the
-    windows told zeros train the finder alone and the told ones the policy alone (the action loss
-    counts only told windows, the finder's losses only untold ones), so that the policy never
-    learns to act blind and the finder never learns to read the told state back; ``log_every``:
-    steps between validations."""
+    is always told, and the finder's hits are measured untold too), one for every folder or one
+    per folder (1 for :mod:`gats_mm.agent.views`, whose windows then train the finder alone);
+    ``perception_split``: the windows told zeros train the finder alone and the told ones the
+    policy alone (the action loss counts only told windows, the finder's losses only untold
+    ones), so that the policy never learns to act blind and the finder never learns to read the
+    told state back; ``log_every``: steps between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
@@ -430,14 +438,18 @@ def train_agent(
         raise ValueError("--keypoint reads where the finder marks the named block: give it a --find-weight > 0")
     if not 0 <= instruction_drop <= 1:
         raise ValueError(f"the instruction drop probability must lie in [0, 1], got {instruction_drop}")
-    if not 0 <= privileged_drop <= 1 or (privileged_drop and not privileged):
-        raise ValueError(f"--privileged-drop must lie in [0, 1] and needs --privileged, got {privileged_drop}")
-    if perception_split and not (0 < privileged_drop < 1 and find_weight):
-        raise ValueError("--perception-split shares the windows between policy and finder: it needs a "
-                         "--privileged-drop in (0, 1) and a --find-weight > 0")  # fmt: skip
     folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
     if not folders:
         raise ValueError("--demos: name at least one demonstrations folder")
+    drops = np.atleast_1d(privileged_drop).astype(float).tolist()
+    if len(drops) == 1:
+        drops *= len(folders)
+    if len(drops) != len(folders) or not all(0 <= d <= 1 for d in drops) or (any(drops) and not privileged):
+        raise ValueError(f"--privileged-drop: one probability in [0, 1], or one per --demos folder "
+                         f"({len(folders)}), and it needs --privileged; got {privileged_drop}")  # fmt: skip
+    if perception_split and not (any(drops) and min(drops) < 1 and find_weight):
+        raise ValueError("--perception-split shares the windows between policy and finder: it needs a "
+                         "--privileged-drop above 0 and below 1 for some folder, and a --find-weight > 0")  # fmt: skip
     parts = [Demos(d) for d in folders]
     recorded, demos = Demos.concatenate(parts), ", ".join(map(str, folders))
     space = (recorded.request["bins"], recorded.request["max_delta"])
@@ -490,7 +502,9 @@ def train_agent(
         if find:  # the read-outs the checkpoint brings train too
             finder = agent.finder
             check_positions(recorded, demos, True, finder.aim is not None, finder.reference_patches is not None)
-    train = Episodes(recorded, [e for part in trained_on for e in part], cameras, window, agent.tokenize, weights)
+    untold = np.concatenate([np.full(len(part), d) for part, d in zip(trained_on, drops, strict=True)])
+    train = Episodes(recorded, [e for part in trained_on for e in part], cameras, window, agent.tokenize, weights,
+                     untold if any(drops) else None)  # fmt: skip
     held_out = Episodes(recorded, held, cameras, window, agent.tokenize).chunks(64) if val_episodes else []
 
     agent.to(device)
@@ -514,13 +528,11 @@ def train_agent(
     objective = distributed.wrap(agent, losses, unused=True)
     for step in run:
         b = train.sample(rng, batch_size, instruction_drop)
-        if privileged_drop:
-            b = b._replace(untold=torch.from_numpy(rng.random(batch_size) < privileged_drop))
         parts = objective(b.part(rows, device))
         aids = sum(value for name, value in parts.items() if name != "loss")
         norm = optimizer_step(parts["loss"] + find_weight * aids, optimizer, schedule, step)
         validate = (
-            functools.partial(validation, agent, held_out, find, find and privileged_drop > 0)
+            functools.partial(validation, agent, held_out, find, find and any(drops))
             if held_out and (step % log_every == 0 or step == steps)
             else None
         )
