@@ -1,13 +1,16 @@
 """Views for the finder (gats_mm.agent.views): expert states with the effector placed apart from
 the named block, labelled by the expert, and training on them with their own privileged drop."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
 from gats_mm.agent.demos import POSITIONS, Demos, positions_of
 from gats_mm.agent.env import TableEnv
-from gats_mm.agent.evaluate import expert_bins, frame_codes
+from gats_mm.agent.evaluate import expert_bins, finder_hits, frame_codes
+from gats_mm.agent.policy import Agent
 from gats_mm.agent.views import BESIDE, TOUCH, place_effector, record
 from gats_mm.cli import main
 from gats_mm.paths import DEFAULT_VQ
@@ -94,3 +97,24 @@ def test_each_folder_has_its_own_privileged_drop(demos, views, tmp_path):
     with pytest.raises(ValueError, match="--perception-split shares the windows"):
         train_agent([demos, views], tmp_path / "x", log=tmp_path / "x.jsonl", privileged=("named", "goal"),
                     privileged_drop=[1.0, 1.0], perception_split=True, find_weight=1.0, **ARGS)  # fmt: skip
+
+
+def test_the_finders_hits_on_a_folder_are_the_training_validations(demos, views, tmp_path, capsys):
+    log = tmp_path / "log.jsonl"
+    train_agent([demos, views], tmp_path / "agent", log=log, privileged=("named", "goal"), privileged_drop=[0.3, 1.0],
+                perception_split=True, find_weight=1.0, find_reference=True, **ARGS | {"val_episodes": 2},
+                **SMALL)  # fmt: skip
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    last = [row for row in rows if "val_untold_find_hit" in row][-1]  # the last step's: the held-out episodes, untold
+    hits = finder_hits(Agent.from_pretrained(tmp_path / "agent"), demos, last=2)
+    held_out = [e for e in Demos(demos).episodes if e["success"]][-2:]  # neither names a reference block
+    assert hits["episodes"] == 2 and hits["frames"] == sum(e["length"] for e in held_out)
+    assert hits["named_hit"] == pytest.approx(last["val_untold_find_hit"])
+    assert hits["reference_hit"] is None and "val_untold_reference_find_hit" not in last
+    out = tmp_path / "hits.json"
+    command = ["agent", "find", "--checkpoint", str(tmp_path / "agent"), "--demos"]
+    assert main([*command, str(views), "--json", str(out)]) == 0
+    on_views = json.loads(out.read_text())
+    assert on_views["frames"] == len(Demos(views)) and 0 <= on_views["reference_hit"] <= 1  # every view, all families
+    assert main([*command, str(tmp_path)]) == 2
+    assert "not a demonstrations folder" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""The agent's commands: ``gats-mm train agent|goal`` and ``gats-mm agent demos|views|relabel|eval|rollout``.
+"""The agent's commands: ``gats-mm train agent|goal`` and ``gats-mm agent demos|views|relabel|eval|find|rollout``.
 
 The parsers need only argparse and the choice lists; each command imports what it runs.
 """
@@ -165,7 +165,7 @@ def add_goal_parser(train) -> None:
 
 
 def add_agent_parser(commands) -> None:
-    """``gats-mm agent demos|views|add-positions|relabel|eval|rollout``."""
+    """``gats-mm agent demos|views|add-positions|relabel|eval|find|rollout``."""
     agent = commands.add_parser("agent", help="the MuJoCo agent: demonstrations, evaluation, rollouts")
     actions = agent.add_subparsers(dest="action", metavar="ACTION", required=True)
     demos = actions.add_parser("demos", help="record scripted-expert demonstrations (parallel, resumable)")
@@ -223,6 +223,14 @@ def add_agent_parser(commands) -> None:
     evaluate.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
     evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     evaluate.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
+
+    finder = actions.add_parser(
+        "find", help="how often the finder marks the named and reference blocks in a folder's recorded frames"
+    )
+    finder.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
+    finder.add_argument("--demos", type=Path, required=True, help="demonstrations or views folder")
+    finder.add_argument("--last", type=int, default=None, help="only its last episodes (default: all)")
+    finder.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
 
     rollout = actions.add_parser("rollout", help="run the agent on one instruction and save an animated GIF")
     rollout.add_argument("--instruction", required=True, help='e.g. "push the red moon to the top left corner"')
@@ -309,6 +317,11 @@ def run(args: argparse.Namespace) -> dict | None:
         print(f"{args.episodes} relabelled episodes in {args.out}")
         return None
     from gats_mm.agent.policy import Agent
+
+    if args.action == "find":
+        from gats_mm.agent.evaluate import finder_hits
+
+        return finder_hits(Agent.from_pretrained(args.checkpoint), args.demos, args.last)
     from gats_mm.vq import VQTokenizer
 
     agent, vq = Agent.from_pretrained(args.checkpoint), VQTokenizer.from_pretrained(args.vq)

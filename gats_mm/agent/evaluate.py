@@ -11,6 +11,7 @@ a finished episode leaves the batch's actions unused.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,10 +19,11 @@ from tqdm import tqdm
 
 from gats_mm.agent import expert as scripted
 from gats_mm.agent import privileged as told
-from gats_mm.agent.demos import positions_of
+from gats_mm.agent.demos import Demos, positions_of
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.find import RADIUS
 from gats_mm.agent.policy import Agent
+from gats_mm.train.agent import Episodes, validation
 from gats_mm.vq import VQTokenizer
 
 EVAL_SPLIT = "val"
@@ -205,3 +207,33 @@ def evaluate_agent(
 
 def _rate(outcomes: list[dict]) -> float:
     return sum(o["success"] for o in outcomes) / len(outcomes)
+
+
+def finder_hits(agent: Agent, folder: str | Path, last: int | None = None, batch_size: int = 64) -> dict:
+    """The finder on recorded frames: how often its likeliest patch lies on the named block
+    (``named_hit``) and on the reference block (``reference_hit``, over the frames whose
+    instruction names one; None without that read-out) in the frames of a demonstrations or
+    views folder (:mod:`gats_mm.agent.views`), each frame alone and, for an agent told a state,
+    told zeros, as :meth:`Agent.perceive` runs it. ``last``: only the folder's last episodes that
+    training would use (successful or relabelled; None: all of them). Also ``frames`` and
+    ``episodes``, the counts scored."""
+    if agent.finder is None:
+        raise ValueError("this agent has no finder to score (train it with --find-weight)")
+    demos = Demos(folder)
+    episodes = [e for e in demos.episodes if e["success"] or e.get("relabelled", False)]
+    if last is not None:
+        if last < 1:
+            raise ValueError(f"--last must be >= 1, got {last}")
+        episodes = episodes[-last:]
+    if not episodes:
+        raise ValueError(f"{folder} holds no successful or relabelled episodes to score")
+    chunks = Episodes(demos, episodes, agent.cameras, 1, agent.tokenize).chunks(batch_size)
+    hits = validation(agent.eval(), chunks, find=True, untold=agent.privileged is not None)
+    prefix = "val_untold_" if agent.privileged is not None else "val_"
+    agent.eval()
+    return {
+        "named_hit": hits[prefix + "find_hit"],
+        "reference_hit": hits.get(prefix + "reference_find_hit"),
+        "frames": sum(int(c.valid.sum()) for c in chunks),
+        "episodes": len(episodes),
+    }
