@@ -164,6 +164,14 @@ def add_goal_parser(train) -> None:
     stage.add_argument("--json", type=Path, default=None, help="also write the held-out distances to this JSON file")
 
 
+def _recording_arguments(parser) -> None:
+    """The options ``gats-mm agent demos`` and ``views`` share: the scenes, cameras, processes and tokenizer."""
+    parser.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
+    parser.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=["top"], help="default: top")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+
+
 def add_agent_parser(commands) -> None:
     """``gats-mm agent demos|views|add-positions|relabel|eval|find|rollout``."""
     agent = commands.add_parser("agent", help="the MuJoCo agent: demonstrations, evaluation, rollouts")
@@ -172,10 +180,7 @@ def add_agent_parser(commands) -> None:
     demos.add_argument("--episodes", type=int, required=True, help="episodes to record")
     demos.add_argument("--out", type=Path, required=True, help="demonstrations folder")
     demos.add_argument("--seed", type=int, default=0, help="seed of the episode stream (default 0)")
-    demos.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
-    demos.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=["top"], help="default: top")
-    demos.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
-    demos.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    _recording_arguments(demos)
 
     views = actions.add_parser(
         "views",
@@ -186,10 +191,7 @@ def add_agent_parser(commands) -> None:
     views.add_argument("--per-episode", type=int, default=4, help="views of each episode (default 4)")
     views.add_argument("--out", type=Path, required=True, help="views folder (the demonstrations' format)")
     views.add_argument("--seed", type=int, default=2, help="seed of the episode stream (default 2)")
-    views.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
-    views.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=["top"], help="default: top")
-    views.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
-    views.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    _recording_arguments(views)
 
     positions = actions.add_parser(
         "add-positions",

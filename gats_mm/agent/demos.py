@@ -80,14 +80,21 @@ def record(
     if not cameras:
         raise ValueError("demonstrations record frames: name at least one camera")
     TableEnv(blocks=blocks, max_steps=max_steps, cameras=cameras).close()  # validates them
-    out = Path(out)
     request = manifest(episodes, seed, blocks, cameras, shard_size, max_steps, vq)
+    return record_shards(_record_shard, Path(out), request, vq, workers, progress)
+
+
+def record_shards(work, out: Path, request: dict, vq: str | Path, workers: int | None, progress: bool) -> Path:
+    """Open the folder ``out`` with ``request`` (:func:`open_folder`) and run ``work((out, k, start,
+    stop, request, vq))`` for each shard k not done yet, episodes start .. stop - 1 of the
+    request's, with ``workers`` processes (:func:`_run_shards`) and a progress bar of episodes."""
     open_folder(out, request)
-    shards = [(k, k * shard_size, min(episodes, (k + 1) * shard_size)) for k in range(-(-episodes // shard_size))]
+    episodes, size = request["episodes"], request["shard_size"]
+    shards = [(k, k * size, min(episodes, (k + 1) * size)) for k in range(-(-episodes // size))]
     jobs = [(out, k, start, stop, request, str(vq)) for k, start, stop in shards if not shard_done(out, k)]
     done = episodes - sum(stop - start for _, _, start, stop, _, _ in jobs)
     with tqdm(total=episodes, initial=done, unit="episode", disable=not progress) as bar:
-        run_shards(_record_shard, jobs, workers, bar)
+        _run_shards(work, jobs, workers, bar)
     return out
 
 
@@ -196,11 +203,11 @@ def add_positions(directory: str | Path, workers: int | None = None, progress: b
             rows = slice(episodes[0]["start"], episodes[-1]["start"] + episodes[-1]["length"])
             jobs.append((directory, k, demos.request, episodes, demos.actions[rows], demos.effector[rows]))
     with tqdm(total=len(jobs), unit="shard", disable=not progress) as bar:
-        run_shards(_replay_shard, jobs, workers, bar)
+        _run_shards(_replay_shard, jobs, workers, bar)
     return directory
 
 
-def run_shards(work, jobs: list, workers: int | None, bar: tqdm) -> None:
+def _run_shards(work, jobs: list, workers: int | None, bar: tqdm) -> None:
     """``work(job)`` for every job, in this process (``workers`` 1, or one job) or in spawned
     worker processes (EGL contexts do not survive fork) of one torch thread each; each call's
     count advances ``bar``."""

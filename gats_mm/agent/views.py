@@ -28,9 +28,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from gats_mm.agent.demos import episode_seed, manifest, open_folder, positions_of, run_shards, shard_done, write_shard
+from gats_mm.agent.demos import episode_seed, manifest, positions_of, record_shards, write_shard
 from gats_mm.agent.env import MAX_STEPS, TableEnv
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.world.description import BLOCK_RADIUS, Scene
@@ -86,15 +85,8 @@ def record(
     if not cameras:
         raise ValueError("views are frames: name at least one camera")
     TableEnv(blocks=blocks, max_steps=max_steps, cameras=cameras).close()  # validates them
-    out = Path(out)
     request = manifest(episodes, seed, blocks, cameras, shard_size, max_steps, vq) | {"views": per_episode}
-    open_folder(out, request)
-    shards = [(k, k * shard_size, min(episodes, (k + 1) * shard_size)) for k in range(-(-episodes // shard_size))]
-    jobs = [(out, k, start, stop, request, str(vq)) for k, start, stop in shards if not shard_done(out, k)]
-    done = episodes - sum(stop - start for _, _, start, stop, _, _ in jobs)
-    with tqdm(total=episodes, initial=done, unit="episode", disable=not progress) as bar:
-        run_shards(_record_shard, jobs, workers, bar)
-    return out
+    return record_shards(_record_shard, Path(out), request, vq, workers, progress)
 
 
 def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
