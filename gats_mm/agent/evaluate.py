@@ -23,7 +23,7 @@ from gats_mm.agent.demos import Demos, positions_of
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.find import RADIUS
 from gats_mm.agent.policy import Agent
-from gats_mm.train.agent import Episodes, validation
+from gats_mm.train.agent import Episodes, trainable, validation
 from gats_mm.vq import VQTokenizer
 
 EVAL_SPLIT = "val"
@@ -220,7 +220,7 @@ def finder_hits(agent: Agent, folder: str | Path, last: int | None = None, batch
     if agent.finder is None:
         raise ValueError("this agent has no finder to score (train it with --find-weight)")
     demos = Demos(folder)
-    episodes = [e for e in demos.episodes if e["success"] or e.get("relabelled", False)]
+    episodes = [e for e in demos.episodes if trainable(e)]
     if last is not None:
         if last < 1:
             raise ValueError(f"--last must be >= 1, got {last}")
@@ -228,9 +228,9 @@ def finder_hits(agent: Agent, folder: str | Path, last: int | None = None, batch
     if not episodes:
         raise ValueError(f"{folder} holds no successful or relabelled episodes to score")
     chunks = Episodes(demos, episodes, agent.cameras, 1, agent.tokenize).chunks(batch_size)
-    hits = validation(agent.eval(), chunks, find=True, untold=agent.privileged is not None)
+    hits = validation(agent, chunks, find=True, untold=agent.privileged is not None)
     prefix = "val_untold_" if agent.privileged is not None else "val_"
-    agent.eval()
+    agent.eval()  # validation leaves it training
     return {
         "named_hit": hits[prefix + "find_hit"],
         "reference_hit": hits.get(prefix + "reference_find_hit"),

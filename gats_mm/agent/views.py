@@ -92,7 +92,7 @@ def record(
 def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     import torch
 
-    from gats_mm.agent.expert import act
+    from gats_mm.agent.evaluate import expert_bins
     from gats_mm.vq import VQTokenizer
 
     out, k, start, stop, request, vq_path = job
@@ -108,8 +108,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
         states = []
         while True:
             states.append(info)
-            _, _, terminated, truncated, info = env.step_bins(act(info["goal"], info["start_scene"], info["scene"],
-                                                                  info["effector"]))  # fmt: skip
+            _, _, terminated, truncated, info = env.step_bins(expert_bins(info))
             if terminated or truncated:
                 break
         rng = np.random.default_rng([request["seed"], i, 1])
@@ -122,7 +121,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
             env.world.place_effector(*place)
             view = state | {"effector": env.world.effector()}
             frames.append(np.stack([env.world.render(c) for c in cameras]))
-            actions.append(act(goal, state["start_scene"], scene, view["effector"]))
+            actions.append(expert_bins(view))
             effector.append(view["effector"])
             positions.append(positions_of(view))
             episodes.append({"seed": seed, "family": family, "instruction": state["instruction"],

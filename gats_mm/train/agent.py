@@ -282,6 +282,12 @@ def check_positions(
                          f"them with gats-mm agent add-positions DIR, or train without {flags}")  # fmt: skip
 
 
+def trainable(episode: dict) -> bool:
+    """Whether training uses an episode of a folder after the first: successful, or a state
+    labelled by the expert (:mod:`gats_mm.agent.dagger`, :mod:`gats_mm.agent.views`)."""
+    return episode["success"] or episode.get("relabelled", False)
+
+
 def split_episodes(recorded: Demos, sizes: Sequence[int], val_episodes: int) -> tuple[list[list[dict]], list[dict]]:
     """(trained on, per folder; held out) episodes of ``recorded``, the concatenation of folders of
     ``sizes`` episodes: the first folder's last ``val_episodes`` successful ones are held out, its
@@ -292,7 +298,7 @@ def split_episodes(recorded: Demos, sizes: Sequence[int], val_episodes: int) -> 
     if len(good) <= val_episodes:
         raise ValueError(f"{len(good)} successful episodes in the first folder, need more than --val-episodes "
                          f"{val_episodes}")  # fmt: skip
-    more = [[e for e in part if e["success"] or e.get("relabelled", False)] for part in parts[1:]]
+    more = [[e for e in part if trainable(e)] for part in parts[1:]]
     return [good[: len(good) - val_episodes], *more], good[len(good) - val_episodes :]
 
 
