@@ -11,7 +11,7 @@ import torch
 from gats_mm.agent.demos import Demos, add_positions
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import evaluate_agent
-from gats_mm.agent.find import Finder, find_loss, find_target, keypoint, patch_centres
+from gats_mm.agent.find import Finder, covered_by_effector, find_loss, find_target, keypoint, patch_centres
 from gats_mm.agent.policy import Agent
 from gats_mm.agent.tasks import cell_centre, position, relative_target
 from gats_mm.cli import main
@@ -20,7 +20,7 @@ from gats_mm.train.agent import Episodes, privileged_state, train_agent, validat
 from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.language import FAMILIES
-from gats_mm.world.scene import render
+from gats_mm.world.scene import World, render
 
 
 @pytest.mark.parametrize("shape", ["cube", "star", "moon", "pentagon", "triangle", "circle"])
@@ -58,6 +58,32 @@ def test_the_keypoint_is_the_marked_blocks_centre_and_not_pulled_towards_another
     assert logits.grad[find_target(other, 16) > 0].abs().sum() == 0  # and not the other block's
     batched = keypoint(torch.stack([logits.detach(), logits.detach().roll(1)])[None])  # [..., 256] -> [..., 2]
     assert batched.shape == (1, 2, 2)
+
+
+@pytest.mark.parametrize("x, y", [(0.0, 0.0), (0.41, -0.63), (-0.95, 0.9)])
+def test_the_effector_mask_covers_the_patches_the_effector_is_drawn_on_and_few_more(x, y):
+    world = World(size=64)
+    world.set_scene(Scene((Block("red", "cube", 0.6 if x < 0 else -0.6, 0.0),)))
+    elsewhere = (0.0, -0.9 if y > 0.5 else 0.9)  # the same table without the effector at (x, y)
+    world.place_effector(*elsewhere)
+    without = torch.from_numpy(world.render().astype(int))
+    world.place_effector(x, y)
+    with_it = torch.from_numpy(world.render().astype(int))
+    drawn = (with_it != without).any(-1).unflatten(0, (16, 4)).unflatten(2, (16, 4)).any(3).any(1).flatten()
+    drawn &= ~covered_by_effector(torch.tensor(elsewhere), 16)  # where it left, not where it is
+    mask = covered_by_effector(torch.tensor([x, y]), 16)
+    assert drawn.any() and not (drawn & ~mask).any() and mask.sum() <= drawn.sum() + 5
+    batched = covered_by_effector(torch.tensor([[x, y], elsewhere])[None], 16)
+    assert batched.shape == (1, 2, 256) and torch.equal(batched[0, 0], mask)
+
+
+def test_the_keypoint_skips_the_excluded_patches():
+    block, effector = torch.tensor([-0.4, 0.3]), torch.tensor([0.5, -0.5])
+    logits = torch.zeros(256)
+    logits[find_target(block, 16) > 0] = 5.0
+    logits[covered_by_effector(effector, 16)] = 6.0  # marked more than the block
+    assert (keypoint(logits) - effector).abs().max() < 0.05
+    assert (keypoint(logits, exclude=covered_by_effector(effector, 16)) - block).abs().max() < 0.05
 
 
 def test_the_finder_loss_is_lowest_on_the_named_block_and_skips_what_keep_drops():
@@ -203,7 +229,7 @@ def test_the_finder_reads_positions_in_its_own_bins_and_keeps_them_on_load(demos
     with pytest.raises(ValueError, match="not --find-bins 17"):  # an init's finder keeps its bins
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", progress=False,
                     init=out, find_weight=1.0, find_bins=17)  # fmt: skip
-    with pytest.raises(ValueError, match="--find-bins shapes the finder"):
+    with pytest.raises(ValueError, match="--find-bins and --find-final shape the finder"):
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", find_bins=33)
     with pytest.raises(ValueError, match="must be >= 2 per axis"):
         Finder(16, 16, bins=1)
@@ -238,6 +264,35 @@ def test_training_with_the_keypoint_saves_it_and_an_init_without_it_gets_one(dem
         assert not torch.equal(logits, unfed(*b[:2], b.frames, b.valid, effector=b.effector))
     with pytest.raises(ValueError, match="--keypoint reads where the finder marks"):
         train_agent(demos, tmp_path / "x", steps=1, val_episodes=1, log=tmp_path / "x.jsonl", keypoint=True)
+
+
+@pytest.mark.parametrize("final", [False, True])
+def test_a_finder_on_the_cameras_final_states_reads_the_blocks_above_the_last_gats_layer(demos, tmp_path, final):
+    small = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}
+    args = {"steps": 2, "batch_size": 4, "window": 1, "context": 1, "val_episodes": 1, "progress": False}
+    train_agent(demos, tmp_path / "agent", log=tmp_path / "log.jsonl", find_weight=1.0, find_final=final,
+                privileged=("named", "goal"), privileged_drop=0.5, **args, **small)  # fmt: skip
+    assert json.loads((tmp_path / "agent" / "config.json").read_text())["find_final"] is final
+    agent, moved = Agent.from_pretrained(tmp_path / "agent"), Agent.from_pretrained(tmp_path / "agent")
+    assert agent.find_final is final
+    with torch.no_grad():  # the vision model's last block, above the last GATS layer (after its third block)
+        for p in moved.vision.blocks[-1].parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    recorded = Demos(demos)
+    b = Episodes(recorded, recorded.episodes[:2], ("top",), 1, agent.tokenize).chunks(2)[0]
+    zeros = torch.zeros(*b.valid.shape, agent.privileged.in_features)
+    with torch.no_grad():
+        found = agent(*b[:2], b.frames, b.valid, effector=b.effector, find=True, privileged=zeros)[1]
+        other = moved(*b[:2], b.frames, b.valid, effector=b.effector, find=True, privileged=zeros)[1]
+    assert torch.equal(found.patches, other.patches) is not final
+    named, _ = agent.perceive(*b[:2], {"top": b.frames["top"][:, 0]}, b.effector[:, 0])
+    assert torch.allclose(named, keypoint(found.patches[:, 0]), atol=1e-5)  # the session reads the same states
+    with pytest.raises(ValueError, match="'s finder reads the camera's"):
+        train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", init=tmp_path / "agent", find_weight=1.0,
+                    find_final=not final, privileged=("named", "goal"), **args)  # fmt: skip
+    with pytest.raises(ValueError, match="find_final moves the finder's read-outs"):
+        train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", find_weight=1.0, find_final=True, keypoint=True,
+                    **args, **small)  # fmt: skip
 
 
 def test_training_told_privileged_state_saves_it_and_acts_on_the_simulators(demos, tmp_path):

@@ -9,12 +9,12 @@ import torch
 from gats_mm.agent import evaluate as evaluation
 from gats_mm.agent.demos import Demos, positions_of
 from gats_mm.agent.evaluate import evaluate_agent, privileged_state
-from gats_mm.agent.find import keypoint
+from gats_mm.agent.find import covered_by_effector, keypoint
 from gats_mm.agent.goal import Starts, geometry, goal_errors, pooled, stand_ins, train_goal
 from gats_mm.agent.policy import Agent, Perception
 from gats_mm.cli import main
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import Episodes, loss_steps, train_agent
+from gats_mm.train.agent import Episodes, effector_state, loss_steps, train_agent
 from gats_mm.train.agent import privileged_state as windows_state
 from gats_mm.vq import VQTokenizer
 
@@ -109,6 +109,26 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
         assert 0 <= result["named_marked"] <= 1 and set(result["named_marked_per_family"]) == {"block2block"}
 
 
+def test_an_agent_that_masks_its_effector_marks_the_best_patch_the_effector_leaves_free(demos, told, tmp_path):
+    agent = Agent.from_pretrained(told)
+    agent.mask_effector = True
+    agent.save_pretrained(tmp_path / "masking")
+    loaded = Agent.from_pretrained(tmp_path / "masking")
+    assert loaded.mask_effector and not Agent.from_pretrained(told).mask_effector  # stored with the agent
+    recorded = Demos(demos)
+    text, mask = loaded.tokenize([e["instruction"] for e in recorded.episodes[:2]])
+    rows = [e["start"] + 1 for e in recorded.episodes[:2]]
+    frames = {"top": torch.from_numpy(recorded.codes[rows, 0].astype("int64"))}
+    effector = torch.from_numpy(recorded.effector[rows])
+    zeros = torch.zeros(2, 1, loaded.privileged.in_features)
+    _, found = loaded(text, mask, {"top": frames["top"][:, None]}, torch.ones(2, 1, dtype=torch.bool),
+                      effector=effector[:, None], find=True, privileged=zeros)  # fmt: skip
+    covered = covered_by_effector(effector, 16)
+    named, reference = loaded.perceive(text, mask, frames, effector)
+    assert torch.allclose(named, keypoint(found.patches[:, 0], exclude=covered), atol=1e-5)
+    assert torch.allclose(reference, keypoint(found.reference_patches[:, 0], exclude=covered), atol=1e-5)
+
+
 @pytest.mark.parametrize("offset, marked", [(0.0, 1.0), (0.19, 1.0), (0.21, 0.0)])
 def test_the_evaluation_counts_the_steps_whose_mark_lies_on_the_named_block(demos, tmp_path, monkeypatch, offset,
                                                                             marked):  # fmt: skip
@@ -186,3 +206,34 @@ def test_the_perception_split_trains_the_policy_told_and_the_finder_untold(demos
     with pytest.raises(ValueError, match="--perception-split shares the windows"):
         train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", privileged=("named", "goal"),
                     perception_split=True, find_weight=1.0, **ARGS)  # fmt: skip
+
+
+def test_an_agent_untold_the_effector_finds_told_zeros_for_it_in_training_and_perceiving(demos, tmp_path):
+    train_agent(demos, tmp_path / "blind", log=tmp_path / "blind.jsonl", privileged=("named", "goal"),
+                privileged_drop=0.5, perception_split=True, untold_effector=True, find_weight=1.0, find_reference=True,
+                **ARGS, **SMALL)  # fmt: skip
+    loaded = Agent.from_pretrained(tmp_path / "blind")
+    assert loaded.untold_effector
+    with torch.no_grad():  # two steps leave GATS's read-outs near their zero start: open them
+        for layer in loaded.gats.layers:
+            for readout in layer.readout.values():
+                readout.weight.normal_(0, 0.5)
+    recorded = Demos(demos)
+    b = Episodes(recorded, recorded.episodes[:2], ("top",), 1, loaded.tokenize).chunks(2)[0]
+    seen = effector_state(loaded, b._replace(untold=torch.tensor([True, False])))
+    assert (seen[0] == 0).all() and torch.equal(seen[1], b.effector[1]) and (b.effector[0] != 0).any()
+    text, mask = b.text, b.text_mask
+    zeros = torch.zeros(2, 1, loaded.privileged.in_features)
+    frames = {"top": b.frames["top"][:, 0]}
+
+    def patches(effector):  # the named block's patch logits of a one-step parallel pass, told zeros
+        _, found = loaded(text, mask, b.frames, b.valid, effector=effector, find=True, privileged=zeros)
+        return found.patches[:, 0]
+
+    named, _ = loaded.perceive(text, mask, frames, b.effector[:, 0])
+    blind = patches(torch.zeros_like(b.effector))
+    assert torch.allclose(named, keypoint(blind), atol=1e-5)
+    assert not torch.allclose(blind, patches(b.effector), atol=1e-4)  # the effector's position would move them
+    with pytest.raises(ValueError, match="--untold-effector"):
+        train_agent(demos, tmp_path / "x", log=tmp_path / "x.jsonl", privileged=("named", "goal"),
+                    untold_effector=True, **ARGS)  # fmt: skip

@@ -79,6 +79,11 @@ def add_train_parser(train) -> None:
         help="the finder also finds the instruction's second block, the reference (needs --find-weight)",
     )
     stage.add_argument(
+        "--find-final",
+        action="store_true",
+        help="the finder reads the top camera's final states, after every GATS layer (needs --find-weight)",
+    )
+    stage.add_argument(
         "--find-bins",
         type=int,
         default=None,
@@ -111,6 +116,11 @@ def add_train_parser(train) -> None:
         "--perception-split",
         action="store_true",
         help="the windows --privileged-drop tells zeros train the finder alone, the told ones the policy alone",
+    )
+    stage.add_argument(
+        "--untold-effector",
+        action="store_true",
+        help="the windows --privileged-drop tells zeros are told zeros for the effector's position too",
     )
     stage.add_argument(
         "--shares",
@@ -224,6 +234,12 @@ def add_agent_parser(commands) -> None:
     evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
     evaluate.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
     evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    evaluate.add_argument(
+        "--mask-effector",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the finder's marks skip the patches the effector covers (default: as the checkpoint says)",
+    )
     evaluate.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
 
     finder = actions.add_parser(
@@ -286,7 +302,9 @@ def run(args: argparse.Namespace) -> dict | None:
             privileged=tuple(args.privileged),
             privileged_drop=args.privileged_drop,
             perception_split=args.perception_split,
+            untold_effector=args.untold_effector,
             find_bins=args.find_bins,
+            find_final=args.find_final,
             keypoint=args.keypoint,
             shares=args.shares,
         )
@@ -330,6 +348,8 @@ def run(args: argparse.Namespace) -> dict | None:
     if args.action == "eval":
         from gats_mm.agent.evaluate import evaluate_agent
 
+        if args.mask_effector is not None:
+            agent.mask_effector = args.mask_effector
         return evaluate_agent(
             agent,
             vq,

@@ -157,7 +157,8 @@ def evaluate_agent(
     ``split``, ``mean_steps``, ``blocks`` (per scene), ``expert_per_family`` and, for an agent
     that perceives the named block at every step, ``named_marked`` (the fraction of all
     episodes' steps at which its mark lay on the block, :func:`run_agent`) and
-    ``named_marked_per_family`` (else None).
+    ``named_marked_per_family`` (else None), and ``mask_effector`` (whether its marks skip the
+    effector's patches, :class:`gats_mm.agent.policy.Agent`).
     """
     if episodes_per_family < 1 or batch_size < 1:
         raise ValueError("--episodes-per-family and --batch-size must be >= 1")
@@ -202,6 +203,7 @@ def evaluate_agent(
         "mean_steps": float(np.mean(steps)),
         "named_marked": sum(h for h, _ in marked.values()) / sum(n for _, n in marked.values()) if marked else None,
         "named_marked_per_family": {f: h / n for f, (h, n) in marked.items()} if marked else None,
+        "mask_effector": agent.mask_effector,
     }
 
 

@@ -35,6 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gats_mm.world.scene import EFFECTOR_RADIUS
+
 RADIUS = 0.2  # table units: every block fits in a circle of this radius (docs/world.md)
 KEYPOINT_RADIUS = 0.3  # a block's radius and about one patch (2 / 16) beyond it: docs/agent.md, "The keypoint"
 
@@ -73,12 +75,24 @@ def find_loss(logits: Tensor, named: Tensor, keep: Tensor, reduction: str = "mea
     return total if reduction == "sum" else total / max(len(target), 1)
 
 
-def keypoint(logits: Tensor, radius: float = KEYPOINT_RADIUS) -> Tensor:
+def covered_by_effector(effector: Tensor, grid: int) -> Tensor:
+    """effector [..., 2] table (x, y) -> bool [..., grid^2]: the patches of a ``grid`` x ``grid``
+    frame that the effector's disc may overlap, those whose centre lies within its radius and
+    half a patch's diagonal of its centre."""
+    reach = EFFECTOR_RADIUS + 2**0.5 / grid
+    centres = patch_centres(grid).to(effector.device)
+    return (effector.float()[..., None, :] - centres).square().sum(-1) < reach**2
+
+
+def keypoint(logits: Tensor, radius: float = KEYPOINT_RADIUS, exclude: Tensor | None = None) -> Tensor:
     """Where the patch logits [..., G^2] mark their block: [..., 2] table (x, y), the mean of the
     patch centres weighted by softmax(logits) over the patches within ``radius`` of the likeliest
     one (a spatial soft-argmax, Levine et al. 2016, kept to one block: the mass the softmax
     leaves on other blocks would pull a plain soft-argmax towards them). Differentiable in the
-    weights; which patches count is not."""
+    weights; which patches count is not. ``exclude`` (bool [..., G^2], e.g.
+    :func:`covered_by_effector`) takes patches out of the search; at least one must stay."""
+    if exclude is not None:
+        logits = logits.masked_fill(exclude, float("-inf"))
     centres = patch_centres(round(logits.shape[-1] ** 0.5)).to(logits.device)  # [G^2, 2]
     near = (centres[logits.argmax(-1)][..., None, :] - centres).square().sum(-1) < radius**2  # [..., G^2]
     weights = logits.float().masked_fill(~near, float("-inf")).softmax(-1)

@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS
-from gats_mm.agent.find import Finder, Found, keypoint
+from gats_mm.agent.find import Finder, Found, covered_by_effector, keypoint
 from gats_mm.agent.goal import GoalEstimator, pooled
 from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
 from gats_mm.compose import GATHERED, Composite, Feed
@@ -116,7 +116,11 @@ class Agent(ReadsText, nn.Module):
             a training aid; acting never runs it). find_goal: the finder also reads where the
             named block is to go (``Finder(goal=True)``); find_reference: it also finds the
             instruction's second block (``Finder(reference=True)``). find_bins: the position
-            bins per axis of the finder's read-outs (None: ``bins``, the action's).
+            bins per axis of the finder's read-outs (None: ``bins``, the action's). find_final: the
+            finder's patch read-outs take the top camera's final hidden states, the vision model's
+            output after every GATS layer's steering, instead of its activations as the last GATS
+            layer gathers them (after one steering, the default): the camera's blocks above the
+            last GATS layer run then, for the finder alone. Not with ``keypoint``.
         keypoint: feed the action stream where the finder's patch logits mark the named block
             (:func:`gats_mm.agent.find.keypoint`, a linear map of its (x, y) added to each of the
             step's action tokens after the last GATS layer), and, with ``find_reference``, where
@@ -125,6 +129,12 @@ class Agent(ReadsText, nn.Module):
         privileged: parts of the simulator's state (:data:`gats_mm.agent.privileged.PARTS`) a
             linear map of which is added to every action-input token, as proprioception is: a
             diagnostic of what perceiving each part is worth (:mod:`gats_mm.agent.privileged`).
+        mask_effector: where the agent perceives a block to tell its policy (:class:`Perception`),
+            its finder's marks skip the patches its effector covers (:func:`gats_mm.agent.find.covered_by_effector`):
+            an inference-time choice, stored with the agent; training never uses it.
+        untold_effector: the windows told zeros in place of the privileged state (the finder's, in
+            training, and :class:`Perception`'s) are told zeros in place of the effector's position
+            too, so that the finder cannot find a block by where the effector is.
         goal_width: give the agent a goal estimator of this hidden width (None: none), which,
             when acting, stands in for the simulator's goal: see :meth:`add_goal_estimator`.
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
@@ -154,6 +164,9 @@ class Agent(ReadsText, nn.Module):
         keypoint: bool = False,
         privileged: Sequence[str] = (),
         goal_width: int | None = None,
+        find_final: bool = False,
+        mask_effector: bool = False,
+        untold_effector: bool = False,
     ):
         super().__init__()
         self.language = check(language)
@@ -173,6 +186,9 @@ class Agent(ReadsText, nn.Module):
             raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
         if (find_goal or find_reference or find_bins is not None) and not find:
             raise ValueError("find_goal, find_reference and find_bins shape the finder: build the agent with find=True")
+        if find_final and (not find or keypoint):
+            raise ValueError("find_final moves the finder's read-outs: build the agent with find=True and no keypoint")
+        self.find_final = find_final
         finder_bins = bins if find_bins is None else find_bins
         self.finder = Finder(vision.width, actor.width, finder_bins, find_goal, find_reference) if find else None
         self.keypoint: nn.Linear | None = None
@@ -183,13 +199,15 @@ class Agent(ReadsText, nn.Module):
         if goal_width is not None:
             self.add_goal_estimator(goal_width)
         self.vit_path = Path(vit_path) if vit_path is not None else None
+        self.mask_effector, self.untold_effector = mask_effector, untold_effector
 
     def add_keypoint(self) -> None:
         """Feed the action stream the keypoint of each block the finder marks (the named one, and
         the reference when it has those read-outs) that it is not fed yet, through fresh linear
         maps, zero at the start (so they change nothing until trained), as GATS's read-outs."""
-        if self.finder is None:
-            raise ValueError("the keypoint reads the finder's patches: build the agent with find=True")
+        if self.finder is None or self.find_final:
+            raise ValueError("the keypoint reads the finder's patches as the last GATS layer gathers them: build "
+                             "the agent with find=True and find_final=False")  # fmt: skip
         if self.keypoint is None:
             self.keypoint = _zero_linear(2, self.actor.width)
         if self.finder.reference_patches is not None and self.reference_keypoint is None:
@@ -350,15 +368,26 @@ class Agent(ReadsText, nn.Module):
             steps[camera] = env_steps.repeat_interleave(self.frame_tokens)
             mask[camera] = valid.repeat_interleave(self.frame_tokens, dim=1)
         drop = {TEXT: drop} if drop is not None else None
-        gathered = (FIND_CAMERA,) if find else ()
+        outputs, gathered = self.finder_outputs() if find else ((), ())
         hidden = self.model(
-            inputs, steps=steps, mask=mask, drop=drop, outputs=(ACTION,), gathered=gathered, feed=self.feed()
+            inputs, steps=steps, mask=mask, drop=drop, outputs=(ACTION, *outputs), gathered=gathered, feed=self.feed()
         )
         logits = self.action_logits(hidden[ACTION])
         if not find:
             return logits
-        patches = hidden[FIND_CAMERA + GATHERED].unflatten(1, (w, self.frame_tokens))
+        patches = self.finder_input(hidden).unflatten(1, (w, self.frame_tokens))
         return logits, self.finder(patches, self.step_states(hidden[ACTION]))
+
+    def finder_outputs(self) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """The streams whose final hidden states, and those whose activations as the last GATS
+        layer gathers them, the finder reads (``find_final``): for ``outputs`` and ``gathered`` of
+        :meth:`gats_mm.compose.Composite.forward`."""
+        return ((FIND_CAMERA,), ()) if self.find_final else ((), (FIND_CAMERA,))
+
+    def finder_input(self, hidden: Mapping[str, Tensor]) -> Tensor:
+        """The top camera's states [B, T, D] the finder reads, out of a pass's ``hidden`` run with
+        :meth:`finder_outputs`."""
+        return hidden[FIND_CAMERA] if self.find_final else hidden[FIND_CAMERA + GATHERED]
 
     def loss(self, logits: Tensor, actions: Tensor, valid: Tensor, reduction: str = "mean") -> Tensor:
         """Cross-entropy of both axes' bins, mean (or, ``reduction="sum"``, sum) over the valid
@@ -391,9 +420,12 @@ class Agent(ReadsText, nn.Module):
             "find_goal": self.finder is not None and self.finder.aim is not None,
             "find_reference": self.finder is not None and self.finder.reference_patches is not None,
             "find_bins": self.finder.bins if self.finder is not None else None,
+            "find_final": self.find_final,
             "keypoint": self.keypoint is not None,
             "privileged": list(self.privileged_parts),
             "goal_width": self.goal_estimator.width if self.goal_estimator is not None else None,
+            "mask_effector": self.mask_effector,
+            "untold_effector": self.untold_effector,
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -427,6 +459,9 @@ class Agent(ReadsText, nn.Module):
             config.get("keypoint", False),
             config.get("privileged", ()),
             config.get("goal_width"),
+            config.get("find_final", False),
+            config.get("mask_effector", False),
+            config.get("untold_effector", False),
         )
         load_weights(_Trained(agent), directory)
         return agent.eval()
@@ -436,16 +471,18 @@ class Perception:
     """The finder's marks of one step's frames (:meth:`Agent.perceive`) through a
     :class:`gats_mm.compose.Session` that holds the instructions: they run through the LM once,
     then each :meth:`marks` evaluates one step, its frames and action tokens told zeros in place
-    of any privileged state, at the step after the instruction and without keeping it, so that
+    of any privileged state (and of the effector's position, for an agent with
+    ``untold_effector``), at the step after the instruction and without keeping it, so that
     each mark comes from its step alone, as in a one-step window of training. The session stops
-    at the last GATS layer, where the finder reads the top camera; the streams' blocks above it
-    do not run."""
+    where the finder reads the top camera (:meth:`Agent.finder_outputs`): at the last GATS layer,
+    above which no stream's blocks run, or, with ``find_final``, at the camera's output."""
 
     def __init__(self, agent: Agent, text: Tensor, text_mask: Tensor):
         if agent.finder is None:
             raise ValueError("perceiving reads the finder's marks: this agent has no finder")
         self.agent, self.batch, self.device = agent, text.shape[0], text.device
-        self.session = agent.model.session(self.batch, outputs=(), gathered=(FIND_CAMERA,))
+        outputs, gathered = agent.finder_outputs()
+        self.session = agent.model.session(self.batch, outputs=outputs, gathered=gathered)
         with torch.inference_mode():
             self.session.step(
                 {TEXT: text}, steps={TEXT: agent.text_steps(text.shape[1], text.device)}, mask={TEXT: text_mask}
@@ -454,21 +491,29 @@ class Perception:
 
     @torch.inference_mode()
     def marks(self, frames: Mapping[str, Tensor], effector: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
-        """frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with proprioception) ->
-        the keypoints [B, 2] of the named block and (with reference read-outs; else None) of the
-        reference block (:func:`gats_mm.agent.find.keypoint`)."""
+        """frames {camera: [B, frame_tokens]}; effector [B, 2] (agents with proprioception or
+        ``mask_effector``) -> the keypoints [B, 2] of the named block and (with reference
+        read-outs; else None) of the reference block (:func:`gats_mm.agent.find.keypoint`), over
+        the patches the effector does not cover when the agent has ``mask_effector``."""
         agent, b = self.agent, self.batch
         inputs: dict[str, Tensor] = {c: frames[c] for c in agent.cameras}
         told = agent.privileged
         zeros = None if told is None else torch.zeros(b, 1, told.in_features, device=self.device)
-        effector = None if effector is None else effector[:, None]
-        inputs[ACTION] = agent.action_inputs(b, 1, effector, zeros)
-        patches = self.session.step(inputs, step=self.step, commit=False)[FIND_CAMERA + GATHERED]
+        read = None if effector is None else effector[:, None]
+        if read is not None and agent.untold_effector:
+            read = torch.zeros_like(read)
+        inputs[ACTION] = agent.action_inputs(b, 1, read, zeros)
+        patches = agent.finder_input(self.session.step(inputs, step=self.step, commit=False))
+        exclude = None
+        if agent.mask_effector:
+            if effector is None:
+                raise ValueError("an agent that masks its effector perceives with the effector's (x, y): pass effector")
+            exclude = covered_by_effector(effector, round(agent.frame_tokens**0.5))
         finder = agent.finder
-        named = keypoint(finder.patches(patches).squeeze(-1))
+        named = keypoint(finder.patches(patches).squeeze(-1), exclude=exclude)
         if finder.reference_patches is None:
             return named, None
-        return named, keypoint(finder.reference_patches(patches).squeeze(-1))
+        return named, keypoint(finder.reference_patches(patches).squeeze(-1), exclude=exclude)
 
 
 class Rollout:

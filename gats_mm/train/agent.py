@@ -176,6 +176,14 @@ def privileged_state(agent: Agent, b: Windows) -> torch.Tensor | None:
     return state if b.untold is None else state.masked_fill(b.untold[:, None, None], 0.0)
 
 
+def effector_state(agent: Agent, b: Windows) -> torch.Tensor:
+    """The effector's positions [B, W, 2] the agent reads in the windows ``b``: zeros in the
+    windows ``b.untold`` marks, for an agent with ``untold_effector``."""
+    if b.untold is None or not agent.untold_effector:
+        return b.effector
+    return b.effector.masked_fill(b.untold[:, None, None], 0.0)
+
+
 def loss_steps(b: Windows, perception_split: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """The steps [B, W] bool that the action loss and the finder's losses count: every valid
     step, and those whose instruction was not dropped; with ``perception_split``, of those only
@@ -253,8 +261,9 @@ def validation(agent: Agent, batches: list[Windows], find: bool = False, untold:
             add("val_" + name, total.item(), int(count))
         add_hits(add, "val_", found, b)
         if untold:
-            state = privileged_state(agent, b._replace(untold=torch.ones_like(b.valid[:, 0])))
-            _, found = agent(b.text, b.text_mask, b.frames, b.valid, effector=b.effector, find=True, privileged=state)
+            blind = b._replace(untold=torch.ones_like(b.valid[:, 0]))
+            _, found = agent(b.text, b.text_mask, b.frames, b.valid, effector=effector_state(agent, blind), find=True,
+                             privileged=privileged_state(agent, blind))  # fmt: skip
             add_hits(add, "val_untold_", found, b)
     agent.train()
     return {name: total / counts[name] for name, total in totals.items() if counts[name]}
@@ -331,6 +340,7 @@ def build_agent(
     find_bins: int | None = None,
     keypoint: bool = False,
     privileged: Sequence[str] = (),
+    find_final: bool = False,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
@@ -340,8 +350,8 @@ def build_agent(
     finder of the named block (:mod:`gats_mm.agent.find`), reading its goal too with ``find_goal``
     and the reference block with ``find_reference``, its position read-outs in ``find_bins`` bins
     per axis (None: the action's); with ``keypoint``, the action stream is fed where the finder
-    marks the named block, and with ``privileged`` parts it is told them
-    (:class:`gats_mm.agent.policy.Agent`)."""
+    marks the named block, and with ``privileged`` parts it is told them; with ``find_final``
+    the finder reads the camera's final states (:class:`gats_mm.agent.policy.Agent`)."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -369,6 +379,7 @@ def build_agent(
         find_bins=find_bins,
         keypoint=keypoint,
         privileged=privileged,
+        find_final=find_final,
     )
 
 
@@ -406,6 +417,8 @@ def train_agent(
     privileged: Sequence[str] = (),
     privileged_drop: float | Sequence[float] = 0.0,
     perception_split: bool = False,
+    untold_effector: bool = False,
+    find_final: bool = False,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
     docstring; ``shares``: the share of training windows drawn from each, by default their
@@ -431,15 +444,19 @@ def train_agent(
     ``perception_split``: the windows told zeros train the finder alone and the told ones the
     policy alone (the action loss counts only told windows, the finder's losses only untold
     ones), so that the policy never learns to act blind and the finder never learns to read the
-    told state back; ``log_every``: steps between validations."""
+    told state back; ``untold_effector``: those windows are told zeros in place of the effector's
+    position too (:class:`gats_mm.agent.policy.Agent`; an ``init`` keeps its own unless this is
+    set); ``find_final``: the finder reads the top camera's final states, not its activations as
+    the last GATS layer gathers them (an ``init`` must agree); ``log_every``: steps between
+    validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
         raise ValueError(f"--find-weight must be >= 0, got {find_weight}")
     if (find_goal or find_reference) and not find_weight:
         raise ValueError("--find-goal and --find-reference are read-outs of the finder: give it a --find-weight > 0")
-    if find_bins is not None and not find_weight:
-        raise ValueError("--find-bins shapes the finder: give it a --find-weight > 0")
+    if (find_bins is not None or find_final) and not find_weight:
+        raise ValueError("--find-bins and --find-final shape the finder: give it a --find-weight > 0")
     if keypoint and not find_weight:
         raise ValueError("--keypoint reads where the finder marks the named block: give it a --find-weight > 0")
     if not 0 <= instruction_drop <= 1:
@@ -453,6 +470,9 @@ def train_agent(
     if len(drops) != len(folders) or not all(0 <= d <= 1 for d in drops) or (any(drops) and not privileged):
         raise ValueError(f"--privileged-drop: one probability in [0, 1], or one per --demos folder "
                          f"({len(folders)}), and it needs --privileged; got {privileged_drop}")  # fmt: skip
+    if untold_effector and not any(drops):
+        raise ValueError("--untold-effector tells the untold windows zeros for the effector too: it needs a "
+                         "--privileged-drop above 0")  # fmt: skip
     if perception_split and not (any(drops) and min(drops) < 1 and find_weight):
         raise ValueError("--perception-split shares the windows between policy and finder: it needs a "
                          "--privileged-drop above 0 and below 1 for some folder, and a --find-weight > 0")  # fmt: skip
@@ -483,7 +503,7 @@ def train_agent(
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
                             proprioception=proprioception, find=find, find_goal=find_goal,
                             find_reference=find_reference, find_bins=find_bins, keypoint=keypoint,
-                            privileged=privileged)  # fmt: skip
+                            privileged=privileged, find_final=find_final)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
@@ -494,6 +514,9 @@ def train_agent(
             raise ValueError(
                 f"{init} is told {list(agent.privileged_parts)} of the state; --privileged says {list(privileged)}"
             )
+        if find_final != agent.find_final:
+            raise ValueError(f"{init}'s finder reads the camera's {'final' if agent.find_final else 'gathered'} "
+                             f"states; --find-final {'is not' if agent.find_final else 'is'} given")  # fmt: skip
         if find and agent.finder is None:
             bins = agent.bins if find_bins is None else find_bins
             agent.finder = Finder(agent.vision.width, agent.actor.width, bins, find_goal, find_reference)
@@ -508,6 +531,9 @@ def train_agent(
         if find:  # the read-outs the checkpoint brings train too
             finder = agent.finder
             check_positions(recorded, demos, True, finder.aim is not None, finder.reference_patches is not None)
+    if untold_effector and agent.proprioception is None:
+        raise ValueError("--untold-effector: this agent does not read the effector's position")
+    agent.untold_effector = agent.untold_effector or untold_effector
     untold = np.concatenate([np.full(len(part), d) for part, d in zip(trained_on, drops, strict=True)])
     train = Episodes(recorded, [e for part in trained_on for e in part], cameras, window, agent.tokenize, weights,
                      untold if any(drops) else None)  # fmt: skip
@@ -522,7 +548,8 @@ def train_agent(
 
     def losses(b: Windows) -> dict[str, torch.Tensor]:
         """This rank's part of the global batch's mean losses (:func:`distributed.share`)."""
-        out = agent(b.text, b.text_mask, b.frames, b.valid, b.drop, b.effector, find, privileged_state(agent, b))
+        out = agent(b.text, b.text_mask, b.frames, b.valid, b.drop, effector_state(agent, b), find,
+                    privileged_state(agent, b))  # fmt: skip
         logits, found = out if find else (out, None)
         acts, finds = loss_steps(b, perception_split)
         parts = {"loss": distributed.share(agent.loss(logits, b.actions, acts, "sum"), 2 * acts.sum())}
