@@ -123,6 +123,20 @@ def add_train_parser(train) -> None:
         help="the windows --privileged-drop tells zeros are told zeros for the effector's position too",
     )
     stage.add_argument(
+        "--state-head",
+        type=int,
+        default=None,
+        metavar="WIDTH",
+        help="add the action head's logits an MLP of this hidden width on the told state and the effector's "
+        "position (gats_mm.agent.privileged.StateHead; default none)",
+    )
+    stage.add_argument(
+        "--state-head-steps",
+        type=int,
+        default=0,
+        help="before the run, fit the state head alone for this many steps of 512 frames (default 0)",
+    )
+    stage.add_argument(
         "--shares",
         type=float,
         nargs="+",
@@ -307,6 +321,8 @@ def run(args: argparse.Namespace) -> dict | None:
             find_final=args.find_final,
             keypoint=args.keypoint,
             shares=args.shares,
+            state_head=args.state_head,
+            state_head_steps=args.state_head_steps,
         )
         print(f"agent saved in {args.out}; log in {args.log}")
         return None

@@ -135,6 +135,9 @@ class Agent(ReadsText, nn.Module):
         untold_effector: the windows told zeros in place of the privileged state (the finder's, in
             training, and :class:`Perception`'s) are told zeros in place of the effector's position
             too, so that the finder cannot find a block by where the effector is.
+        state_head: give the agent a :class:`gats_mm.agent.privileged.StateHead` of this hidden
+            width (None: none), an MLP of the told state and the effector's position whose logits
+            are added to the action head's. Needs ``privileged`` parts or proprioception.
         goal_width: give the agent a goal estimator of this hidden width (None: none), which,
             when acting, stands in for the simulator's goal: see :meth:`add_goal_estimator`.
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
@@ -167,6 +170,7 @@ class Agent(ReadsText, nn.Module):
         find_final: bool = False,
         mask_effector: bool = False,
         untold_effector: bool = False,
+        state_head: int | None = None,
     ):
         super().__init__()
         self.language = check(language)
@@ -182,6 +186,9 @@ class Agent(ReadsText, nn.Module):
         self.privileged_parts = told.check(privileged)
         self.privileged = nn.Linear(told.width(privileged), actor.width) if self.privileged_parts else None
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
+        self.state_head: told.StateHead | None = None
+        if state_head is not None:
+            self.state_head = told.StateHead(self.privileged_parts, proprioception, state_head, bins)
         if find and FIND_CAMERA not in self.cameras:
             raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
         if (find_goal or find_reference or find_bins is not None) and not find:
@@ -326,9 +333,14 @@ class Agent(ReadsText, nn.Module):
         """Final action hidden states [B, W * tokens_per_step, D] -> their mean per step [B, W, D]."""
         return hidden.unflatten(1, (-1, self.tokens_per_step)).mean(dim=2)
 
-    def action_logits(self, hidden: Tensor) -> Tensor:
-        """Final action hidden states [B, W * tokens_per_step, D] -> logits [B, W, 2, bins]."""
-        return self.head(self.step_states(hidden)).unflatten(-1, (2, self.bins))
+    def action_logits(self, hidden: Tensor, effector: Tensor | None = None, privileged: Tensor | None = None) -> Tensor:
+        """Final action hidden states [B, W * tokens_per_step, D] -> logits [B, W, 2, bins]; an
+        agent with a state head adds its logits of the steps' effector [B, W, 2] and privileged
+        state [B, W, P] (as :meth:`action_inputs` takes them)."""
+        logits = self.head(self.step_states(hidden)).unflatten(-1, (2, self.bins))
+        if self.state_head is None:
+            return logits
+        return logits + self.state_head(effector if self.proprioception is not None else None, privileged)
 
     def forward(
         self,
@@ -372,7 +384,7 @@ class Agent(ReadsText, nn.Module):
         hidden = self.model(
             inputs, steps=steps, mask=mask, drop=drop, outputs=(ACTION, *outputs), gathered=gathered, feed=self.feed()
         )
-        logits = self.action_logits(hidden[ACTION])
+        logits = self.action_logits(hidden[ACTION], effector, privileged)
         if not find:
             return logits
         patches = self.finder_input(hidden).unflatten(1, (w, self.frame_tokens))
@@ -426,6 +438,7 @@ class Agent(ReadsText, nn.Module):
             "goal_width": self.goal_estimator.width if self.goal_estimator is not None else None,
             "mask_effector": self.mask_effector,
             "untold_effector": self.untold_effector,
+            "state_head": self.state_head.hidden if self.state_head is not None else None,
         }
         return save_checkpoint(_Trained(self), config, directory)
 
@@ -462,6 +475,7 @@ class Agent(ReadsText, nn.Module):
             config.get("find_final", False),
             config.get("mask_effector", False),
             config.get("untold_effector", False),
+            config.get("state_head"),
         )
         load_weights(_Trained(agent), directory)
         return agent.eval()
@@ -570,7 +584,8 @@ class Rollout:
         inputs[ACTION] = agent.action_inputs(self.batch, 1, effector, privileged).repeat(self.repeat, 1, 1)
         hidden = self.session.step(inputs, step=self.next_step)[ACTION]
         self.next_step += 1
-        logits = agent.action_logits(hidden)[:, 0]
+        effector, privileged = (None if x is None else x.repeat(self.repeat, 1, 1) for x in (effector, privileged))
+        logits = agent.action_logits(hidden, effector, privileged)[:, 0]
         if self.repeat == 1:
             return logits
         conditional, unconditional = logits.chunk(2)
@@ -616,7 +631,7 @@ class _Trained(nn.Module):
         self.inputs, self.proprioception, self.finder = agent.inputs, agent.proprioception, agent.finder
         self.privileged = agent.privileged
         self.keypoint, self.reference_keypoint = agent.keypoint, agent.reference_keypoint
-        self.goal_estimator = agent.goal_estimator
+        self.goal_estimator, self.state_head = agent.goal_estimator, agent.state_head
 
 
 def _zero_linear(width_in: int, width_out: int) -> nn.Linear:

@@ -46,6 +46,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS, MAX_DELTA
@@ -279,6 +280,36 @@ def add_hits(add: Callable[[str, float, int], None], prefix: str, found: Found, 
         add(prefix + "reference_find_hit", find_hits(found.reference_patches, b.reference, two).item(), int(two.sum()))
 
 
+def fit_state_head(
+    agent: Agent,
+    train: Episodes,
+    rng: np.random.Generator,
+    steps: int,
+    device: torch.device,
+    progress: bool = True,
+    batch_size: int = 512,
+    lr: float = 1e-3,
+) -> None:
+    """Fit the agent's state head (:class:`gats_mm.agent.privileged.StateHead`) alone to the
+    demonstrations' actions, ``steps`` Adam steps of ``batch_size`` windows, told their state (no
+    window is told zeros here), before the run trains it with the rest: it reads no frame, so a
+    step costs a small MLP's, and it sees every frame many times where the run, at a handful of
+    windows a step, sees each about once. The progress bar shows the loss (the mean over both
+    axes)."""
+    head = agent.state_head
+    optimizer = torch.optim.Adam(head.parameters(), lr=lr)
+    bar = tqdm(range(steps), desc="state head", disable=not progress or not distributed.is_main())
+    for step in bar:
+        b = train.sample(rng, batch_size, 0.0)._replace(untold=None).part(slice(None), device)
+        effector = b.effector if agent.proprioception is not None else None
+        loss = agent.loss(head(effector, privileged_state(agent, b)), b.actions, b.valid)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if step % 50 == 0 or step == steps - 1:
+            bar.set_postfix(loss=f"{loss.item():.3f}")
+
+
 def check_positions(
     recorded: Demos, demos: str, named: bool, goal: bool, reference: bool, flags: str = "the finder's flags"
 ) -> None:
@@ -341,6 +372,7 @@ def build_agent(
     keypoint: bool = False,
     privileged: Sequence[str] = (),
     find_final: bool = False,
+    state_head: int | None = None,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
@@ -351,7 +383,8 @@ def build_agent(
     and the reference block with ``find_reference``, its position read-outs in ``find_bins`` bins
     per axis (None: the action's); with ``keypoint``, the action stream is fed where the finder
     marks the named block, and with ``privileged`` parts it is told them; with ``find_final``
-    the finder reads the camera's final states (:class:`gats_mm.agent.policy.Agent`)."""
+    the finder reads the camera's final states; ``state_head``: the hidden width of a state head
+    (:class:`gats_mm.agent.policy.Agent`)."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -380,6 +413,7 @@ def build_agent(
         keypoint=keypoint,
         privileged=privileged,
         find_final=find_final,
+        state_head=state_head,
     )
 
 
@@ -419,6 +453,8 @@ def train_agent(
     perception_split: bool = False,
     untold_effector: bool = False,
     find_final: bool = False,
+    state_head: int | None = None,
+    state_head_steps: int = 0,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
     docstring; ``shares``: the share of training windows drawn from each, by default their
@@ -447,8 +483,11 @@ def train_agent(
     told state back; ``untold_effector``: those windows are told zeros in place of the effector's
     position too (:class:`gats_mm.agent.policy.Agent`; an ``init`` keeps its own unless this is
     set); ``find_final``: the finder reads the top camera's final states, not its activations as
-    the last GATS layer gathers them (an ``init`` must agree); ``log_every``: steps between
-    validations."""
+    the last GATS layer gathers them (an ``init`` must agree); ``state_head``: give the agent a
+    state head of this hidden width (:class:`gats_mm.agent.privileged.StateHead`; an ``init``
+    without one gets a fresh one, which starts at zero); ``state_head_steps``: before the run,
+    fit the state head alone for this many steps (:func:`fit_state_head`); ``log_every``: steps
+    between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
@@ -473,6 +512,8 @@ def train_agent(
     if untold_effector and not any(drops):
         raise ValueError("--untold-effector tells the untold windows zeros for the effector too: it needs a "
                          "--privileged-drop above 0")  # fmt: skip
+    if state_head_steps < 0 or (state_head_steps and state_head is None):
+        raise ValueError(f"--state-head-steps fits a state head: give it a --state-head width; got {state_head_steps}")
     if perception_split and not (any(drops) and min(drops) < 1 and find_weight):
         raise ValueError("--perception-split shares the windows between policy and finder: it needs a "
                          "--privileged-drop above 0 and below 1 for some folder, and a --find-weight > 0")  # fmt: skip
@@ -503,7 +544,7 @@ def train_agent(
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
                             proprioception=proprioception, find=find, find_goal=find_goal,
                             find_reference=find_reference, find_bins=find_bins, keypoint=keypoint,
-                            privileged=privileged, find_final=find_final)  # fmt: skip
+                            privileged=privileged, find_final=find_final, state_head=state_head)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
@@ -526,6 +567,11 @@ def train_agent(
             agent.finder.add_goal()
         if find_reference and agent.finder.reference_patches is None:
             agent.finder.add_reference()
+        if state_head is not None and agent.state_head is None:
+            agent.state_head = told.StateHead(agent.privileged_parts, agent.proprioception is not None, state_head,
+                                              agent.bins)  # fmt: skip
+        elif state_head is not None and agent.state_head.hidden != state_head:
+            raise ValueError(f"{init}'s state head is {agent.state_head.hidden} wide, not --state-head {state_head}")
         if keypoint or agent.keypoint is not None:  # its reference's too, if the finder has just got one
             agent.add_keypoint()
         if find:  # the read-outs the checkpoint brings train too
@@ -558,6 +604,8 @@ def train_agent(
             parts |= {name: distributed.share(total, count) for name, (total, count) in aids.items()}
         return parts
 
+    if state_head_steps and not run.done:
+        fit_state_head(agent, train, np.random.default_rng([seed, 1]), state_head_steps, device, progress)
     objective = distributed.wrap(agent, losses, unused=True)
     for step in run:
         b = train.sample(rng, batch_size, instruction_drop)
