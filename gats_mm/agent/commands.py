@@ -127,8 +127,8 @@ def add_train_parser(train) -> None:
         type=int,
         default=None,
         metavar="WIDTH",
-        help="add the action head's logits an MLP of this hidden width on the told state and the effector's "
-        "position (gats_mm.agent.privileged.StateHead; default none)",
+        help="sum the action head's logits with those of an MLP of this hidden width on the told state and the "
+        "effector's position (gats_mm.agent.privileged.StateHead; default none)",
     )
     stage.add_argument(
         "--state-head-steps",

@@ -87,7 +87,7 @@ class StateHead(nn.Module):
 
     def __init__(self, parts: Sequence[str], effector: bool, hidden: int, bins: int):
         super().__init__()
-        self.parts, self.effector, self.hidden, self.bins = check(parts), effector, hidden, bins
+        self.parts, self.hidden, self.bins = check(parts), hidden, bins
         points = [p for p in POINTS if p in self.parts]
         offsets = len(points) * effector + ("named" in points and "goal" in points)
         inputs = 2 * effector + width(self.parts) + 2 * offsets
