@@ -188,7 +188,7 @@ class Agent(ReadsText, nn.Module):
         self.head = nn.Sequential(nn.Linear(actor.width, head_width), nn.GELU(), nn.Linear(head_width, 2 * bins))
         self.state_head: told.StateHead | None = None
         if state_head is not None:
-            self.state_head = told.StateHead(self.privileged_parts, proprioception, state_head, bins)
+            self.add_state_head(state_head)
         if find and FIND_CAMERA not in self.cameras:
             raise ValueError(f"the finder reads the {FIND_CAMERA!r} camera; this agent has {list(self.cameras)}")
         if (find_goal or find_reference or find_bins is not None) and not find:
@@ -219,6 +219,12 @@ class Agent(ReadsText, nn.Module):
             self.keypoint = _zero_linear(2, self.actor.width)
         if self.finder.reference_patches is not None and self.reference_keypoint is None:
             self.reference_keypoint = _zero_linear(2, self.actor.width)
+
+    def add_state_head(self, hidden: int) -> None:
+        """Give the agent a fresh :class:`gats_mm.agent.privileged.StateHead` of this hidden width
+        on its told parts and, with proprioception, the effector's position; its logits start at
+        zero, so it changes nothing until trained."""
+        self.state_head = told.StateHead(self.privileged_parts, self.proprioception is not None, hidden, self.bins)
 
     def add_goal_estimator(self, width: int = 256) -> None:
         """Give the agent a fresh :class:`gats_mm.agent.goal.GoalEstimator`. A rollout then tells
@@ -333,14 +339,14 @@ class Agent(ReadsText, nn.Module):
         """Final action hidden states [B, W * tokens_per_step, D] -> their mean per step [B, W, D]."""
         return hidden.unflatten(1, (-1, self.tokens_per_step)).mean(dim=2)
 
-    def action_logits(self, hidden: Tensor, effector: Tensor | None = None, privileged: Tensor | None = None) -> Tensor:
-        """Final action hidden states [B, W * tokens_per_step, D] -> logits [B, W, 2, bins]; an
-        agent with a state head adds its logits of the steps' effector [B, W, 2] and privileged
-        state [B, W, P] (as :meth:`action_inputs` takes them)."""
-        logits = self.head(self.step_states(hidden)).unflatten(-1, (2, self.bins))
-        if self.state_head is None:
-            return logits
-        return logits + self.state_head(effector if self.proprioception is not None else None, privileged)
+    def action_logits(self, hidden: Tensor) -> Tensor:
+        """Final action hidden states [B, W * tokens_per_step, D] -> the action head's logits [B, W, 2, bins]."""
+        return self.head(self.step_states(hidden)).unflatten(-1, (2, self.bins))
+
+    def state_logits(self, effector: Tensor | None, privileged: Tensor | None) -> Tensor:
+        """The state head's logits [B, W, 2, bins] of the steps' effector [B, W, 2] and privileged
+        state [B, W, P] (as :meth:`action_inputs` takes them), added to the action head's."""
+        return self.state_head(effector if self.proprioception is not None else None, privileged)
 
     def forward(
         self,
@@ -384,7 +390,9 @@ class Agent(ReadsText, nn.Module):
         hidden = self.model(
             inputs, steps=steps, mask=mask, drop=drop, outputs=(ACTION, *outputs), gathered=gathered, feed=self.feed()
         )
-        logits = self.action_logits(hidden[ACTION], effector, privileged)
+        logits = self.action_logits(hidden[ACTION])
+        if self.state_head is not None:
+            logits = logits + self.state_logits(effector, privileged)
         if not find:
             return logits
         patches = self.finder_input(hidden).unflatten(1, (w, self.frame_tokens))
@@ -584,12 +592,12 @@ class Rollout:
         inputs[ACTION] = agent.action_inputs(self.batch, 1, effector, privileged).repeat(self.repeat, 1, 1)
         hidden = self.session.step(inputs, step=self.next_step)[ACTION]
         self.next_step += 1
-        effector, privileged = (None if x is None else x.repeat(self.repeat, 1, 1) for x in (effector, privileged))
-        logits = agent.action_logits(hidden, effector, privileged)[:, 0]
-        if self.repeat == 1:
-            return logits
-        conditional, unconditional = logits.chunk(2)
-        return guided_logits(conditional, unconditional, self.guidance)
+        logits = agent.action_logits(hidden)[:, 0]
+        if self.repeat == 2:
+            logits = guided_logits(*logits.chunk(2), self.guidance)
+        if agent.state_head is not None:  # the same in both passes, which guidance leaves as it is: added once
+            logits = logits + agent.state_logits(effector, privileged)[:, 0]
+        return logits
 
     def estimated_state(self, frames: Mapping[str, Tensor], effector: Tensor | None) -> Tensor:
         """What an agent with a goal estimator is told at this step, in place of the simulator's

@@ -111,10 +111,13 @@ class Episodes:
         self.cameras = cameras
         self.tokenize = tokenize  # texts -> ids, mask (the agent's language model's tokenizer)
 
-    def batch(self, picks: list[tuple[int, int]], drop: np.ndarray) -> Windows:
-        """Windows of ``window`` steps: (episode, first step) per sample; ``drop`` [B] bool."""
+    def batch(self, picks: list[tuple[int, int]], drop: np.ndarray, frames: bool = True) -> Windows:
+        """Windows of ``window`` steps: (episode, first step) per sample; ``drop`` [B] bool. With
+        ``frames`` False the windows hold no frames and no instruction (``frames`` {}, ``text``
+        and ``text_mask`` [B, 0]): what reads only the state and actions need not gather them."""
         b, w = len(picks), self.window
-        codes = np.zeros((b, w, len(self.cameras), self.demos.codes.shape[-1]), dtype=np.int64)
+        cameras = self.cameras if frames else ()
+        codes = np.zeros((b, w, len(cameras), self.demos.codes.shape[-1]), dtype=np.int64)
         actions = np.zeros((b, w, 2), dtype=np.int64)
         positions = {name: np.zeros((b, w, 2), dtype=np.float32) for name in ("effector", *POSITIONS)}
         valid = np.zeros((b, w), dtype=bool)
@@ -122,18 +125,21 @@ class Episodes:
             episode = self.episodes[e]
             n = min(w, episode["length"] - first)
             rows = slice(episode["start"] + first, episode["start"] + first + n)
-            codes[i, :n] = self.demos.codes[rows][:, self.camera_index]
+            if frames:
+                codes[i, :n] = self.demos.codes[rows][:, self.camera_index]
             actions[i, :n] = self.demos.actions[rows]
             for name, array in positions.items():
                 if getattr(self.demos, name) is not None:
                     array[i, :n] = getattr(self.demos, name)[rows]
             valid[i, :n] = True
-        text, text_mask = self.tokenize([self.episodes[e]["instruction"] for e, _ in picks])
-        frames = {c: torch.from_numpy(codes[:, :, k]) for k, c in enumerate(self.cameras)}
+        if frames:
+            text, text_mask = self.tokenize([self.episodes[e]["instruction"] for e, _ in picks])
+        else:
+            text, text_mask = torch.zeros(b, 0, dtype=torch.long), torch.zeros(b, 0, dtype=torch.bool)
         return Windows(
             text,
             text_mask,
-            frames,
+            {c: torch.from_numpy(codes[:, :, k]) for k, c in enumerate(cameras)},
             torch.from_numpy(actions),
             torch.from_numpy(valid),
             torch.from_numpy(drop),
@@ -141,18 +147,18 @@ class Episodes:
             torch.tensor([FAMILIES.index(self.episodes[e]["family"]) for e, _ in picks]),
         )
 
-    def sample(self, rng: np.random.Generator, batch_size: int, drop: float) -> Windows:
+    def sample(self, rng: np.random.Generator, batch_size: int, drop: float, frames: bool = True) -> Windows:
         """``batch_size`` windows, each ending at a uniformly drawn step of an episode drawn
         uniformly, or with probabilities ``weights`` [episodes] when given; the instruction dropped
         with probability ``drop``, and with ``untold`` [episodes] given, each window told zeros
-        with its episode's probability (``Windows.untold``)."""
+        with its episode's probability (``Windows.untold``); ``frames`` as :meth:`batch` takes it."""
         picks = []
         n = len(self.episodes)
         drawn = rng.integers(n, size=batch_size) if self.weights is None else rng.choice(n, batch_size, p=self.weights)
         for e in drawn:
             last = int(rng.integers(self.episodes[e]["length"]))
             picks.append((int(e), max(0, last - self.window + 1)))
-        b = self.batch(picks, rng.random(batch_size) < drop)
+        b = self.batch(picks, rng.random(batch_size) < drop, frames)
         if self.untold is None:
             return b
         return b._replace(untold=torch.from_numpy(rng.random(batch_size) < self.untold[drawn]))
@@ -292,15 +298,15 @@ def fit_state_head(
 ) -> None:
     """Fit the agent's state head (:class:`gats_mm.agent.privileged.StateHead`) alone to the
     demonstrations' actions, ``steps`` Adam steps of ``batch_size`` windows, told their state (no
-    window is told zeros here), before the run trains it with the rest: it reads no frame, so a
-    step costs a small MLP's, and it sees every frame many times where the run, at a handful of
-    windows a step, sees each about once. The progress bar shows the loss (the mean over both
-    axes)."""
+    window is told zeros here), before the run trains it with the rest. It reads no frame and no
+    instruction, so the windows gather none and a step costs a small MLP's, and it sees every
+    frame many times where the run, at a handful of windows a step, sees each about once. The
+    progress bar shows the loss (the mean over both axes)."""
     head = agent.state_head
     optimizer = torch.optim.Adam(head.parameters(), lr=lr)
     bar = tqdm(range(steps), desc="state head", disable=not progress or not distributed.is_main())
     for step in bar:
-        b = train.sample(rng, batch_size, 0.0)._replace(untold=None).part(slice(None), device)
+        b = train.sample(rng, batch_size, 0.0, frames=False)._replace(untold=None).part(slice(None), device)
         effector = b.effector if agent.proprioception is not None else None
         loss = agent.loss(head(effector, privileged_state(agent, b)), b.actions, b.valid)
         optimizer.zero_grad(set_to_none=True)
@@ -568,8 +574,7 @@ def train_agent(
         if find_reference and agent.finder.reference_patches is None:
             agent.finder.add_reference()
         if state_head is not None and agent.state_head is None:
-            agent.state_head = told.StateHead(agent.privileged_parts, agent.proprioception is not None, state_head,
-                                              agent.bins)  # fmt: skip
+            agent.add_state_head(state_head)
         elif state_head is not None and agent.state_head.hidden != state_head:
             raise ValueError(f"{init}'s state head is {agent.state_head.hidden} wide, not --state-head {state_head}")
         if keypoint or agent.keypoint is not None:  # its reference's too, if the finder has just got one
