@@ -23,6 +23,9 @@ GATHERED = ":gathered"  # key suffix of a stream's activations as the last GATS 
 # feed(xs, seen) -> xs: called after the last GATS layer with the streams' activations after it
 # and ``seen``, those the layer gathered (before it); what it returns runs through the blocks above
 Feed = Callable[[dict[str, Tensor], Mapping[str, Tensor]], dict[str, Tensor]]
+# a stream's new tokens below its first GATS layer: their activations there [B / copies, T_m, D_m]
+# and the keys and values of the blocks they ran through (see Composite.interleave)
+Below = tuple[Tensor, list[KV]]
 
 
 def placement(K: int, L: int, mode: str = "paper") -> list[int]:
@@ -136,6 +139,7 @@ class Composite(nn.Module):
         copies: int = 1,
         gathered: Collection[str] = (),
         feed: Feed | None = None,
+        below: Mapping[str, Below] | None = None,
     ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory] | None]]:
         """Run new tokens of the given streams through components and GATS, block by block.
 
@@ -147,6 +151,8 @@ class Composite(nn.Module):
         only GATS can tell apart (by ``drop``): the blocks below each stream's first GATS layer
         then run on the first copy alone, and their keys and values, cached and returned, are the
         first copy's. ``feed`` (:data:`Feed`) runs between the last GATS layer and the blocks above.
+        ``below`` ({name: :data:`Below`}, from :meth:`below_gats`) gives streams whose embedding and
+        lower blocks have already run on these tokens; they are not run again.
 
         Returns the final hidden states of the ``outputs`` streams (and, under name + GATHERED,
         the ``gathered`` streams' activations as the last GATS layer gathers them), the keys and
@@ -154,7 +160,11 @@ class Composite(nn.Module):
         """
         xs, kv, done = {}, {}, {}
         for m, x in inputs.items():
-            xs[m], kv[m] = self._below_gats(m, x, layouts[m], contexts[m], past.get(m) if past else None, copies)
+            if below is not None and m in below:
+                h, kv_below = below[m]
+            else:
+                h, kv_below = self.below_gats(m, x, layouts[m], contexts[m], past.get(m) if past else None, copies)
+            xs[m], kv[m] = (h if copies == 1 else h.repeat(copies, 1, 1)), list(kv_below)
             done[m] = self.positions[m][0]
 
         def advance(m: str, upto: int) -> None:
@@ -183,12 +193,12 @@ class Composite(nn.Module):
                 final[m] = self.components[m].norm(xs[m]).masked_fill(~layouts[m].valid[..., None], 0.0)
         return final, kv, next_memory
 
-    def _below_gats(
+    def below_gats(
         self, m: str, x: Tensor, layout: StreamLayout, context: AttentionContext, past: list[KV] | None, copies: int
-    ) -> tuple[Tensor, list[KV]]:
+    ) -> Below:
         """Stream m's new tokens x through its embedding and the blocks below its first GATS
         layer, on the first of ``copies`` equal copies of the batch (see :meth:`interleave`).
-        Returns the activations [B, T_m, D_m] and those blocks' keys and values [B / copies, ...]."""
+        Returns the activations [B / copies, T_m, D_m] and those blocks' keys and values [B / copies, ...]."""
         n = x.shape[0] // copies
         component = self.components[m]
         h = component.embed(x[:n], _first(layout, n))
@@ -196,7 +206,7 @@ class Composite(nn.Module):
         for block in range(self.positions[m][0]):
             h, kv_block = component.blocks[block](h, context, None if past is None else past[block])
             kv.append(kv_block)
-        return (h if copies == 1 else h.repeat(copies, 1, 1)), kv
+        return h, kv
 
 
 class Session:
@@ -243,6 +253,7 @@ class Session:
         self.kv: dict[str, list[KV]] = {}
         self.memory: list[dict[str, Memory]] = [{} for _ in model.gats.layers]
         self.last_step: int | None = None
+        self.below: dict[str, Below] = {}  # the last call's streams below their first GATS layer
 
     def step(
         self,
@@ -251,11 +262,18 @@ class Session:
         steps: Mapping[str, Tensor] | None = None,
         mask: Mapping[str, Tensor] | None = None,
         commit: bool = True,
+        below: Mapping[str, Below] | None = None,
     ) -> dict[str, Tensor]:
         """Feed new tokens: inputs {name: ids [B, n_m] or embeddings [B, n_m, D_m]}, all at
         ``step``, or at ``steps`` ({name: [n_m] or [B, n_m]}) for a chunk of several steps.
         Returns {name: final hidden states [B, n_m, D_m]} of the session's ``outputs`` streams
-        and {name + GATHERED: activations [B, n_m, D_m]} of its ``gathered`` streams fed here."""
+        and {name + GATHERED: activations [B, n_m, D_m]} of its ``gathered`` streams fed here.
+
+        ``below`` ({name: :data:`Below`}) hands over what another session's :attr:`below` holds
+        for the same tokens where nothing earlier is in view below the first GATS layer (a
+        component of context 1 fed one step, whose rotary phases differ only by an offset):
+        those streams' embedding and lower blocks do not run again. After the call,
+        :attr:`below` holds every fed stream's."""
         if (step is None) == (steps is None):
             raise ValueError("give exactly one of step= (all tokens at one step) or steps= (per stream)")
         if not inputs:
@@ -279,6 +297,14 @@ class Session:
             layouts[m] = lay
             keys[m] = self.keys[m].cat(lay) if m in self.keys else lay
             contexts[m] = self.model.components[m].attention_context(lay, keys[m])
+        given = below or {}
+        for m, (h, _) in given.items():
+            if m not in inputs or h.shape[:2] != (self.batch_size // self.copies, inputs[m].shape[1]):
+                raise ValueError(f"{m}: below must hold the first copy of the tokens fed here")
+        self.below = dict(given)
+        for m, x in inputs.items():
+            if m not in given:
+                self.below[m] = self.model.below_gats(m, x, layouts[m], contexts[m], self.kv.get(m), self.copies)
         out, kv, memory = self.model.interleave(
             inputs,
             layouts,
@@ -290,6 +316,7 @@ class Session:
             self.copies,
             self.gathered,
             self.feed,
+            self.below,
         )
         if commit:
             for m, lay in layouts.items():

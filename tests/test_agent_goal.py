@@ -95,7 +95,10 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
         state = goal
         if loaded.privileged_parts == ("named", "goal"):  # marked in this step's frame
             state = torch.cat([loaded.perceive(text, mask, f, e)[0], goal], dim=-1)
-        assert torch.equal(estimating.logits(f, e), told_it.logits(f, e, privileged=state))
+        # the policy took the frame below GATS from the perception's pass, at other rotary offsets
+        assert torch.allclose(estimating.logits(f, e), told_it.logits(f, e, privileged=state), atol=1e-5)
+        if loaded.privileged_parts == ("named", "goal"):
+            assert estimating.session.below["top"] is estimating.perception.below["top"]
         if loaded.privileged_parts == ("named", "goal"):
             assert torch.equal(estimating.named, state[:, :2])
     assert torch.equal(estimating.goal, goal)  # held from the first step

@@ -331,6 +331,35 @@ def test_a_session_of_copies_equals_running_every_row():
         model.session(batch_size=3, copies=2)
 
 
+def test_a_session_takes_the_lower_blocks_of_a_frame_another_session_ran():
+    """An agent's perception and policy see the same frame: with a vision context of one frame,
+    the policy's session takes the frame below GATS from the session that evaluated it (at
+    another step, uncommitted) and gives the parallel forward's outputs without embedding it."""
+    model, _ = three_streams(contexts=(None, 1, 3), steered=(True, True, True))
+    inputs, steps = agent_episode(batch=2, env_steps=4)
+    looker, session = model.session(batch_size=2), model.session(batch_size=2)
+    for s in (looker, session):
+        s.step({"text": inputs["text"]}, steps={"text": steps["text"]})
+    embedded = []
+    model.components["image"].embed = lambda x, layout, embed=model.components["image"].embed: (
+        embedded.append(x.shape[0]) or embed(x, layout)
+    )
+    pieces = {"image": [], "action": []}
+    for t in range(5, 9):
+        frame = {n: inputs[n][:, steps[n] == t] for n in ("image", "action")}
+        looker.step(frame, step=5, commit=False)
+        below = {"image": looker.below["image"]}
+        for n, o in session.step(frame, step=t, below=below).items():
+            pieces[n].append(o)
+        assert session.below["image"] is below["image"]
+    assert embedded == [2] * 4  # the looker's frames only
+    parallel = model(inputs, steps)
+    for n, p in pieces.items():
+        assert (torch.cat(p, dim=1) - parallel[n]).abs().max() <= 1e-5, n
+    with pytest.raises(ValueError, match="first copy of the tokens"):
+        session.step({"image": inputs["image"][:, :4]}, step=9, below={"image": looker.below["action"]})
+
+
 def test_composite_input_errors():
     model, _ = three_streams()
     inputs, _ = agent_episode(batch=2, env_steps=2)

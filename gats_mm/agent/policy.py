@@ -40,7 +40,7 @@ from gats_mm.agent.actions import BINS
 from gats_mm.agent.find import Finder, Found, covered_by_effector, keypoint
 from gats_mm.agent.goal import GoalEstimator, pooled
 from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
-from gats_mm.compose import GATHERED, Composite, Feed
+from gats_mm.compose import GATHERED, Below, Composite, Feed
 from gats_mm.gats import GATS, Modality
 from gats_mm.languages import ReadsText, check, minilm_component
 from gats_mm.maskgit import guided_logits
@@ -497,7 +497,9 @@ class Perception:
     ``untold_effector``), at the step after the instruction and without keeping it, so that
     each mark comes from its step alone, as in a one-step window of training. The session stops
     where the finder reads the top camera (:meth:`Agent.finder_outputs`): at the last GATS layer,
-    above which no stream's blocks run, or, with ``find_final``, at the camera's output."""
+    above which no stream's blocks run, or, with ``find_final``, at the camera's output.
+    ``below`` holds the last :meth:`marks`' frames below the first GATS layer (else None), which
+    the policy's session of a rollout takes instead of running its lower vision blocks again."""
 
     def __init__(self, agent: Agent, text: Tensor, text_mask: Tensor):
         if agent.finder is None:
@@ -510,6 +512,7 @@ class Perception:
                 {TEXT: text}, steps={TEXT: agent.text_steps(text.shape[1], text.device)}, mask={TEXT: text_mask}
             )
         self.step = text.shape[1]
+        self.below: dict[str, Below] | None = None
 
     @torch.inference_mode()
     def marks(self, frames: Mapping[str, Tensor], effector: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
@@ -526,6 +529,7 @@ class Perception:
             read = torch.zeros_like(read)
         inputs[ACTION] = agent.action_inputs(b, 1, read, zeros)
         patches = agent.finder_input(self.session.step(inputs, step=self.step, commit=False))
+        self.below = {c: self.session.below[c] for c in agent.cameras}
         exclude = None
         if agent.mask_effector:
             if effector is None:
@@ -551,7 +555,9 @@ class Rollout:
     estimator computes at the first (:meth:`Agent.estimate_goal`), kept in ``goal`` [B, 2], and,
     if it is told the named block, where its finder marks that block in this step's frame
     (:meth:`Agent.perceive`), kept in ``named`` [B, 2]: a second session, ``perception``
-    (:class:`Perception`), holds the instruction for that.
+    (:class:`Perception`), holds the instruction for that. When the vision model sees one frame
+    (context 1), the policy's session takes that step's frames below the first GATS layer from
+    the perception's instead of running the vision model's lower blocks on them again.
     """
 
     def __init__(self, agent: Agent, text: Tensor, text_mask: Tensor, guidance: float = 0.5):
@@ -582,15 +588,18 @@ class Rollout:
         """Feed one environment step: frames {camera: [B, frame_tokens] codes} and, for an agent
         with proprioception, effector [B, 2] (told privileged state, privileged [B, P]) -> the
         (guided) action logits [B, 2, bins]."""
-        agent = self.agent
+        agent, below = self.agent, None
         if privileged is None and self.perception is not None:
+            self.perception.below = None
             privileged = self.estimated_state(frames, effector)
+            if agent.vision.context == 1:  # nothing earlier in view: the perception's frames are the policy's
+                below = self.perception.below
         inputs = {c: frames[c].repeat(self.repeat, 1) for c in agent.cameras}
         effector, privileged = (None if x is None else x[:, None] for x in (effector, privileged))
         # built once and copied: a session checks that its copies are equal, which mapping every copy
         # need not give to the last bit
         inputs[ACTION] = agent.action_inputs(self.batch, 1, effector, privileged).repeat(self.repeat, 1, 1)
-        hidden = self.session.step(inputs, step=self.next_step)[ACTION]
+        hidden = self.session.step(inputs, step=self.next_step, below=below)[ACTION]
         self.next_step += 1
         logits = agent.action_logits(hidden)[:, 0]
         if self.repeat == 2:
