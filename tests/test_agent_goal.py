@@ -99,7 +99,6 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
         assert torch.allclose(estimating.logits(f, e), told_it.logits(f, e, privileged=state), atol=1e-5)
         if loaded.privileged_parts == ("named", "goal"):
             assert estimating.session.below["top"] is estimating.perception.below["top"]
-        if loaded.privileged_parts == ("named", "goal"):
             assert torch.equal(estimating.named, state[:, :2])
     assert torch.equal(estimating.goal, goal)  # held from the first step
     vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
