@@ -140,6 +140,7 @@ class Composite(nn.Module):
         gathered: Collection[str] = (),
         feed: Feed | None = None,
         below: Mapping[str, Below] | None = None,
+        remember: bool = True,
     ) -> tuple[dict[str, Tensor], dict[str, list[KV]], list[dict[str, Memory] | None]]:
         """Run new tokens of the given streams through components and GATS, block by block.
 
@@ -153,6 +154,13 @@ class Composite(nn.Module):
         first copy's. ``feed`` (:data:`Feed`) runs between the last GATS layer and the blocks above.
         ``below`` ({name: :data:`Below`}, from :meth:`below_gats`) gives streams whose embedding and
         lower blocks have already run on these tokens; they are not run again.
+
+        Work whose result nothing reads is skipped (:func:`needed`): in a parallel forward, or in
+        a session step that will not be kept (``remember=False``), a stream's blocks and steered
+        updates run only where they feed ``outputs`` or ``gathered``, and a GATS layer that steers
+        nothing they need does not run (a finder reading a camera at the last GATS layer). The
+        memory returned is then None for such a layer, and the keys and values are those of the
+        blocks that ran.
 
         Returns the final hidden states of the ``outputs`` streams (and, under name + GATHERED,
         the ``gathered`` streams' activations as the last GATS layer gathers them), the keys and
@@ -174,17 +182,22 @@ class Composite(nn.Module):
                 kv[m].append(kv_block)
             done[m] = upto
 
+        remember = remember and memory is not None
+        wanted = needed(self.gats, set(xs), outputs, gathered, everything=remember or feed is not None)
         next_memory, final = [], {}
-        for k, layer in enumerate(self.gats.layers):
+        for k, (layer, (reads, steers)) in enumerate(zip(self.gats.layers, wanted, strict=True)):
+            xs = {m: x for m, x in xs.items() if m in reads}
             for m in xs:
                 advance(m, self.positions[m][k])
-            last = k == len(self.gats.layers) - 1
-            if last:
+            if k == len(self.gats.layers) - 1:
                 seen = dict(xs)
                 final |= {m + GATHERED: xs[m] for m in gathered if m in xs}
-            unused = () if outputs is None or not last else set(xs) - set(outputs)  # nothing reads them
-            xs, layer_memory = layer.run(xs, layouts, drop, memory[k] if memory is not None else None, unused)
-            next_memory.append(layer_memory)
+            if remember or steers:
+                unused = set(xs) - steers  # nothing reads their updates
+                xs, layer_memory = layer.run(xs, layouts, drop, None if memory is None else memory[k], unused)
+                next_memory.append(layer_memory)
+            else:
+                next_memory.append(None)
         if feed is not None:
             xs = feed(xs, seen)
         for m in xs:
@@ -317,6 +330,7 @@ class Session:
             self.gathered,
             self.feed,
             self.below,
+            commit,
         )
         if commit:
             for m, lay in layouts.items():
@@ -358,6 +372,28 @@ class Session:
     def cache_size(self) -> dict[str, int]:
         """Cached key columns per component (what bounded contexts keep bounded)."""
         return {m: lay.shape[1] for m, lay in self.keys.items()}
+
+
+def needed(
+    gats: GATS, streams: set[str], outputs: Collection[str] | None, gathered: Collection[str], *, everything: bool
+) -> list[tuple[set[str], set[str]]]:
+    """Per GATS layer of :meth:`Composite.interleave`: the fed streams whose activations it reads
+    and the steered ones whose updates are read. Found from the top down: above the last layer,
+    the ``outputs`` (every stream when None); at a layer, the updates of the steered streams
+    read above it, and the input of every stream when it steers any (each may be gathered),
+    else of those read above it alone, with the ``gathered`` at the last layer. ``everything``
+    (the layers' memory is kept, or a feed reads what the last layer saw): every layer reads
+    every stream, and only the last layer's updates of streams outside ``outputs`` go unread."""
+    above = set(streams) if outputs is None else streams & set(outputs)
+    wanted = []
+    for k, layer in reversed(list(enumerate(gats.layers))):
+        steers = {m for m in above if layer.modalities[m].steered}
+        reads = set(streams) if steers or everything else set(above)
+        if k == len(gats.layers) - 1:
+            reads |= streams & set(gathered)
+        wanted.append((reads, steers))
+        above = reads
+    return wanted[::-1]
 
 
 def _positions(spec: str | Mapping[str, Sequence[int]], name: str, k: int, depth: int) -> list[int]:

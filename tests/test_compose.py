@@ -5,7 +5,7 @@ import torch
 from helpers import agent_episode, randomize_scatter, three_streams
 
 from gats_mm import GATS, Composite, Modality, Transformer, placement
-from gats_mm.compose import GATHERED
+from gats_mm.compose import GATHERED, needed
 from gats_mm.streams import StreamLayout
 
 
@@ -399,3 +399,31 @@ def test_a_session_returns_the_gathered_activations_of_the_parallel_forward(seed
         fed = {n: inputs[n][:, steps[n] == t] for n in ("image", "action") if (steps[n] == t).any()}
         pieces += list(session.step(fed, step=t).values())
     assert (torch.cat(pieces, dim=1) - parallel["image" + GATHERED]).abs().max() <= 1e-5
+
+
+def test_needed_reads_every_stream_where_a_layer_steers_one_that_is_read():
+    model, _ = three_streams()
+    every = {"text", "image", "action"}
+    assert needed(model.gats, every, (), ("image",), everything=False) == [(every, {"image"}), ({"image"}, set())]
+    assert needed(model.gats, every, ("action",), (), everything=False) == [
+        (every, {"image", "action"}),
+        (every, {"action"}),
+    ]
+    assert needed(model.gats, every, (), ("image",), everything=True) == [(every, {"image", "action"}), (every, set())]
+
+
+def test_work_that_feeds_nothing_read_is_skipped(monkeypatch):
+    """A finder's read-out (no outputs, one stream gathered at the last GATS layer), in a parallel
+    forward and in a session step that is not kept, skips the last layer and equals the full run."""
+    model, inputs, steps = _random_episode(0)
+    full = model(inputs, steps, gathered=("image",))["image" + GATHERED]
+    t = int(steps["image"][0])
+    fed = {n: inputs[n][:, steps[n] == t] for n in ("image", "action")}
+    sessions = [model.session(batch_size=2, outputs=outputs, gathered=("image",)) for outputs in (None, ())]
+    for session in sessions:
+        session.step({"text": inputs["text"]}, steps={"text": steps["text"]})
+    whole = sessions[0].step(fed, step=t, commit=False)["image" + GATHERED]
+    monkeypatch.setattr(model.gats.layers[-1], "run", lambda *args: pytest.fail("the last layer steers nothing read"))
+    assert torch.equal(model(inputs, steps, outputs=(), gathered=("image",))["image" + GATHERED], full)
+    assert torch.equal(sessions[1].step(fed, step=t, commit=False)["image" + GATHERED], whole)
+    assert (whole - full[:, steps["image"] == t]).abs().max() <= 1e-5  # a session against the parallel forward
