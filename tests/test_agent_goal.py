@@ -111,6 +111,44 @@ def test_a_rollout_tells_the_policy_the_goal_estimated_at_the_first_step(demos, 
         assert 0 <= result["named_marked"] <= 1 and set(result["named_marked_per_family"]) == {"block2block"}
 
 
+def test_an_agent_told_in_its_state_head_alone_marks_the_blocks_in_its_policys_own_pass(demos, tmp_path):
+    with pytest.raises(ValueError, match="state head alone"):
+        train_agent(demos, tmp_path / "none", log=tmp_path / "none.jsonl", privileged=("goal",), state_head_only=True,
+                    **ARGS, **SMALL)  # fmt: skip
+    agent = train_agent(demos, tmp_path / "agent", log=tmp_path / "log.jsonl", privileged=("named", "goal"),
+                        find_weight=1.0, find_reference=True, state_head=16, state_head_only=True, **ARGS,
+                        **SMALL)  # fmt: skip
+    assert agent.privileged is None and agent.state_head_only  # no map of the told state into the action tokens
+    recorded = Demos(demos)
+    train_goal(agent, Starts.recorded(recorded, recorded.episodes), steps=2, batch_size=4, width=32)
+    agent.save_pretrained(tmp_path / "estimating")
+    loaded = Agent.from_pretrained(tmp_path / "estimating")
+    assert loaded.state_head_only and loaded.privileged is None
+    text, mask = loaded.tokenize([e["instruction"] for e in recorded.episodes[:2]])
+    rows = [e["start"] for e in recorded.episodes[:2]]
+    frames = [{"top": torch.from_numpy(recorded.codes[[r + t for r in rows], 0].astype("int64"))} for t in range(3)]
+    effector = [torch.from_numpy(recorded.effector[[r + t for r in rows]]) for t in range(3)]
+    # what the state head is told changes nothing else in the pass: the finder's marks and the action head's logits
+    one, valid, at = {"top": frames[0]["top"][:, None]}, torch.ones(2, 1, dtype=torch.bool), effector[0][:, None]
+    told = [torch.rand(2, 1, 4, generator=torch.Generator().manual_seed(i)) for i in range(2)]
+    passes = [loaded(text, mask, one, valid, effector=at, find=True, privileged=t) for t in told]
+    assert torch.equal(passes[0][1].patches, passes[1][1].patches)
+    heads = [logits - loaded.state_logits(at, t) for (logits, _), t in zip(passes, told, strict=True)]
+    assert torch.allclose(heads[0], heads[1], atol=1e-6)
+    goal, _ = loaded.estimate_goal(text, mask, frames[0], effector[0])
+    estimating, told_it = loaded.rollout(text, mask), loaded.rollout(text, mask)
+    assert estimating.perception is None  # one session: the policy's pass is the perception's
+    for f, e in zip(frames, effector, strict=True):
+        state = torch.cat([loaded.perceive(text, mask, f, e)[0], goal], dim=-1)
+        assert torch.allclose(estimating.logits(f, e), told_it.logits(f, e, privileged=state), atol=1e-5)
+        assert torch.allclose(estimating.named, state[:, :2], atol=1e-5)
+    assert torch.allclose(estimating.goal, goal, atol=1e-5)
+    vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    result = evaluate_agent(loaded, vq, episodes_per_family=1, batch_size=1, families=("block2block",),
+                            progress=False, expert=False, blocks=2)  # fmt: skip
+    assert result["episodes"] == 1 and 0 <= result["named_marked"] <= 1
+
+
 def test_an_agent_that_masks_its_effector_marks_the_best_patch_the_effector_leaves_free(demos, told, tmp_path):
     agent = Agent.from_pretrained(told)
     agent.mask_effector = True

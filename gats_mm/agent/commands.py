@@ -131,6 +131,12 @@ def add_train_parser(train) -> None:
         "effector's position (gats_mm.agent.privileged.StateHead; default none)",
     )
     stage.add_argument(
+        "--state-head-only",
+        action="store_true",
+        help="tell --privileged to the state head alone, not to the action model: a rollout then marks the blocks "
+        "in its policy's own pass, one pass a step (needs --state-head)",
+    )
+    stage.add_argument(
         "--state-head-steps",
         type=int,
         default=0,
@@ -323,6 +329,7 @@ def run(args: argparse.Namespace) -> dict | None:
             shares=args.shares,
             state_head=args.state_head,
             state_head_steps=args.state_head_steps,
+            state_head_only=args.state_head_only,
         )
         print(f"agent saved in {args.out}; log in {args.log}")
         return None

@@ -49,7 +49,7 @@ def privileged_state(agent: Agent, infos: Sequence[dict], device: torch.device |
     """What an agent built with ``privileged`` parts is told of each environment's state (``info``)
     -> float [B, P] (:mod:`gats_mm.agent.privileged`); None for an agent told nothing, and for
     one with a goal estimator, which its rollout tells instead (:mod:`gats_mm.agent.goal`)."""
-    if agent.privileged is None or agent.goal_estimator is not None:
+    if not agent.privileged_parts or agent.goal_estimator is not None:
         return None
     return told.from_infos(agent.privileged_parts, infos, device)
 

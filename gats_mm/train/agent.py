@@ -176,7 +176,7 @@ class Episodes:
 def privileged_state(agent: Agent, b: Windows) -> torch.Tensor | None:
     """What ``agent`` is told of the windows ``b`` [B, W, P] (None when it is told nothing;
     zeros for the windows ``b.untold`` marks)."""
-    if agent.privileged is None:
+    if not agent.privileged_parts:
         return None
     family = b.family[:, None].expand(b.valid.shape)
     state = told.encode(agent.privileged_parts, b.named, b.goal, b.reference, family)
@@ -379,6 +379,7 @@ def build_agent(
     privileged: Sequence[str] = (),
     find_final: bool = False,
     state_head: int | None = None,
+    state_head_only: bool = False,
 ) -> Agent:
     """A fresh agent on the pretrained ViT at ``vit``: its LM (or MiniLM, ``language="minilm"``)
     and vision model (with a frame ``context``) frozen, an action model (:func:`action_model`
@@ -389,8 +390,8 @@ def build_agent(
     and the reference block with ``find_reference``, its position read-outs in ``find_bins`` bins
     per axis (None: the action's); with ``keypoint``, the action stream is fed where the finder
     marks the named block, and with ``privileged`` parts it is told them; with ``find_final``
-    the finder reads the camera's final states; ``state_head``: the hidden width of a state head
-    (:class:`gats_mm.agent.policy.Agent`)."""
+    the finder reads the camera's final states; ``state_head``: the hidden width of a state head,
+    told the ``privileged`` parts alone with ``state_head_only`` (:class:`gats_mm.agent.policy.Agent`)."""
     pretrained = ViT.from_pretrained(vit)
     lm = pretrained.lm if language == "lm" else minilm_component()
     actor_model = action_model(**({"context": context} | (actor or {})))
@@ -420,6 +421,7 @@ def build_agent(
         privileged=privileged,
         find_final=find_final,
         state_head=state_head,
+        state_head_only=state_head_only,
     )
 
 
@@ -461,6 +463,7 @@ def train_agent(
     find_final: bool = False,
     state_head: int | None = None,
     state_head_steps: int = 0,
+    state_head_only: bool = False,
 ) -> Agent:
     """Train an agent on the demonstrations in ``demos`` (a folder, or several: module
     docstring; ``shares``: the share of training windows drawn from each, by default their
@@ -492,8 +495,9 @@ def train_agent(
     the last GATS layer gathers them (an ``init`` must agree); ``state_head``: give the agent a
     state head of this hidden width (:class:`gats_mm.agent.privileged.StateHead`; an ``init``
     without one gets a fresh one, which starts at zero); ``state_head_steps``: before the run,
-    fit the state head alone for this many steps (:func:`fit_state_head`); ``log_every``: steps
-    between validations."""
+    fit the state head alone for this many steps (:func:`fit_state_head`); ``state_head_only``: the
+    told state goes to the state head alone, not into the action tokens (an ``init`` must agree;
+    :class:`gats_mm.agent.policy.Agent`); ``log_every``: steps between validations."""
     if min(steps, batch_size, window, log_every) < 1:
         raise ValueError("--steps, --batch-size, --window and --val-every must be >= 1")
     if find_weight < 0:
@@ -550,7 +554,8 @@ def train_agent(
         agent = build_agent(vit, cameras, steer_vision, context, actor=actor, gats=gats, language=language,
                             proprioception=proprioception, find=find, find_goal=find_goal,
                             find_reference=find_reference, find_bins=find_bins, keypoint=keypoint,
-                            privileged=privileged, find_final=find_final, state_head=state_head)  # fmt: skip
+                            privileged=privileged, find_final=find_final, state_head=state_head,
+                            state_head_only=state_head_only)  # fmt: skip
     else:
         agent = Agent.from_pretrained(init).train()
         if agent.cameras != cameras:
@@ -561,6 +566,9 @@ def train_agent(
             raise ValueError(
                 f"{init} is told {list(agent.privileged_parts)} of the state; --privileged says {list(privileged)}"
             )
+        if state_head_only != agent.state_head_only:
+            where = "the state head alone" if agent.state_head_only else "its action tokens too"
+            raise ValueError(f"{init} tells its state to {where}: give --state-head-only exactly when it does")
         if find_final != agent.find_final:
             raise ValueError(f"{init}'s finder reads the camera's {'final' if agent.find_final else 'gathered'} "
                              f"states; --find-final {'is not' if agent.find_final else 'is'} given")  # fmt: skip
