@@ -508,8 +508,9 @@ class Perception:
     of any privileged state (and of the effector's position, for an agent with
     ``untold_effector``), at the step after the instruction and without keeping it, so that
     each mark comes from its step alone, as in a one-step window of training. The session stops
-    where the finder reads the top camera (:meth:`Agent.finder_outputs`): at the last GATS layer,
-    above which no stream's blocks run, or, with ``find_final``, at the camera's output.
+    where the finder reads the top camera (:meth:`Agent.finder_outputs`): below the last GATS
+    layer, which does not run (nor does anything else the finder does not read:
+    :func:`gats_mm.compose.needed`), or, with ``find_final``, at the camera's output.
     ``below`` holds the last :meth:`marks`' frames below the first GATS layer (else None), which
     the policy's session of a rollout takes instead of running its lower vision blocks again."""
 
