@@ -632,19 +632,18 @@ class Rollout:
         step_effector = None if effector is None else effector[:, None]
         # built once and copied: a session checks that its copies are equal, which mapping every copy
         # need not give to the last bit
-        told_tokens = None if privileged is None else privileged[:, None]
-        inputs[ACTION] = agent.action_inputs(self.batch, 1, step_effector, told_tokens).repeat(self.repeat, 1, 1)
+        told_step = None if privileged is None else privileged[:, None]
+        inputs[ACTION] = agent.action_inputs(self.batch, 1, step_effector, told_step).repeat(self.repeat, 1, 1)
         hidden = self.session.step(inputs, step=self.next_step, below=below)
         self.next_step += 1
         if privileged is None and self.marks_own_pass:  # marked in this pass's conditional half
             conditional = {name: h[: self.batch] for name, h in hidden.items()}
-            privileged = self.estimated_state(functools.partial(marks_in, agent, conditional, effector))
+            told_step = self.estimated_state(functools.partial(marks_in, agent, conditional, effector))[:, None]
         logits = agent.action_logits(hidden[ACTION])[:, 0]
         if self.repeat == 2:
             logits = guided_logits(*logits.chunk(2), self.guidance)
         if agent.state_head is not None:  # the same in both passes, which guidance leaves as it is: added once
-            told_state = None if privileged is None else privileged[:, None]
-            logits = logits + agent.state_logits(step_effector, told_state)[:, 0]
+            logits = logits + agent.state_logits(step_effector, told_step)[:, 0]
         return logits
 
     def estimated_state(self, marks: Callable[[], tuple[Tensor, Tensor | None]]) -> Tensor:
