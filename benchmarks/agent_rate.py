@@ -8,7 +8,9 @@ agent's is 1), freshly initialised: cost does not depend on the trained weights.
 rollout feeds one frame (256 VQ codes) per camera, the effector's position and 8 action tokens,
 with the instruction cached; classifier-free guidance (λ = 0.5) doubles the batch. ``--checkpoint``
 times a trained agent instead: one told its state by its own perception (``gats-mm train goal``)
-also runs the finder over each frame before the step. Rendering is excluded; the VQ
+also runs its finder over each frame, in a perception pass before the step when its action tokens
+are told the state, in the step's own pass when its state head alone is (the shipped agent's
+``state_head_only``). Rendering is excluded; the VQ
 encoding of the frame is timed separately (a camera frame must be encoded every step).
 
 Columns: steps/s (the inverse of the median step latency over all ``--steps``), the median
