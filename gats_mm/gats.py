@@ -27,11 +27,12 @@ and values of a gathered token depend on its recency rank through the layer norm
 e_j); we expand that layer norm exactly (mean, variance and the cross term p(x) . e_j) so the
 key/value projection runs once per token, not once per (query, slot) pair. Queries of one step
 share one gathered set (a whole image, a whole frame): its keys and values are built once and
-the step's queries attend to them together. A source no longer than its window (a caption) is
-not built per query at all: scores against its tokens and against the recency slots are taken
-apart and combined per slot (:class:`Window`). In a streaming session a stream that gets no new
-tokens keeps its built window (:meth:`Memory.whole`): a caption's tokens reuse the image's. Only
-queries inside their own window finish the block.
+the step's queries attend to them together, those of every steered stream fed at that step (a
+frame and its action tokens) in one pass of the block (:meth:`GATSLayer._steer_step`). A source
+no longer than its window (a caption) is not built per query at all: scores against its tokens
+and against the recency slots are taken apart and combined per slot (:class:`Window`). In a
+streaming session a stream that gets no new tokens keeps its built window (:meth:`Memory.whole`):
+a caption's tokens reuse the image's. Only queries inside their own window finish the block.
 :mod:`gats_mm.reference` computes the same layer the direct, quadratic way.
 """
 
@@ -320,9 +321,12 @@ class GATSLayer(nn.Module):
             if parts:
                 sources[name] = parts[0].cat(parts[1]) if len(parts) == 2 else parts[0]
         out, kept = dict(xs), set(sources) - set(new)
-        for name, x in xs.items():
-            if self.modalities[name].steered and x.shape[1] > 0 and name not in unused:
-                out[name] = self._steer(name, x, u[name], new[name], sources, kept)
+        steered = [n for n, x in xs.items() if self.modalities[n].steered and x.shape[1] > 0 and n not in unused]
+        if len(steered) > 1 and self._one_step(steered, new, sources):
+            out |= self._steer_step(steered, xs, u, sources, kept, new[steered[0]].steps[:, :1])
+        else:
+            for name in steered:
+                out[name] = self._steer(name, xs[name], u[name], new[name], sources, kept)
         if memory is None:
             return out, None
         return out, {name: src.last(self.modalities[name].context) for name, src in sources.items()}
@@ -387,6 +391,69 @@ class GATSLayer(nn.Module):
         out = sum(w.values(part) for w, part in zip(windows, parts, strict=True))
         return rearrange(out, "b h u l c -> b u l (h c)")
 
+    def _one_step(self, names: Sequence[str], new: Mapping[str, Memory], sources: Mapping[str, Memory]) -> bool:
+        """Do the new tokens of steered streams ``names`` form one step of queries, the same step
+        in every stream, each inside its own window (no padding, no dropped rows, no more tokens
+        than the window)? Then they share one gathered set (:meth:`_steer_step`)."""
+        if any(new[n].steps.shape[1] > self.modalities[n].context for n in names):
+            return False
+        if not all(bool(new[n].valid.all()) and bool(sources[n].valid.all()) for n in names):
+            return False
+        steps = torch.cat([new[n].steps for n in names], dim=1)
+        return bool((steps == steps[:, :1]).all())
+
+    def _steer_step(
+        self,
+        names: Sequence[str],
+        xs: Mapping[str, Tensor],
+        u: Mapping[str, Tensor],
+        sources: Mapping[str, Memory],
+        kept: Collection[str],
+        step: Tensor,
+    ) -> dict[str, Tensor]:
+        """Update steered streams whose new tokens are one step of queries, ``step`` [B, 1]
+        (:meth:`_one_step`: a frame and its step's action tokens), in one pass of the block: their queries gather the
+        same set, so its windows are built once and the queries of every stream attend to them
+        together, through the block's shared attention and MLP; only the gates and read-outs are
+        each stream's. The same as :meth:`_steer` per stream, to float rounding."""
+        first = u[names[0]]
+        b = first.shape[0]
+        windows = self._windows(sources, kept, set(names), step)
+        h = torch.cat([u[n] + F.embedding(_recency(b, u[n].shape[1], first.device), self.recency[n]) for n in names], 1)
+        q = self.query(self.ln1(h))
+        attended = self._attend(q[:, None], windows)[:, 0] + self._value_bias()
+        a = h + self.out(attended)
+        z = a + self.mlp(self.ln2(a))
+        parts = z.split([u[n].shape[1] for n in names], dim=1)
+        return {n: xs[n] + self._update(n, part) for n, part in zip(names, parts, strict=True)}
+
+    def _windows(
+        self, sources: Mapping[str, Memory], kept: Collection[str], whole: Collection[str], unit_steps: Tensor
+    ) -> list[Window]:
+        """Every source's window for units of queries at ``unit_steps`` [B, U], leaving out those
+        no unit can see. A source in ``whole`` (the queries' own stream, when one step of its
+        queries is one unit) is seen all, as is one this call left alone (``kept``) whose every
+        token is at or before every unit (:meth:`Memory.whole`); the others are searched."""
+        windows = []
+        for m, src in sources.items():
+            n = self.modalities[m].context
+            if m in whole or (m in kept and bool((unit_steps >= src.newest()).all())):
+                window = src.whole(n, self.heads)
+                if bool(window.ok.any()):
+                    windows.append(window)
+                continue
+            idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
+            if not bool(ok.any()):
+                continue  # no query of this call can see the source (e.g. text before the image)
+            if idx.shape[1] > 1 and bool((idx == idx[:, :1]).all() and (ok == ok[:, :1]).all()):
+                idx, ok = idx[:, :1], ok[:, :1]  # every unit gathers the same window: build it once
+            windows.append(Window.of(src, idx, ok, self.heads))
+        return windows
+
+    def _update(self, name: str, z: Tensor) -> Tensor:
+        """Stream ``name``'s gated update g_m(z) * r_m(z) of the block's outputs z [..., d]."""
+        return torch.sigmoid(self.gate[name](self.gate_norm[name](z))) * self.readout[name](z)
+
     def _steer(
         self,
         name: str,
@@ -409,22 +476,8 @@ class GATSLayer(nn.Module):
         b, t = x.shape[:2]
         unit, place, unit_steps, length = query_units(query.steps)
         units, n_self = unit_steps.shape[1], self.modalities[name].context
-        windows = []
-        for m, src in sources.items():
-            n = self.modalities[m].context
-            # Every unit sees all of the source (Memory.whole): one step of queries sees all of its
-            # own stream so far, and any unit at or after a source this call left alone sees it all.
-            if (m == name and units == 1) or (m in kept and bool((unit_steps >= src.newest()).all())):
-                window = src.whole(n, self.heads)
-                if bool(window.ok.any()):
-                    windows.append(window)
-                continue
-            idx, ok = gather_windows(src.steps, src.valid, unit_steps, n)  # [B, U, n]
-            if not bool(ok.any()):
-                continue  # no query of this call can see the source (e.g. text before the image)
-            if idx.shape[1] > 1 and bool((idx == idx[:, :1]).all() and (ok == ok[:, :1]).all()):
-                idx, ok = idx[:, :1], ok[:, :1]  # every unit gathers the same window: build it once
-            windows.append(Window.of(src, idx, ok, self.heads))
+        # one step of queries (one unit) sees all of its own stream so far
+        windows = self._windows(sources, kept, {name} if units == 1 else (), unit_steps)
         if not windows:
             return x  # nothing gatherable: every query is padding
 
@@ -432,7 +485,7 @@ class GATSLayer(nn.Module):
         # a stream with no padding or dropped rows (a caption token, a frame): the number of newer
         # tokens of its step, no search needed.
         if units == 1 and bool(sources[name].valid.all()):
-            recency = torch.arange(t - 1, -1, -1, device=x.device).expand(b, t)
+            recency = _recency(b, t, x.device)
         else:
             own = window_ends(sources[name].steps, sources[name].valid, query.steps)[0]  # of each query in its stream
             rank = torch.cumsum(sources[name].valid.long(), dim=1)[:, -t:] - 1  # of each new token among valid ones
@@ -458,7 +511,7 @@ class GATSLayer(nn.Module):
         picked = (slice(None),) if every else selected.nonzero(as_tuple=True)
         a = h[picked] + self.out(attended[picked])  # [M, d], or [B, T, d] when every query is selected
         z = a + self.mlp(self.ln2(a))
-        update = torch.sigmoid(self.gate[name](self.gate_norm[name](z))) * self.readout[name](z)
+        update = self._update(name, z)
         return x + update if every else x.index_put(picked, x[picked] + update)
 
 
@@ -626,6 +679,12 @@ def attention(q: Tensor, k: Tensor, v: Tensor, allowed: Tensor | None) -> Tensor
         return F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
     q, k, v = (F.pad(t, (0, CPU_MIN_HEAD_WIDTH - c)) for t in (q, k, v))
     return F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, scale=c**-0.5)[..., :c]
+
+
+def _recency(b: int, t: int, device: torch.device) -> Tensor:
+    """[B, T]: the recency ranks in their own window of T queries that are a stream's T newest
+    tokens, one step, no padding: the number of newer tokens, T - 1 down to 0."""
+    return torch.arange(t - 1, -1, -1, device=device).expand(b, t)
 
 
 def _gatherable(valid: Tensor, drop: Tensor | None) -> Tensor:

@@ -425,5 +425,7 @@ def test_work_that_feeds_nothing_read_is_skipped(monkeypatch):
     whole = sessions[0].step(fed, step=t, commit=False)["image" + GATHERED]
     monkeypatch.setattr(model.gats.layers[-1], "run", lambda *args: pytest.fail("the last layer steers nothing read"))
     assert torch.equal(model(inputs, steps, outputs=(), gathered=("image",))["image" + GATHERED], full)
-    assert torch.equal(sessions[1].step(fed, step=t, commit=False)["image" + GATHERED], whole)
+    # to float rounding: the first layer then steers the image alone, not in one pass with the action
+    # tokens of its step (GATSLayer._steer_step)
+    assert (sessions[1].step(fed, step=t, commit=False)["image" + GATHERED] - whole).abs().max() <= 1e-6
     assert (whole - full[:, steps["image"] == t]).abs().max() <= 1e-5  # a session against the parallel forward

@@ -142,6 +142,48 @@ def test_one_step_of_unpadded_queries_matches_dense_reference(length):
         assert (fast[n] - dense[n]).abs().max() <= 1e-5, n
 
 
+@pytest.mark.parametrize("length", [3, 6, 9])
+def test_one_step_of_several_steered_streams_is_one_pass_of_the_block(length, monkeypatch):
+    """A frame and its step's action tokens, both steered, gather one set: one pass of the block
+    updates both (:meth:`GATSLayer._steer_step`), as the dense reference does and, gradients
+    included, as steering each stream apart does. A frame longer than its window of 6 (9) leaves
+    queries outside it: each stream is then steered apart."""
+    g = torch.Generator().manual_seed(length)
+    modalities = [Modality("text", 12, 4, steered=False), Modality("image", 8, 6), Modality("action", 8, 3)]
+    layer = GATSLayer(modalities, 16, 4, 32)
+    randomize_scatter(layer)
+    steps = {"text": torch.arange(4), "image": torch.full((length,), 4), "action": torch.full((2,), 4)}
+    xs = {
+        "text": torch.randn(2, 4, 12, generator=g),
+        "image": torch.randn(2, length, 8, generator=g),
+        "action": torch.randn(2, 2, 8, generator=g),
+    }
+    dense = dense_gats_layer(layer, xs, steps)
+
+    def run(refused: str) -> tuple[dict, list]:
+        layer.zero_grad()
+        with monkeypatch.context() as m:
+            m.setattr(layer, refused, lambda *args: pytest.fail(f"{refused} ran"))
+            out = layer(xs, steps)
+        sum(o.square().sum() for o in out.values()).backward()
+        return out, [p.grad.clone() for p in layer.parameters() if p.grad is not None]
+
+    if length > 6:
+        apart, _ = run("_steer_step")
+        for n in xs:
+            assert (apart[n] - dense[n]).abs().max() <= 1e-5, n
+        return
+    together, grads = run("_steer")
+    for n in xs:
+        assert (together[n] - dense[n]).abs().max() <= 1e-5, n
+    monkeypatch.setattr(layer, "_one_step", lambda *args: False)
+    apart, apart_grads = run("_steer_step")
+    for n in xs:
+        assert (together[n] - apart[n]).abs().max() <= 1e-6, n
+    assert len(grads) == len(apart_grads) > 0
+    assert all((a - b).abs().max() <= 1e-5 for a, b in zip(grads, apart_grads, strict=True))
+
+
 def test_query_outside_its_own_window_is_unaltered():
     # Five tokens of b share one step but b's window holds 2: the first three are not in G.
     layer = GATSLayer([Modality("a", 8, 2), Modality("b", 8, 2)], 8, 2, 16)
