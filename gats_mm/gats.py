@@ -412,14 +412,14 @@ class GATSLayer(nn.Module):
         step: Tensor,
     ) -> dict[str, Tensor]:
         """Update steered streams whose new tokens are one step of queries, ``step`` [B, 1]
-        (:meth:`_one_step`: a frame and its step's action tokens), in one pass of the block: their queries gather the
-        same set, so its windows are built once and the queries of every stream attend to them
-        together, through the block's shared attention and MLP; only the gates and read-outs are
-        each stream's. The same as :meth:`_steer` per stream, to float rounding."""
-        first = u[names[0]]
-        b = first.shape[0]
+        (:meth:`_one_step`: a frame and its step's action tokens), in one pass of the block: their
+        queries gather the same set, so its windows are built once and the queries of every
+        stream attend to them together, through the block's shared attention and MLP; only the
+        gates and read-outs are each stream's. Returns {name: updated x [B, T_m, D_m]}, the same
+        as :meth:`_steer` per stream to float rounding."""
+        b = step.shape[0]
         windows = self._windows(sources, kept, set(names), step)
-        h = torch.cat([u[n] + F.embedding(_recency(b, u[n].shape[1], first.device), self.recency[n]) for n in names], 1)
+        h = torch.cat([u[n] + F.embedding(_recency(b, u[n].shape[1], step.device), self.recency[n]) for n in names], 1)
         q = self.query(self.ln1(h))
         attended = self._attend(q[:, None], windows)[:, 0] + self._value_bias()
         a = h + self.out(attended)
