@@ -10,7 +10,7 @@ Both passes run through the same GATS parameters. The GATS swap (section 5.3): t
 discarded; :func:`swap` builds a bimodal model from a ViT's vision model and LM (our LM, when the
 ViT read its captions with MiniLM) and a fresh GATS.
 Captioning decodes through a :class:`Session`: the image step once, then the prompt, then one
-token per step against the KV caches.
+token per step against the KV caches, through a :class:`gats_mm.decoding.Decoder` of the session.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from gats_mm.checkpoint import CheckpointError, read_config
+from gats_mm.decoding import Decoder
 from gats_mm.language_model import tied_logits
 from gats_mm.text import BOS_ID, EOS_ID
 from gats_mm.transformer import Transformer
@@ -98,9 +99,10 @@ class Bimodal(ViT):
             session = self.model.session(b, outputs=(TEXT,))
             session.step({IMAGE: image}, step=0)
             hidden = session.step({TEXT: ids}, steps={TEXT: torch.arange(1, ids.shape[1] + 1, device=device)})[TEXT]
+            decoder = Decoder(session, TEXT, max(max_tokens - 1, 1))
         new, log_probs = [], []
         done = torch.zeros(b, dtype=torch.bool, device=device)
-        for _ in range(max_tokens):
+        for i in range(max_tokens):
             if not cache:
                 hidden = self._caption_hidden(image, ids)
             logits = tied_logits(self.lm, hidden[:, -1]).float()
@@ -108,11 +110,11 @@ class Bimodal(ViT):
             new.append(token.masked_fill(done, EOS_ID))
             log_probs.append(logits.log_softmax(-1).gather(1, token[:, None])[:, 0])
             done |= token == EOS_ID
-            if bool(done.all()):
+            if bool(done.all()) or i == max_tokens - 1:
                 break
             ids = torch.cat([ids, token[:, None]], dim=1)
             if cache:
-                hidden = session.step({TEXT: token[:, None]}, step=ids.shape[1])[TEXT]
+                hidden = decoder.step(token[:, None])
         tokens, scores = torch.stack(new, 1).tolist(), torch.stack(log_probs, 1).tolist()
         out = []
         for row, row_scores in zip(tokens, scores, strict=True):

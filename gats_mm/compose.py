@@ -267,6 +267,7 @@ class Session:
         self.memory: list[dict[str, Memory]] = [{} for _ in model.gats.layers]
         self.last_step: int | None = None
         self.below: dict[str, Below] = {}  # the last call's streams below their first GATS layer
+        self.decoder = None  # the gats_mm.decoding.Decoder that holds a stream, while one does
 
     def step(
         self,
@@ -287,6 +288,8 @@ class Session:
         component of context 1 fed one step, whose rotary phases differ only by an offset):
         those streams' embedding and lower blocks do not run again. After the call,
         :attr:`below` holds every fed stream's."""
+        if self.decoder is not None:
+            raise ValueError(f"a Decoder holds stream {self.decoder.stream!r} of this session: close() it first")
         if (step is None) == (steps is None):
             raise ValueError("give exactly one of step= (all tokens at one step) or steps= (per stream)")
         if not inputs:
@@ -335,17 +338,22 @@ class Session:
         if commit:
             for m, lay in layouts.items():
                 self.tails[m] = lay.tail(self.tails[m])
-                keep = self._still_visible(m, keys[m])
-                if bool(keep.all()):  # nothing to evict (a caption under its context): no copy
-                    self.keys[m], self.kv[m] = keys[m], kv[m]
-                else:
-                    self.keys[m] = keys[m].select(keep)
-                    self.kv[m] = [(k[:, :, keep], v[:, :, keep]) for k, v in kv[m]]
+                self.keep(m, keys[m], kv[m])
             self.memory = memory
             fed = torch.cat([lay.steps[lay.valid] for lay in layouts.values()])
             if fed.numel():
                 self.last_step = int(fed.max())
         return out
+
+    def keep(self, m: str, keys: StreamLayout, kv: list[KV]) -> None:
+        """Cache stream m's keys (their layout) and per-block keys and values, those a future
+        query may still attend to (:meth:`_still_visible`); its tail must already be updated."""
+        keep = self._still_visible(m, keys)
+        if bool(keep.all()):  # nothing to evict (a caption under its context): no copy
+            self.keys[m], self.kv[m] = keys, kv
+        else:
+            self.keys[m] = keys.select(keep)
+            self.kv[m] = [(k[:, :, keep], v[:, :, keep]) for k, v in kv]
 
     def _check_copies(self, m: str, x: Tensor, steps: Tensor, mask: Tensor | None) -> None:
         """Raise unless stream m's inputs, steps ([T] or [B, T]) and mask are equal copies."""

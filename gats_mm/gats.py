@@ -336,18 +336,28 @@ class GATSLayer(nn.Module):
 
         u: [B, S, d]. Returns kv [B, S, 2d] and inv_std [B, S, N] such that, with the stream's
         :meth:`_slot` [N, 2d], key_value(LN1(u_t + e_j)) = inv_std[t, j] * (kv[t] + slot[j]) + bias:
-        the layer norm of a sum, expanded exactly. The constant ``bias`` (:meth:`_value_bias`) is
+        the layer norm of a sum, expanded exactly. The constant ``bias`` (:meth:`value_bias`) is
         left out: a key bias shifts every score of a query alike, which softmax ignores, and a
         value bias comes out of the attention unchanged (its weights sum to 1), so it is added
         after it. Both depend on the token alone, so a session computes them once per token.
         """
+        return self.factored(u, self.factor_terms(name))
+
+    def factor_terms(self, name: str) -> tuple[Tensor, Tensor, Tensor]:
+        """What :meth:`_factors` needs of the parameters alone, for stream ``name``: its centred
+        recency embedding [N, d], that embedding's mean square per slot [N] and the folded
+        key/value weight [2d, d] (:meth:`_kv_weight`). A decoder computes them once (:mod:`gats_mm.decoding`)."""
         e = self.recency[name]
-        d = u.shape[-1]
-        uc = u - u.mean(-1, keepdim=True)
         ec = e - e.mean(-1, keepdim=True)
-        var = uc.pow(2).mean(-1, keepdim=True) + ec.pow(2).mean(-1) + 2 * (uc @ ec.T) / d
+        return ec, ec.pow(2).mean(-1), self._kv_weight()
+
+    def factored(self, u: Tensor, terms: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        """:meth:`_factors` of projections u [B, S, d] from their stream's :meth:`factor_terms`."""
+        ec, ec_square, weight = terms
+        uc = u - u.mean(-1, keepdim=True)
+        var = uc.pow(2).mean(-1, keepdim=True) + ec_square + 2 * (uc @ ec.T) / u.shape[-1]
         inv_std = torch.rsqrt(var.clamp(min=0) + self.ln1.eps)
-        return uc @ self._kv_weight().T, inv_std
+        return uc @ weight.T, inv_std
 
     def _slot(self, name: str) -> Tensor:
         """[N, 2d]: the recency slots' share of the keys and values (see :meth:`_factors`)."""
@@ -358,7 +368,7 @@ class GATSLayer(nn.Module):
         """[2d, d]: W diag(gamma), the key/value projection with LN1's scale folded in."""
         return self.key_value.weight * self.ln1.weight
 
-    def _value_bias(self) -> Tensor:
+    def value_bias(self) -> Tensor:
         """[d]: the constant part of every value, W_v beta + b_v."""
         return (self.key_value.weight @ self.ln1.bias + self.key_value.bias)[self.width :]
 
@@ -421,11 +431,9 @@ class GATSLayer(nn.Module):
         windows = self._windows(sources, kept, set(names), step)
         h = torch.cat([u[n] + F.embedding(_recency(b, u[n].shape[1], step.device), self.recency[n]) for n in names], 1)
         q = self.query(self.ln1(h))
-        attended = self._attend(q[:, None], windows)[:, 0] + self._value_bias()
-        a = h + self.out(attended)
-        z = a + self.mlp(self.ln2(a))
-        parts = z.split([u[n].shape[1] for n in names], dim=1)
-        return {n: xs[n] + self._update(n, part) for n, part in zip(names, parts, strict=True)}
+        attended = self._attend(q[:, None], windows)[:, 0] + self.value_bias()
+        parts = self.finish(h, attended).split([u[n].shape[1] for n in names], dim=1)
+        return {n: xs[n] + self.gated_update(n, part) for n, part in zip(names, parts, strict=True)}
 
     def _windows(
         self, sources: Mapping[str, Memory], kept: Collection[str], whole: Collection[str], unit_steps: Tensor
@@ -450,7 +458,13 @@ class GATSLayer(nn.Module):
             windows.append(Window.of(src, idx, ok, self.heads))
         return windows
 
-    def _update(self, name: str, z: Tensor) -> Tensor:
+    def finish(self, h: Tensor, attended: Tensor) -> Tensor:
+        """The rest of the block at queries h [..., d] given their attention read-out ``attended``
+        (value bias included): z = a + MLP(LN2(a)) with a = h + out(attended)."""
+        a = h + self.out(attended)
+        return a + self.mlp(self.ln2(a))
+
+    def gated_update(self, name: str, z: Tensor) -> Tensor:
         """Stream ``name``'s gated update g_m(z) * r_m(z) of the block's outputs z [..., d]."""
         return torch.sigmoid(self.gate[name](self.gate_norm[name](z))) * self.readout[name](z)
 
@@ -505,13 +519,11 @@ class GATSLayer(nn.Module):
             rows = torch.arange(b, device=x.device)[:, None].expand_as(unit)
             q = q.new_zeros(b, units, length, q.shape[-1]).index_put((rows, unit, place), q)
             attended = self._attend(q, windows)[rows, unit, place]
-        attended = attended + self._value_bias()
+        attended = attended + self.value_bias()
         # Only selected queries are updated: finish the block and scatter for those alone.
         every = bool(selected.all())
         picked = (slice(None),) if every else selected.nonzero(as_tuple=True)
-        a = h[picked] + self.out(attended[picked])  # [M, d], or [B, T, d] when every query is selected
-        z = a + self.mlp(self.ln2(a))
-        update = self._update(name, z)
+        update = self.gated_update(name, self.finish(h[picked], attended[picked]))  # [M, D], or [B, T, D]
         return x + update if every else x.index_put(picked, x[picked] + update)
 
 
@@ -556,11 +568,8 @@ class Window:
         """The window of a query at or after every token of ``src``, a source with no invalid
         token: its last min(S, n) tokens, slot j holding token S - 1 - j; built [B, 1, min(S, n), 2d]
         by slicing, no search or gather (the slots a longer window would add hold no token)."""
-        m = min(src.steps.shape[1], n)
-        tokens = src.kv[:, -m:].flip(1)  # [B, m, 2d], the newest first
-        scale = src.inv_std[:, -m:].flip(1).diagonal(dim1=1, dim2=2)  # [B, m]: token S - 1 - j at slot j
-        kv = scale[..., None] * (tokens + src.slot[:m])
-        return cls(kv.new_ones(kv.shape[0], 1, m, dtype=torch.bool), heads, kv=kv[:, None])
+        kv = newest_slots(src.kv, src.inv_std, src.slot, min(src.steps.shape[1], n))
+        return cls(kv.new_ones(kv.shape[0], 1, kv.shape[1], dtype=torch.bool), heads, kv=kv[:, None])
 
     def scores(self, q: Tensor) -> Tensor:
         """q [B, H, U, L, c] (scaled) -> scores [B, H, U, L, n]."""
@@ -597,6 +606,15 @@ class Window:
     def _at(self, shape: torch.Size) -> Tensor:
         """The slots' tokens as an index into the last axis of [B, H, U, L, S]."""
         return rearrange(self.idx, "b u n -> b 1 u 1 n").expand(*shape[:-1], self.idx.shape[-1])
+
+
+def newest_slots(kv: Tensor, inv_std: Tensor, slot: Tensor, m: int) -> Tensor:
+    """The first m window slots [B, m, 2d] of a query at or after every token of a source with
+    no invalid token, from its factored keys and values (:class:`Memory`: kv [B, S, 2d], inv_std
+    [B, S, N], slot [N, 2d]; m <= S): slot j holds token S - 1 - j, scaled by inv_std[S - 1 - j, j]."""
+    tokens = kv[:, -m:].flip(1)  # [B, m, 2d], the newest first
+    scale = inv_std[:, -m:].flip(1).diagonal(dim1=1, dim2=2)  # [B, m]
+    return scale[..., None] * (tokens + slot[:m])
 
 
 def query_units(steps: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
