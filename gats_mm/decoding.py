@@ -49,10 +49,12 @@ class _Layer:
         ]
         b, n, width = own.kv.shape[0], self.modality.context, own.kv.shape[-1]
         self.fixed = sum(w.kv.shape[2] for w in windows)
-        self.window = own.kv.new_empty(b, self.fixed + n, width)  # the others' slots, then the stream's
+        # keys and values [B, 2, H, slots, c]: the others' slots, then the stream's; head-major,
+        # so that attention reads each head's keys contiguously (faster than token-major on CPU)
+        self.window = own.kv.new_empty(b, 2, layer.heads, self.fixed + n, width // (2 * layer.heads))
         ok = torch.ones(b, self.fixed + n, dtype=torch.bool, device=own.kv.device)
         if windows:
-            self.window[:, : self.fixed] = torch.cat([w.kv[:, 0] for w in windows], dim=1)
+            self._put(0, torch.cat([w.kv[:, 0] for w in windows], dim=1))
             ok[:, : self.fixed] = torch.cat([w.ok[:, 0].expand(b, -1) for w in windows], dim=1)
         self.ok = None if bool(ok.all()) else ok[:, None, None]  # [B, 1, 1, fixed + n]
         self.length = own.kv.shape[1]  # the stream's tokens in kv and inv_std
@@ -67,17 +69,20 @@ class _Layer:
         self.kv[:, self.length], self.inv_std[:, self.length] = kv[:, 0], inv_std[:, 0]
         self.length += 1
         m = min(self.length, self.modality.context)
-        self.window[:, self.fixed : self.fixed + m] = newest_slots(
-            self.kv[:, : self.length], self.inv_std[:, : self.length], self.slot, m
-        )
+        self._put(self.fixed, newest_slots(self.kv[:, : self.length], self.inv_std[:, : self.length], self.slot, m))
         if not self.modality.steered:
             return x
         h = u + self.first_recency  # its recency rank in its own window is 0
         q = layer.query(layer.ln1(h)).unflatten(-1, (layer.heads, -1)).transpose(1, 2)  # [B, H, 1, c]
-        k, v = self.window[:, : self.fixed + m].unflatten(-1, (2, layer.heads, -1)).permute(2, 0, 3, 1, 4)
+        k, v = self.window[:, 0, :, : self.fixed + m], self.window[:, 1, :, : self.fixed + m]
         ok = None if self.ok is None else self.ok[..., : self.fixed + m]
         attended = attention(q, k, v, ok).transpose(1, 2).flatten(2) + self.value_bias
         return x + layer.gated_update(self.stream, layer.finish(h, attended))
+
+    def _put(self, start: int, slots: Tensor) -> None:
+        """Write window slots [B, n, 2d] (keys, then values, each head by head) from ``start`` on."""
+        by_head = slots.unflatten(-1, (2, self.window.shape[2], -1)).permute(0, 2, 3, 1, 4)  # [B, 2, H, n, c]
+        self.window[:, :, :, start : start + slots.shape[1]] = by_head
 
     def memory(self, steps: Tensor) -> Memory:
         """The layer's memory of the stream after the decoded tokens at ``steps`` [B, n]."""

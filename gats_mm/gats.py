@@ -343,21 +343,22 @@ class GATSLayer(nn.Module):
         """
         return self.factored(u, self.factor_terms(name))
 
-    def factor_terms(self, name: str) -> tuple[Tensor, Tensor, Tensor]:
-        """What :meth:`_factors` needs of the parameters alone, for stream ``name``: its centred
-        recency embedding [N, d], that embedding's mean square per slot [N] and the folded
-        key/value weight [2d, d] (:meth:`_kv_weight`). A decoder computes them once (:mod:`gats_mm.decoding`)."""
+    def factor_terms(self, name: str) -> tuple[Tensor, Tensor]:
+        """What :meth:`_factors` needs of the parameters alone, for stream ``name``: the folded
+        key/value weight (:meth:`_kv_weight`) with the centred recency embedding e_c scaled by
+        2 / d below it, [2d + N, d], and e_c's mean square per slot [N]. A decoder computes them
+        once (:mod:`gats_mm.decoding`)."""
         e = self.recency[name]
         ec = e - e.mean(-1, keepdim=True)
-        return ec, ec.pow(2).mean(-1), self._kv_weight()
+        return torch.cat([self._kv_weight(), ec * (2 / self.width)]), ec.pow(2).mean(-1)
 
-    def factored(self, u: Tensor, terms: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-        """:meth:`_factors` of projections u [B, S, d] from their stream's :meth:`factor_terms`."""
-        ec, ec_square, weight = terms
-        uc = u - u.mean(-1, keepdim=True)
-        var = uc.pow(2).mean(-1, keepdim=True) + ec_square + 2 * (uc @ ec.T) / u.shape[-1]
-        inv_std = torch.rsqrt(var.clamp(min=0) + self.ln1.eps)
-        return uc @ weight.T, inv_std
+    def factored(self, u: Tensor, terms: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        """:meth:`_factors` of projections u [B, S, d] from their stream's :meth:`factor_terms`:
+        one matmul of the centred u gives the keys and values and the cross terms 2 u_c . e_c / d."""
+        weight, ec_square = terms
+        var, mean = torch.var_mean(u, -1, correction=0, keepdim=True)
+        kv, cross = ((u - mean) @ weight.T).split([2 * self.width, len(ec_square)], dim=-1)
+        return kv, torch.rsqrt((var + ec_square + cross).clamp(min=0) + self.ln1.eps)
 
     def _slot(self, name: str) -> Tensor:
         """[N, 2d]: the recency slots' share of the keys and values (see :meth:`_factors`)."""

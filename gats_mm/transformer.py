@@ -51,9 +51,9 @@ def rotary(positions: Tensor, head_width: int, base: float = 10000.0) -> tuple[T
 
 
 def apply_rotary(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate the two halves (x1, x2) of x: [B, H, T, head_width] by the phases of :func:`rotary`:
+    """Rotate the two halves (x1, x2) of x: [..., B, H, T, head_width] by the phases of :func:`rotary`:
     (x1 cos - x2 sin, x2 cos + x1 sin), as x * cos + (x2, x1) * (-sin, sin) in four operations
-    (a decoded token runs this twice per block)."""
+    (a block runs it once, on its queries and keys stacked: [2, B, H, T, head_width])."""
     if x.dtype != torch.float32:
         return apply_rotary(x.float(), cos, sin).type_as(x)
     return x * cos + x.roll(x.shape[-1] // 2, dims=-1) * sin
@@ -86,8 +86,8 @@ class SelfAttention(nn.Module):
 
     def forward(self, x: Tensor, ctx: AttentionContext, past: KV | None = None) -> tuple[Tensor, KV]:
         """x: [B, T, D] -> ([B, T, D], (keys, values) [B, H, T_past + T, D / H])."""
-        q, k, v = self.qkv(x).unflatten(-1, (3, self.heads, -1)).permute(2, 0, 3, 1, 4)  # [B, H, T, c] each
-        q, k = apply_rotary(q, ctx.cos, ctx.sin), apply_rotary(k, ctx.cos, ctx.sin)
+        qkv = self.qkv(x).unflatten(-1, (3, self.heads, -1)).permute(2, 0, 3, 1, 4)  # [3, B, H, T, c]
+        (q, k), v = apply_rotary(qkv[:2], ctx.cos, ctx.sin), qkv[2]  # queries and keys rotated at once
         if past is not None:
             k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=ctx.allowed)
