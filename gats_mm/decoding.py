@@ -96,8 +96,9 @@ class Decoder:
 
     The tokens go at the steps after the session's last committed one, one each. While the
     decoder is open the session refuses :meth:`Session.step`; :meth:`close` gives the tokens
-    back to it. The session must have no ``feed`` or ``gathered`` streams, must output the
-    stream, and must not drop it; the stream's component must have no patch positions.
+    back to it. The session must have no ``feed`` or ``gathered`` streams and no ``copies``,
+    must output the stream, and must not drop it; the stream's component must have no patch
+    positions.
 
     Args:
         session: a committed session. stream: the stream to decode.
@@ -116,6 +117,7 @@ class Decoder:
             "the session has a feed or gathered streams": session.feed is not None or bool(session.gathered),
             "the session does not output it": session.outputs is not None and stream not in session.outputs,
             "the session drops it": stream in session.drop and bool(session.drop[stream].any()),
+            "the session holds copies of a batch (its lower blocks cache the first copy only)": session.copies > 1,
             "the session has not been fed it yet": stream not in session.kv,
             "another decoder holds the session": session.decoder is not None,
             "capacity must be >= 1": capacity < 1,

@@ -72,6 +72,10 @@ def test_a_decoder_refuses_what_it_cannot_decode():
     _, silent = _prefilled((None, 2, 3), (4, 6, 3), outputs=("action",))
     with pytest.raises(ValueError, match="does not output it"):
         Decoder(silent, "text", capacity=4)
+    copies = model.session(batch_size=2, copies=2)
+    copies.step({"text": torch.ones(2, 3, dtype=torch.long)}, step=0)
+    with pytest.raises(ValueError, match="copies"):
+        Decoder(copies, "text", capacity=4)
     padded = model.session(batch_size=2)
     mask = torch.tensor([[True, True, True], [True, True, False]])
     padded.step({"text": torch.ones(2, 3, dtype=torch.long)}, step=0, mask={"text": mask})
