@@ -138,8 +138,8 @@ class Decoder:
             segment = torch.cat([keys.segment, tail.segments[:, None] + new], dim=1)
             allowed = allowed & (segment[:, None, :] > (tail.segments[:, None] + new)[:, :, None] - component.context)
         self.allowed = allowed[:, None]  # [B, 1, capacity, S + capacity]
-        cached = keys.shape[1]
-        self.unmasked = [bool(self.allowed[:, :, i, : cached + i + 1].all()) for i in range(capacity)]
+        seen = torch.arange(allowed.shape[-1], device=device) <= keys.shape[1] + new[:, None]  # key j by token i
+        self.unmasked = (allowed | ~seen).all(-1).all(0).tolist()  # does token i see every key it has?
         self.kv = list(session.kv[stream])
         layers = zip(model.gats.layers, session.memory, strict=True)
         self.layers = [_Layer(layer, memory, stream, capacity) for layer, memory in layers]
