@@ -112,9 +112,10 @@ class Bimodal(ViT):
             done |= token == EOS_ID
             if bool(done.all()) or i == max_tokens - 1:
                 break
-            ids = torch.cat([ids, token[:, None]], dim=1)
             if cache:
                 hidden = decoder.step(token[:, None])
+            else:
+                ids = torch.cat([ids, token[:, None]], dim=1)
         tokens, scores = torch.stack(new, 1).tolist(), torch.stack(log_probs, 1).tolist()
         out = []
         for row, row_scores in zip(tokens, scores, strict=True):
