@@ -2,8 +2,9 @@
 
 Writing is atomic (a temporary folder beside the target, fsync, rename), so an interrupted save
 never leaves a half-written checkpoint under the real name. Loading is strict: a missing file, a
-broken JSON, a tensor missing, unexpected or of the wrong shape is a ``CheckpointError`` naming
-the file or tensor, never a partial load. No pickle is ever read.
+broken JSON, a checkpoint of another kind, a config field missing, unknown or of the wrong type,
+a tensor missing, unexpected or of the wrong shape is a ``CheckpointError`` naming the file or
+tensor, never a partial load. No pickle is ever read.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -65,17 +67,34 @@ def write_atomically(directory: str | Path, write: Callable[[Path], None]) -> Pa
     return directory
 
 
-def read_config(directory: str | Path) -> dict:
-    """The ``config.json`` of a checkpoint folder."""
+def read_config(directory: str | Path, kind: str | None = None) -> dict:
+    """The ``config.json`` of a checkpoint folder; with ``kind``, it must say that kind."""
     path = Path(directory) / CONFIG
     if not Path(directory).is_dir():
         raise CheckpointError(f"{directory}: not a checkpoint folder (expected {CONFIG} and {WEIGHTS})")
     try:
-        return json.loads(path.read_text())
+        config = json.loads(path.read_text())
     except FileNotFoundError:
         raise CheckpointError(f"{path}: missing") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CheckpointError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{path}: not a JSON object")
+    if kind is not None and config.get("kind") != kind:
+        raise CheckpointError(f"{directory}: not a {kind} checkpoint (kind {config.get('kind')!r})")
+    return config
+
+
+@contextmanager
+def described_by(directory: str | Path) -> Iterator[None]:
+    """Around building a model from the fields of ``directory``'s config: a field missing,
+    unknown or of the wrong type (the KeyError or TypeError it raises) is a CheckpointError
+    naming the file."""
+    try:
+        yield
+    except (KeyError, TypeError) as error:
+        problem = f"no field {error}" if isinstance(error, KeyError) else str(error)
+        raise CheckpointError(f"{Path(directory) / CONFIG}: does not describe the model ({problem})") from None
 
 
 def load_weights(model: nn.Module, directory: str | Path) -> nn.Module:

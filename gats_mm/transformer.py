@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gats_mm.checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
+from gats_mm.checkpoint import described_by, load_weights, read_config, save_checkpoint
 from gats_mm.streams import StreamLayout, as_batch
 
 KV = tuple[Tensor, Tensor]
@@ -169,10 +169,11 @@ class Transformer(nn.Module):
     @classmethod
     def from_pretrained(cls, directory: str | Path) -> Transformer:
         """A model saved by :meth:`save_pretrained`, loaded strictly (no pickle)."""
-        config = read_config(directory)
-        if config.pop("kind", None) != "transformer":
-            raise CheckpointError(f"{directory}: not a Transformer checkpoint")
-        return load_weights(cls(**config), directory)
+        config = read_config(directory, "transformer")
+        config.pop("kind")
+        with described_by(directory):
+            model = cls(**config)
+        return load_weights(model, directory)
 
     def embed(self, inputs: Tensor, layout: StreamLayout | None = None) -> Tensor:
         """Token ids [B, T] or embeddings [B, T, D] -> embeddings [B, T, D], plus the patch

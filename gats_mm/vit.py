@@ -28,6 +28,7 @@ from torch import Tensor, nn
 
 from gats_mm.checkpoint import (
     CheckpointError,
+    described_by,
     find_referenced,
     load_weights,
     read_config,
@@ -229,29 +230,28 @@ class ViT(ReadsText, nn.Module):
         """Load a ViT checkpoint; our LM from ``lm`` or the folder its config names, which must
         hold the same weights it was trained with (checked by hash); MiniLM from its wheel."""
         directory = Path(directory)
-        config = read_config(directory)
-        if config.get("kind") != cls.kind:
-            raise CheckpointError(f"{directory}: not a {cls.kind} checkpoint (kind {config.get('kind')!r})")
-        language = config.get("language", "lm")
-        if language not in LANGUAGES:
-            raise CheckpointError(f"{directory}: unknown language model {language!r} (expected one of {LANGUAGES})")
-        if language == "minilm":
-            if lm is not None:
-                raise CheckpointError(f"{directory} reads text with MiniLM; it takes no language model folder")
-            lm_path, text_model = None, minilm_component()
-        else:
-            if lm is not None:
-                lm_path = Path(lm)
-                if weights_sha256(lm_path) != config["lm"]["sha256"]:
-                    raise CheckpointError(
-                        f"{lm_path}: not the language model {directory} was trained with (hash differs)"
-                    )
+        config = read_config(directory, cls.kind)
+        with described_by(directory):
+            language = config.get("language", "lm")
+            if language not in LANGUAGES:
+                raise CheckpointError(f"{directory}: unknown language model {language!r} (expected one of {LANGUAGES})")
+            if language == "minilm":
+                if lm is not None:
+                    raise CheckpointError(f"{directory} reads text with MiniLM; it takes no language model folder")
+                lm_path, text_model = None, minilm_component()
             else:
-                lm_path = find_referenced(directory, config["lm"], DEFAULT_LM, "language model")
-            text_model = Transformer.from_pretrained(lm_path)
-        gats_config = dict(config["gats"])
-        modalities = [Modality(**m) for m in gats_config.pop("modalities")]
-        vit = cls(text_model, Transformer(**config["vision"]), GATS(modalities, **gats_config), lm_path, language)
+                if lm is not None:
+                    lm_path = Path(lm)
+                    if weights_sha256(lm_path) != config["lm"]["sha256"]:
+                        raise CheckpointError(
+                            f"{lm_path}: not the language model {directory} was trained with (hash differs)"
+                        )
+                else:
+                    lm_path = find_referenced(directory, config["lm"], DEFAULT_LM, "language model")
+                text_model = Transformer.from_pretrained(lm_path)
+            gats_config = dict(config["gats"])
+            modalities = [Modality(**m) for m in gats_config.pop("modalities")]
+            vit = cls(text_model, Transformer(**config["vision"]), GATS(modalities, **gats_config), lm_path, language)
         load_weights(_Trained(vit), directory)
         return vit.eval()
 

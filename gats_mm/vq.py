@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from vector_quantize_pytorch import VectorQuantize
 
-from gats_mm.checkpoint import load_weights, read_config, save_checkpoint
+from gats_mm.checkpoint import described_by, load_weights, read_config, save_checkpoint
 from gats_mm.paths import DEFAULT_VQ
 
 
@@ -174,10 +174,11 @@ class VQTokenizer(nn.Module):
 
     @classmethod
     def from_pretrained(cls, directory: str | Path = DEFAULT_VQ) -> VQTokenizer:
-        config = read_config(directory)
-        config.pop("kind", None)
-        config["channels"] = tuple(config["channels"])
-        return load_weights(cls(VQConfig(**config)), directory).eval()
+        config = read_config(directory, "vq")
+        config.pop("kind")
+        with described_by(directory):
+            model = cls(VQConfig(**{**config, "channels": tuple(config["channels"])}))
+        return load_weights(model, directory).eval()
 
 
 def reconstruction_loss(

@@ -20,8 +20,13 @@ def test_transformer_checkpoint_round_trip(tmp_path):
     assert torch.equal(Transformer.from_pretrained(tmp_path / "m")(ids), model(ids))
     config = json.loads((tmp_path / "m" / "config.json").read_text())
     (tmp_path / "m" / "config.json").write_text(json.dumps(config | {"kind": "vq"}))
-    with pytest.raises(CheckpointError, match="not a Transformer"):
+    with pytest.raises(CheckpointError, match="not a transformer checkpoint"):
         Transformer.from_pretrained(tmp_path / "m")
+    for broken, problem in [({"depth": None}, "'depth'"), ({"heads": None, "colour": 1}, "'colour'")]:
+        fields = {k: v for k, v in (config | broken).items() if v is not None}
+        (tmp_path / "m" / "config.json").write_text(json.dumps(fields))
+        with pytest.raises(CheckpointError, match=rf"config\.json: does not describe the model \(.*{problem}"):
+            Transformer.from_pretrained(tmp_path / "m")
 
 
 def test_next_token_loss_ignores_padding():

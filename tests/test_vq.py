@@ -76,6 +76,12 @@ def test_checkpoint_round_trip_and_strict_loading(tmp_path):
     (tmp_path / "vq" / "config.json").write_text(json.dumps(config | {"code_dim": 4}))
     with pytest.raises(CheckpointError, match=r"tensor .* is"):
         VQTokenizer.from_pretrained(tmp_path / "vq")
+    (tmp_path / "vq" / "config.json").write_text(json.dumps(config | {"kind": "transformer"}))
+    with pytest.raises(CheckpointError, match="not a vq checkpoint"):
+        VQTokenizer.from_pretrained(tmp_path / "vq")
+    (tmp_path / "vq" / "config.json").write_text(json.dumps({k: v for k, v in config.items() if k != "channels"}))
+    with pytest.raises(CheckpointError, match=r"config\.json: does not describe the model \(no field 'channels'\)"):
+        VQTokenizer.from_pretrained(tmp_path / "vq")
     (tmp_path / "vq" / "config.json").write_text("{not json")
     with pytest.raises(CheckpointError, match=r"config\.json: not valid JSON"):
         VQTokenizer.from_pretrained(tmp_path / "vq")

@@ -40,7 +40,14 @@ from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS
 from gats_mm.agent.find import Finder, Found, covered_by_effector, keypoint
 from gats_mm.agent.goal import GoalEstimator, pooled
-from gats_mm.checkpoint import CheckpointError, find_referenced, load_weights, read_config, reference, save_checkpoint
+from gats_mm.checkpoint import (
+    described_by,
+    find_referenced,
+    load_weights,
+    read_config,
+    reference,
+    save_checkpoint,
+)
 from gats_mm.compose import GATHERED, Below, Composite, Feed
 from gats_mm.gats import GATS, Modality
 from gats_mm.languages import ReadsText, check, minilm_component
@@ -465,38 +472,37 @@ class Agent(ReadsText, nn.Module):
     def from_pretrained(cls, directory: str | Path) -> Agent:
         """Load an agent checkpoint with the ViT (and LM) it was trained with, checked by hash."""
         directory = Path(directory)
-        config = read_config(directory)
-        if config.get("kind") != cls.kind:
-            raise CheckpointError(f"{directory}: not an {cls.kind} checkpoint (kind {config.get('kind')!r})")
-        vit_path = find_referenced(directory, config["vit"], DEFAULT_VIT, "vision model")
-        vit = ViT.from_pretrained(vit_path)
-        gats_config = dict(config["gats"])
-        modalities = [Modality(**m) for m in gats_config.pop("modalities")]
-        language = config.get("language", "lm")
-        agent = cls(
-            vit.lm if language == "lm" else minilm_component(),
-            with_context(vit.vision, config["vision_context"]),
-            Transformer(**config["actor"]),
-            GATS(modalities, **gats_config),
-            config["tokens_per_step"],
-            config["bins"],
-            config["head_width"],
-            vit_path,
-            language,
-            config.get("proprioception", False),
-            config.get("find", False),
-            config.get("find_goal", False),
-            config.get("find_reference", False),
-            config.get("find_bins"),
-            config.get("keypoint", False),
-            config.get("privileged", ()),
-            config.get("goal_width"),
-            config.get("find_final", False),
-            config.get("mask_effector", False),
-            config.get("untold_effector", False),
-            config.get("state_head"),
-            config.get("state_head_only", False),
-        )
+        config = read_config(directory, cls.kind)
+        with described_by(directory):
+            vit_path = find_referenced(directory, config["vit"], DEFAULT_VIT, "vision model")
+            vit = ViT.from_pretrained(vit_path)
+            gats_config = dict(config["gats"])
+            modalities = [Modality(**m) for m in gats_config.pop("modalities")]
+            language = config.get("language", "lm")
+            agent = cls(
+                vit.lm if language == "lm" else minilm_component(),
+                with_context(vit.vision, config["vision_context"]),
+                Transformer(**config["actor"]),
+                GATS(modalities, **gats_config),
+                config["tokens_per_step"],
+                config["bins"],
+                config["head_width"],
+                vit_path,
+                language,
+                config.get("proprioception", False),
+                config.get("find", False),
+                config.get("find_goal", False),
+                config.get("find_reference", False),
+                config.get("find_bins"),
+                config.get("keypoint", False),
+                config.get("privileged", ()),
+                config.get("goal_width"),
+                config.get("find_final", False),
+                config.get("mask_effector", False),
+                config.get("untold_effector", False),
+                config.get("state_head"),
+                config.get("state_head_only", False),
+            )
         load_weights(_Trained(agent), directory)
         return agent.eval()
 
