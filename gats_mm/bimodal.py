@@ -91,8 +91,8 @@ class Bimodal(ViT):
         decoder must equal)."""
         if not prompt or prompt[0] != BOS_ID:
             raise ValueError("the caption prompt must start with [BOS]")
-        if temperature < 0 or (top_k is not None and top_k < 1):
-            raise ValueError("temperature must be >= 0 and top_k >= 1")
+        if max_tokens < 1 or temperature < 0 or (top_k is not None and top_k < 1):
+            raise ValueError("max_tokens must be >= 1, temperature >= 0 and top_k >= 1")
         b, device = image.shape[0], image.device
         ids = torch.tensor(prompt, device=device).repeat(b, 1)
         if cache:

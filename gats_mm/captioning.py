@@ -18,6 +18,7 @@ from gats_mm.text import BOS_ID, EOS_ID, decode, encode, load_tokenizer
 from gats_mm.vq import VQTokenizer
 
 PROMPT = "An image of"
+MAX_CAPTION_TOKENS = 1024  # the most new tokens `gats-mm caption --max-tokens` asks for
 
 
 @dataclass(frozen=True)

@@ -134,7 +134,7 @@ def _parser() -> argparse.ArgumentParser:
     describe = commands.add_parser("caption", help="image to text: caption image files with the bimodal model")
     describe.add_argument("images", type=Path, nargs="+", help="PNG or JPEG files, any size and mode")
     _caption_arguments(describe)
-    describe.add_argument("--max-tokens", type=int, default=64, help="most caption tokens (default 64)")
+    describe.add_argument("--max-tokens", type=int, default=64, help="most caption tokens, at most 1024 (default 64)")
     describe.add_argument("--temperature", type=float, default=0.0, help="0 is greedy (default 0)")
     describe.add_argument("--top-k", type=int, default=None, help="sample from the k likeliest tokens only")
     describe.add_argument("--seed", type=int, default=0, help="random seed of sampling (default 0)")
@@ -394,11 +394,11 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         import numpy as np
 
-        from gats_mm.captioning import caption_images
+        from gats_mm.captioning import MAX_CAPTION_TOKENS, caption_images
         from gats_mm.images import load_image
 
-        if args.max_tokens < 1:
-            raise ValueError("--max-tokens must be >= 1")
+        if not 1 <= args.max_tokens <= MAX_CAPTION_TOKENS:
+            raise ValueError(f"--max-tokens must be between 1 and {MAX_CAPTION_TOKENS}")
         model, vq = _load(args, captions=True)
         images = np.stack([load_image(path, vq.config.image_size) for path in args.images])
         options = dict(max_tokens=args.max_tokens, temperature=args.temperature, top_k=args.top_k, seed=args.seed)

@@ -132,14 +132,17 @@ class Decoder:
         self.first_step = session.last_step + 1
         new = torch.arange(capacity, device=device)
         self.cos, self.sin = rotary(tail.tokens[:, None] + new, component.width // component.heads)
-        # Token i sees the cached keys still visible and the decoded tokens 0..i.
-        allowed = torch.cat([keys.valid, keys.valid.new_ones(b, capacity)], dim=1)[:, None, :].expand(-1, capacity, -1)
+        # Token i sees the cached keys still visible and the decoded tokens 0..i, those of a
+        # segment above reach[i] when the component has a context. Kept per key, not per (token,
+        # key) pair, so that memory grows with the capacity, not its square.
+        self.visible = torch.cat([keys.valid, keys.valid.new_ones(b, capacity)], dim=1)  # [B, S + capacity]
+        self.segment = self.reach = None
+        unmasked = keys.valid.all(1, keepdim=True).expand(-1, capacity)  # does token i see every key it has?
         if component.context is not None:
-            segment = torch.cat([keys.segment, tail.segments[:, None] + new], dim=1)
-            allowed = allowed & (segment[:, None, :] > (tail.segments[:, None] + new)[:, :, None] - component.context)
-        self.allowed = allowed[:, None]  # [B, 1, capacity, S + capacity]
-        seen = torch.arange(allowed.shape[-1], device=device) <= keys.shape[1] + new[:, None]  # key j by token i
-        self.unmasked = (allowed | ~seen).all(-1).all(0).tolist()  # does token i see every key it has?
+            self.segment = torch.cat([keys.segment, tail.segments[:, None] + new], dim=1)  # [B, S + capacity]
+            self.reach = tail.segments[:, None] + new - component.context  # [B, capacity]
+            unmasked = unmasked & (self.segment.cummin(1).values[:, keys.shape[1] :] > self.reach)
+        self.unmasked = unmasked.all(0).tolist()
         self.kv = list(session.kv[stream])
         layers = zip(model.gats.layers, session.memory, strict=True)
         self.layers = [_Layer(layer, memory, stream, capacity) for layer, memory in layers]
@@ -154,12 +157,8 @@ class Decoder:
             raise ValueError(f"a decoder step takes tokens [{self.session.batch_size}, 1], got {tuple(tokens.shape)}")
         if self.count == self.capacity:
             raise ValueError(f"this decoder is full: it takes {self.capacity} tokens")
-        i, cached = self.count, self.session.keys[self.stream].shape[1]
-        context = AttentionContext(
-            self.cos[:, :, i : i + 1],
-            self.sin[:, :, i : i + 1],
-            None if self.unmasked[i] else self.allowed[:, :, i : i + 1, : cached + i + 1],
-        )
+        i = self.count
+        context = AttentionContext(self.cos[:, :, i : i + 1], self.sin[:, :, i : i + 1], self._allowed(i))
         x, done = self.component.embed(tokens), 0
         for layer, upto in zip(self.layers, self.positions, strict=True):
             x, done = self._blocks(x, context, done, upto), upto
@@ -167,6 +166,16 @@ class Decoder:
         x = self._blocks(x, context, done, self.component.depth)
         self.count += 1
         return self.component.norm(x)
+
+    def _allowed(self, i: int) -> Tensor | None:
+        """Token i's attention mask [B, 1, 1, S + i + 1] over the keys it has; None when it sees them all."""
+        if self.unmasked[i]:
+            return None
+        n = self.session.keys[self.stream].shape[1] + i + 1
+        allowed = self.visible[:, :n]
+        if self.segment is not None:
+            allowed = allowed & (self.segment[:, :n] > self.reach[:, i : i + 1])
+        return allowed[:, None, None]
 
     def _blocks(self, x: Tensor, context: AttentionContext, start: int, stop: int) -> Tensor:
         for block in range(start, stop):

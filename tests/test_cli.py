@@ -6,6 +6,9 @@ from helpers import USER_FILES
 from test_bimodal import tiny_bimodal
 
 from gats_mm.cli import DEFAULT_VIT, _parser, main
+from gats_mm.paths import DEFAULT_LM, ROOT
+
+EXAMPLE = str(ROOT / "app" / "examples" / "blue_triangle_center.png")
 
 
 def gats_mm(*args: str) -> subprocess.CompletedProcess:
@@ -71,6 +74,9 @@ def test_caption_captions_a_file_or_names_its_problem(case, bimodal_folder, tmp_
         (["demo", "--checkpoint", "no/such/folder"], "not a checkpoint folder"),
         (["demo", "--checkpoint", str(DEFAULT_VIT)], "needs a bimodal checkpoint"),
         (["data", "corpus", "--out", "x.txt", "--n", "0"], "--n"),
+        (["caption", EXAMPLE, "--max-tokens", "100000"], "--max-tokens must be between 1 and 1024"),
+        (["caption", EXAMPLE, "--vq", str(DEFAULT_LM)], "not a vq checkpoint (kind 'transformer')"),
+        (["caption", EXAMPLE, "--checkpoint", str(DEFAULT_LM)], "not a text-image model checkpoint"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path):
