@@ -10,13 +10,15 @@ import os
 import sys
 from pathlib import Path
 
+from gats_mm import __version__
 from gats_mm.agent import commands as agent_commands
-from gats_mm.languages import LANGUAGES
-from gats_mm.paths import APP, DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_TEXT_TOKENIZER, DEFAULT_VIT, DEFAULT_VQ
+from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_TEXT_TOKENIZER, DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.presets import sized
-from gats_mm.train.optim import SCHEDULES
 
+# The parsers import neither torch, gradio nor mujoco, so `--help` is fast; these copies of
+# choice lists defined beside torch code are kept equal to them by tests.
 DEFAULT_GUIDANCE = 1.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
+SCHEDULE_CHOICES = ("cosine", "constant")  # gats_mm.train.optim.SCHEDULES
 
 
 class _Parser(argparse.ArgumentParser):
@@ -28,6 +30,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="gats-mm", description="GATS: Gather-Attend-Scatter (Zolna et al., 2024).")
+    parser.add_argument("--version", action="version", version=f"gats-mm {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     example = commands.add_parser("example", help="compose three components through GATS and print what it did")
@@ -91,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
     vit.add_argument(
         "--language",
-        choices=LANGUAGES,
+        choices=agent_commands.LANGUAGE_CHOICES,
         default="lm",
         help="who reads the caption: the LM at --lm, or MiniLM from its wheel (needs gats-mm[hf]; default lm)",
     )
@@ -143,7 +146,12 @@ def _parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="the web demo: text -> image -> caption, and caption an upload")
     _caption_arguments(demo)
     demo.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    demo.add_argument("--port", type=int, default=7860, help="port (default 7860)")
+    demo.add_argument(
+        "--port",
+        type=int,
+        default=os.environ.get("GRADIO_SERVER_PORT", "7860"),
+        help="port (default 7860, or $GRADIO_SERVER_PORT, Gradio's variable, where set)",
+    )
     demo.add_argument("--concurrency", type=int, default=1, help="requests on the model at once (default 1)")
 
     curves = commands.add_parser("plot", help="plot learning curves from training logs (JSON lines)")
@@ -202,7 +210,7 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     parser.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
     parser.add_argument(
         "--schedule",
-        choices=SCHEDULES,
+        choices=SCHEDULE_CHOICES,
         default="cosine",
         help="learning rate after warm-up (default cosine decay)",
     )
@@ -363,18 +371,17 @@ def _run(args: argparse.Namespace) -> dict | None:
         partial.replace(args.out)
         print(f"{args.grid} image{'s' if args.grid > 1 else ''} of {args.prompt!r} saved to {args.out}")
     elif args.command == "demo":
-        import importlib.util
-
-        from gats_mm.loop import Loop
-
         if not 1 <= args.port <= 65535 or args.concurrency < 1:
             raise ValueError("--port must lie in 1..65535 and --concurrency be >= 1")
-        if not APP.is_file():
-            raise ValueError(f"{APP}: the demo app is missing (it ships with a source checkout)")
-        spec = importlib.util.spec_from_file_location("gats_mm_demo_app", APP)
-        app = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(app)
-        app.serve(Loop.from_pretrained(args.checkpoint, args.vq), args.host, args.port, args.concurrency)
+        try:
+            from gats_mm.demo import serve
+        except ModuleNotFoundError as error:
+            if error.name != "gradio":
+                raise
+            raise ImportError('the demo needs Gradio: pip install "gats-mm[demo]"') from None
+        from gats_mm.loop import Loop
+
+        serve(Loop.from_pretrained(args.checkpoint, args.vq), args.host, args.port, args.concurrency)
     elif args.command == "plot":
         from gats_mm.curves import plot, read_log
 

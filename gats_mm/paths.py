@@ -1,13 +1,26 @@
-"""Where the shipped models live, named once: the repository's ``checkpoints/tiny/`` and
-``tokenizers/``. Importing this module imports nothing else, so the CLI's parsers can use it."""
+"""Where the shipped models live, named once: ``checkpoints/tiny/`` and ``tokenizers/``.
+
+In a checkout (and an editable install) they are the repository's top-level folders; a wheel
+carries the same folders inside the package (``gats_mm/checkpoints``, ``gats_mm/tokenizers``, see
+``pyproject.toml``). Importing this module imports nothing else, so the CLI's parsers can use it.
+"""
 
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_VQ = ROOT / "tokenizers" / "vq"
-DEFAULT_TEXT_TOKENIZER = ROOT / "tokenizers" / "text" / "tokenizer.json"
-DEFAULT_LM = ROOT / "checkpoints" / "tiny" / "lm"
-DEFAULT_VIT = ROOT / "checkpoints" / "tiny" / "vit"
-DEFAULT_BIMODAL = ROOT / "checkpoints" / "tiny" / "bimodal"
-DEFAULT_AGENT = ROOT / "checkpoints" / "tiny" / "agent"
-APP = ROOT / "app" / "demo.py"
+PACKAGE = Path(__file__).resolve().parent
+
+
+def _shipped(name: str) -> Path:
+    """The shipped folder ``name``: inside the installed package, else beside it in a checkout."""
+    inside = PACKAGE / name
+    return inside if inside.is_dir() else PACKAGE.parent / name
+
+
+CHECKPOINTS = _shipped("checkpoints")
+TOKENIZERS = _shipped("tokenizers")
+DEFAULT_VQ = TOKENIZERS / "vq"
+DEFAULT_TEXT_TOKENIZER = TOKENIZERS / "text" / "tokenizer.json"
+DEFAULT_LM = CHECKPOINTS / "tiny" / "lm"
+DEFAULT_VIT = CHECKPOINTS / "tiny" / "vit"
+DEFAULT_BIMODAL = CHECKPOINTS / "tiny" / "bimodal"
+DEFAULT_AGENT = CHECKPOINTS / "tiny" / "agent"

@@ -20,7 +20,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import torch
-from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
+from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, processors
 
 from gats_mm.paths import DEFAULT_TEXT_TOKENIZER
 from gats_mm.world import language
@@ -43,6 +43,10 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int = 512) -> Tokenizer:
     """A BPE tokenizer trained on ``texts``. Training stops early, below ``vocab_size``, once every
     word of the texts is a single token (merges never cross a word boundary). Deterministic: the
     same texts give the same tokenizer."""
+    # Imported here: loading the shipped tokenizer must not depend on the training half of the
+    # library, which tokenizers 1.0 no longer has.
+    from tokenizers import trainers
+
     tokenizer = Tokenizer(models.BPE(unk_token="[UNK]"))
     # Same normalisation as ``normalise``; Metaspace then splits on the single spaces.
     tokenizer.normalizer = normalizers.Sequence(

@@ -6,9 +6,10 @@ from helpers import USER_FILES
 from test_bimodal import tiny_bimodal
 
 from gats_mm.cli import DEFAULT_VIT, _parser, main
-from gats_mm.paths import DEFAULT_LM, ROOT
+from gats_mm.demo import EXAMPLE_IMAGES
+from gats_mm.paths import DEFAULT_LM
 
-EXAMPLE = str(ROOT / "app" / "examples" / "blue_triangle_center.png")
+EXAMPLE = next(path for path in EXAMPLE_IMAGES if path.endswith("blue_triangle_center.png"))
 
 
 def gats_mm(*args: str) -> subprocess.CompletedProcess:
@@ -97,3 +98,13 @@ def test_usage_errors_are_one_line_and_exit_2(args):
 def test_missing_subcommand_exits_2():
     assert gats_mm("train").returncode == 2
     assert gats_mm().returncode == 2
+
+
+def test_the_parsers_choice_lists_are_the_code_s():
+    """The CLI keeps copies of choice lists defined beside torch code, so that --help needs no torch."""
+    from gats_mm import cli
+    from gats_mm.agent import commands
+    from gats_mm.languages import LANGUAGES
+    from gats_mm.train.optim import SCHEDULES
+
+    assert cli.SCHEDULE_CHOICES == SCHEDULES and commands.LANGUAGE_CHOICES == LANGUAGES

@@ -1,7 +1,6 @@
-"""The web demo (app/demo.py, issue 6): its handlers called directly, the app served on a free
+"""The web demo (gats_mm.demo): its handlers called directly, the app served on a free
 local port and driven through gradio_client, and the page rendered in headless Chromium."""
 
-import importlib.util
 import os
 import shutil
 import socket
@@ -10,7 +9,7 @@ import sys
 import time
 import urllib.request
 
-os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")  # as app/demo.py: the tests never call out
+os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")  # as gats_mm.demo: the tests never call out
 
 import gradio as gr
 import numpy as np
@@ -19,7 +18,8 @@ from gradio_client import Client, handle_file
 from helpers import USER_FILES, saved
 from PIL import Image
 
-from gats_mm.cli import APP, DEFAULT_BIMODAL, DEFAULT_VQ
+import gats_mm.demo
+from gats_mm.cli import DEFAULT_BIMODAL, DEFAULT_VQ
 from gats_mm.evaluate.caption import read
 from gats_mm.loop import Loop, compare
 from gats_mm.text_to_image import generate_images, tile
@@ -30,10 +30,7 @@ HEADLESS = ["chromium", "--headless", "--no-sandbox", "--disable-gpu"]
 
 @pytest.fixture(scope="module")
 def app():
-    spec = importlib.util.spec_from_file_location("demo_app", APP)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return gats_mm.demo
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from gats_mm.languages import LANGUAGES
 from gats_mm.paths import DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
 
 DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Table results)
 CAMERA_CHOICES = ("top", "side")  # gats_mm.world.scene.CAMERAS
+LANGUAGE_CHOICES = ("lm", "minilm")  # gats_mm.languages.LANGUAGES
 PRIVILEGED = ("named", "goal", "reference", "family")  # gats_mm.agent.privileged.PARTS
 
 
@@ -51,7 +51,7 @@ def add_train_parser(train) -> None:
     stage.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=None, help="default: all recorded")
     stage.add_argument(
         "--language",
-        choices=LANGUAGES,
+        choices=LANGUAGE_CHOICES,
         default="lm",
         help="frozen instruction encoder: the ViT's LM, or MiniLM from its wheel (needs gats-mm[hf]; default lm)",
     )
