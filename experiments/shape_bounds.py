@@ -120,14 +120,17 @@ def main() -> None:
         steps=args.steps, batch_size=32, lr=args.lr, warmup=args.warmup, caption_drop=0.1,
         log=log, log_every=args.every, save_every=args.steps, progress=True, schedule="constant",
     )  # fmt: skip
+    if joint:  # the LM the run trained: a ViT checkpoint names its LM by path and hash
+        vit.lm.save_pretrained(args.out / "lm")
     curve = [json.loads(line) for line in log.read_text().splitlines()]
-    curve = [{k: v for k, v in row.items() if k == "step" or "gap" in k or "val" in k} for row in curve if "val_loss" in row]
-    results = evaluate_t2i(vit.eval(), vq, args.eval_n, args.eval_seed)
+    curve = [{k: v for k, v in row.items() if k == "step" or "gap" in k or "val" in k} for row in curve]
+    results = evaluate_t2i(vit.eval(), vq, args.eval_n, args.eval_seed, progress=True)
     settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
-    record = {"settings": settings, "curve": curve, "t2i": results}
+    record = {"settings": settings, "curve": [row for row in curve if "val_loss" in row], "t2i": results}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(record, indent=2) + "\n")
-    print(json.dumps({k: results[k] for k in ("one_block_color_cell", "shape_accuracy", "shape_swap_gap")}))
+    keys = ("one_block_exact", "one_block_color_cell", "shape_accuracy", "shape_swap_gap")
+    print(json.dumps({which: {k: results[which][k] for k in keys} for which in ("test", "compositional")}))
 
 
 if __name__ == "__main__":

@@ -186,8 +186,11 @@ def _parser() -> argparse.ArgumentParser:
     _generation_arguments(cycle, DEFAULT_BIMODAL)
     for sub in (vq_eval, detector, t2i, caption_eval, cycle):
         n = {t2i: 500, caption_eval: 500, cycle: 200}.get(sub, 1000)
-        sub.add_argument("--n", type=int, default=n, help=f"held-out test-split scenes (default {n})")
-        sub.add_argument("--seed", type=int, default=0, help="seed of the test split's scene stream (default 0)")
+        where = "per evaluation set, test and compositional" if sub in (t2i, caption_eval, cycle) else "held-out"
+        sub.add_argument("--n", type=int, default=n, help=f"scenes {where} (default {n})")
+        sub.add_argument(
+            "--seed", type=int, default=0, help="seed of the test split's scene stream (default 0; choose on another)"
+        )
         sub.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
     return parser
 
@@ -421,12 +424,12 @@ def _run(args: argparse.Namespace) -> dict | None:
         model, vq = _load(args, captions=True)
         if args.data is not None:
             return evaluate_imported_captions(model, vq, args.data, args.n)
-        return evaluate_caption(model, vq, args.n, args.seed)
+        return evaluate_caption(model, vq, args.n, args.seed, progress=True)
     elif args.command == "eval" and args.action == "cycle":
         from gats_mm.evaluate.caption import evaluate_cycle
 
         model, vq = _load(args)
-        return evaluate_cycle(model, vq, args.n, args.seed, args.guidance, args.steps)
+        return evaluate_cycle(model, vq, args.n, args.seed, args.guidance, args.steps, progress=True)
     elif args.command == "train" and args.action == "bimodal":
         from gats_mm.train.bimodal import train_bimodal
 
@@ -462,7 +465,7 @@ def _run(args: argparse.Namespace) -> dict | None:
         from gats_mm.evaluate.t2i import evaluate_t2i
 
         model, vq = _load(args)
-        return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.steps)
+        return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.steps, progress=True)
     elif args.command == "eval" and args.action == "vq":
         from gats_mm.evaluate.vq import evaluate_vq
         from gats_mm.vq import VQTokenizer

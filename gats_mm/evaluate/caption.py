@@ -1,17 +1,16 @@
 """Captioning evaluation (``gats-mm eval caption``) and the text -> image -> caption loop
 (``gats-mm eval cycle``).
 
-Held-out renders: scenes ``split_scene("test", seed, i, max_blocks=2)`` (one or two blocks;
-more than half hold a colour x shape combination never trained on: 308 of the first 500 at seed
-0), rendered by the simulator. A
-caption is *exact* when it parses (``world.language.parse``) to the scene's summary: the same
-blocks with the same colours, shapes and cells. Attribute F1: for colour, shape and cell, the F1
-of the multiset of values the caption states against the scene's (an unparsable caption states
-none), pooled over all images; ``attribute_f1`` is their mean. The frozen LM alone decodes the
-same prompt without any image: one caption for every scene, the chance level.
-``by_combination`` reports the exact rates again on the renders with only trained combinations
-(``trained``) and on those holding a held-out one (``heldout``), and the teacher-forced shape
-accuracy on the blocks of each kind: the held-out combinations test composition, not reading.
+Held-out renders: the scenes of each evaluation set (:func:`gats_mm.world.splits.evaluation_scenes`:
+one or two blocks; ``test``, new scenes of the training combinations, and ``compositional``,
+scenes holding a colour x shape combination no paired training data has), rendered by the
+simulator, and each set scored apart under its own key. A caption is *exact* when it parses
+(``world.language.parse``) to the scene's summary: the same blocks with the same colours, shapes
+and cells. Attribute F1: for colour, shape and cell, the F1 of the multiset of values the caption
+states against the scene's (an unparsable caption states none), pooled over all images;
+``attribute_f1`` is their mean. ``teacher_forced_shape``: at each block's shape word of a true
+caption, is the true shape the likeliest of the six? The frozen LM alone decodes the same prompt
+without any image: one caption for every scene, the chance level.
 
 With ``--data`` (a folder from ``gats-mm data import``) the images are the folder's held-out
 part and a caption is exact when it equals the imported caption after the tokenizer's
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from gats_mm.bimodal import Bimodal
 from gats_mm.captioning import caption_codes, caption_images, encode_images, lm_alone
@@ -38,7 +38,7 @@ from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.language import SHAPE_WORDS, ParseError, article, caption, parse
 from gats_mm.world.scene import render
-from gats_mm.world.splits import has_heldout, is_heldout, split_scene
+from gats_mm.world.splits import EVALUATION_SETS, evaluation_scenes
 
 ATTRIBUTES = ("color", "shape", "cell")
 
@@ -123,49 +123,42 @@ def shape_hits(model: Bimodal, codes: torch.Tensor, scenes: list[Scene], seed: i
     return hits
 
 
-def evaluate_caption(model: Bimodal, vq: VQTokenizer, n: int = 500, seed: int = 0) -> dict:
-    """Caption ``n`` held-out renders greedily and score them; see the module docstring."""
+def evaluate_caption(
+    model: Bimodal,
+    vq: VQTokenizer,
+    n: int = 500,
+    seed: int = 0,
+    sets: tuple[str, ...] = EVALUATION_SETS,
+    progress: bool = False,
+) -> dict:
+    """Caption ``n`` renders of each evaluation set in ``sets`` greedily and score them; see the
+    module docstring."""
     if n < 1:
         raise ValueError("--n must be >= 1")
-    scenes = [split_scene("test", seed, i, max_blocks=2) for i in range(n)]
-    images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
-    codes = encode_images(vq, images, next(model.parameters()).device)
-    stated = [read(c.text) for c in caption_codes(model, codes)]
     alone = lm_alone(model)
-    f1 = attribute_f1(scenes, stated)
-    hits = shape_hits(model, codes, scenes, seed)
+    results = {}
+    for which in tqdm(sets, desc="evaluation sets", unit="set", disable=not progress):
+        scenes = [scene for _, scene in evaluation_scenes(which, n, seed, max_blocks=2)]
+        images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
+        codes = encode_images(vq, images, next(model.parameters()).device)
+        stated = [read(c.text) for c in caption_codes(model, codes)]
+        f1 = attribute_f1(scenes, stated)
 
-    def subset(keep) -> float | None:
-        chosen = [(s, c) for s, c in zip(scenes, stated, strict=True) if keep(s)]
-        return exact_rate([s for s, _ in chosen], [c for _, c in chosen]) if chosen else None
+        def subset(blocks: int, scenes=scenes, stated=stated) -> float | None:
+            chosen = [(s, c) for s, c in zip(scenes, stated, strict=True) if len(s.blocks) == blocks]
+            return exact_rate([s for s, _ in chosen], [c for _, c in chosen]) if chosen else None
 
-    def shape(heldout: bool | None = None) -> float | None:  # over all blocks, or those of one kind of combination
-        chosen = [h for scene, row in zip(scenes, hits, strict=True) for b, h in zip(scene.blocks, row, strict=True)
-                  if heldout is None or is_heldout(b) == heldout]  # fmt: skip
-        return sum(chosen) / len(chosen) if chosen else None
-
-    def part(heldout: bool) -> dict:
-        return {
-            "one_block_exact": subset(lambda s: len(s.blocks) == 1 and has_heldout(s) == heldout),
-            "two_block_exact": subset(lambda s: len(s.blocks) == 2 and has_heldout(s) == heldout),
-            "teacher_forced_shape": shape(heldout),
-            "n": sum(has_heldout(s) == heldout for s in scenes),
+        results[which] = {
+            "one_block_exact": subset(1),
+            "two_block_exact": subset(2),
+            "attribute_f1": sum(f1.values()) / len(f1),
+            "per_attribute_f1": f1,
+            "teacher_forced_shape": teacher_forced_shape(model, codes, scenes, seed),
+            "lm_alone_exact": exact_rate(scenes, [read(alone)] * n),
+            "parsed": sum(s is not None for s in stated) / n,
+            "n": n,
         }
-
-    return {
-        "one_block_exact": subset(lambda s: len(s.blocks) == 1),
-        "two_block_exact": subset(lambda s: len(s.blocks) == 2),
-        "attribute_f1": sum(f1.values()) / len(f1),
-        "per_attribute_f1": f1,
-        "teacher_forced_shape": shape(),
-        "heldout_combo_exact": subset(has_heldout),
-        "by_combination": {"trained": part(False), "heldout": part(True)},
-        "lm_alone_exact": exact_rate(scenes, [read(alone)] * n),
-        "lm_alone_caption": alone,
-        "parsed": sum(s is not None for s in stated) / n,
-        "n": n,
-        "seed": seed,
-    }
+    return results | {"lm_alone_caption": alone, "seed": seed}
 
 
 def evaluate_imported_captions(model: Bimodal, vq: VQTokenizer, data: str | Path, n: int = 500) -> dict:
@@ -197,21 +190,26 @@ def evaluate_cycle(
     seed: int = 0,
     guidance: float = DEFAULT_GUIDANCE,
     iterations: int = 8,
+    sets: tuple[str, ...] = EVALUATION_SETS,
+    progress: bool = False,
 ) -> dict:
-    """Text -> image -> caption: generate from each held-out prompt, caption the image, and count
-    captions that parse back to the prompt's scene (``cycle_exact``)."""
+    """Text -> image -> caption: generate from each prompt of each evaluation set in ``sets``
+    (``n`` each), caption the image, and count captions that parse back to the prompt's scene."""
     if n < 1:
         raise ValueError("--n must be >= 1")
-    cases = prompts(n, seed)
-    images = generate_images(model, vq, [text for _, text in cases], iterations, guidance, seed)
-    stated = [read(c.text) for c in caption_images(model, vq, images)]
-    scenes = [scene for scene, _ in cases]
-    one = [k for k, scene in enumerate(scenes) if len(scene.blocks) == 1]
-    return {
-        "cycle_exact": exact_rate(scenes, stated),
-        "one_block_cycle_exact": exact_rate([scenes[k] for k in one], [stated[k] for k in one]),
-        "guidance": guidance,
-        "steps": iterations,
-        "n": n,
-        "seed": seed,
-    }
+    results = {}
+    for which in tqdm(sets, desc="evaluation sets", unit="set", disable=not progress):
+        cases = prompts(n, seed, which)
+        images = generate_images(model, vq, [text for _, text in cases], iterations, guidance, seed)
+        stated = [read(c.text) for c in caption_images(model, vq, images)]
+        scenes = [scene for scene, _ in cases]
+        by_size = {k: [i for i, scene in enumerate(scenes) if len(scene.blocks) == k] for k in (1, 2)}
+        results[which] = {
+            "cycle_exact": exact_rate(scenes, stated),
+            **{
+                f"{name}_block_cycle_exact": exact_rate([scenes[i] for i in chosen], [stated[i] for i in chosen])
+                for name, chosen in (("one", by_size[1]), ("two", by_size[2]))
+            },
+            "n": n,
+        }
+    return results | {"guidance": guidance, "steps": iterations, "seed": seed}

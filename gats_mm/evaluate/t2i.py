@@ -1,27 +1,28 @@
 """Text-to-image evaluation (``gats-mm eval t2i``): generate from held-out prompts, read each image
 back with the scene detector, and compare it with the prompt's scene.
 
-Prompts: scenes ``split_scene("test", seed, i, max_blocks=2)`` (one or two blocks; about half
-hold a colour x shape combination that no training image or text has), captioned by the grammar
-with a random template. An image *matches colour and cell* when the detector finds exactly the
-prompt's blocks as (colour, cell) pairs, no more, no fewer. Shape accuracy is per prompted block:
-a found block of the same colour in the same cell with the same shape. The unconditional row
-generates from the same prompts with the caption dropped from GATS: the chance level.
-Two diagnostics: ``no_block_found`` (images in which the detector sees no block at all) and
-``color_found`` (images holding a block of a colour the prompt names, wherever it is).
+Prompts: the scenes of an evaluation set (:func:`gats_mm.world.splits.evaluation_scenes`: one or
+two blocks; ``test``, new scenes of the training combinations, and ``compositional``, scenes
+holding a colour x shape combination no paired training data has), captioned by the grammar with
+a random template. Each set is scored apart, under its own key. An image is *exact* when the
+detector finds exactly the prompt's blocks as (colour, shape, cell) triples, nothing extra; it
+*matches colour and cell* when it does so for (colour, cell) pairs. Shape accuracy is per
+prompted block: a found block of the same colour in the same cell with the same shape. The
+unconditional rows generate from the same prompts with the caption dropped from GATS: the chance
+level. Two diagnostics: ``no_block_found`` (images in which the detector sees no block at all)
+and ``color_found`` (images holding a block of a colour the prompt names, wherever it is).
 
 ``placement`` looks one step earlier, at the first MaskGIT iteration: for one-block prompts of
 every cell, how much of the fully masked image's predicted non-table probability lies in the
 prompt's row, column and cell of the 3 x 3 grid (a model that ignores the caption's place puts
 about a third in each row and column).
 
-``sensitivity`` asks which words of the caption the prediction reads at all: on held-out
-one-block scenes, the fully masked image's cross-entropy at the codes of the block's patches
-(patches holding any block pixel of the render), with the true caption, with the block's colour
-(or shape) changed in the caption alone (the same template and synonyms), and with the caption
-dropped. ``colour_swap_gap`` and ``shape_swap_gap`` are the rises in nats per block code when the
-word lies; zero means the word is ignored, and a model that reads the colour pays for a wrong
-one.
+``sensitivity`` asks which words of the caption the prediction reads at all: on one-block scenes
+of the set, the fully masked image's cross-entropy at the codes of the block's patches (patches
+holding any block pixel of the render), with the true caption, with the block's colour (or shape)
+changed in the caption alone (the same template and synonyms), and with the caption dropped.
+``colour_swap_gap`` and ``shape_swap_gap`` are the rises in nats per block code when the word
+lies; zero means the word is ignored, and a model that reads the colour pays for a wrong one.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm import tqdm
 
 from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images
 from gats_mm.vit import MASK_CODE, ViT
@@ -41,13 +43,15 @@ from gats_mm.world.description import CELLS, COLORS, SHAPES, Scene
 from gats_mm.world.detector import detect
 from gats_mm.world.language import caption
 from gats_mm.world.scene import TABLE_RGB, render
-from gats_mm.world.splits import has_heldout, split_scene
+from gats_mm.world.splits import EVALUATION_SETS, evaluation_scenes
 
 
-def prompts(n: int, seed: int = 0) -> list[tuple[Scene, str]]:
-    """The first ``n`` held-out (scene, caption) prompts of one or two blocks."""
-    scenes = [split_scene("test", seed, i, max_blocks=2) for i in range(n)]
-    return [(scene, caption(scene, np.random.default_rng([seed, 3, i]))) for i, scene in enumerate(scenes)]
+def prompts(n: int, seed: int = 0, which: str = "test") -> list[tuple[Scene, str]]:
+    """The first ``n`` (scene, caption) prompts of evaluation set ``which``, one or two blocks."""
+    return [
+        (scene, caption(scene, np.random.default_rng([seed, 3, i])))
+        for i, scene in evaluation_scenes(which, n, seed, max_blocks=2)
+    ]
 
 
 def color_cell_match(truth: Scene, found: Scene) -> bool:
@@ -70,20 +74,20 @@ def shape_hits(truth: Scene, found: Scene) -> int:
 def score(pairs: list[tuple[Scene, Scene]]) -> dict:
     """Figures over (prompt scene, detected scene) pairs."""
 
-    def rate(selected: list[tuple[Scene, Scene]]) -> float | None:
-        return sum(color_cell_match(t, f) for t, f in selected) / len(selected) if selected else None
+    def rate(match, blocks: int) -> float | None:
+        selected = [(t, f) for t, f in pairs if len(t.blocks) == blocks]
+        return sum(match(t, f) for t, f in selected) / len(selected) if selected else None
 
-    def shapes(selected: list[tuple[Scene, Scene]]) -> float | None:
-        blocks = sum(len(t.blocks) for t, _ in selected)
-        return sum(shape_hits(t, f) for t, f in selected) / blocks if blocks else None
+    def exact(truth: Scene, found: Scene) -> bool:
+        return truth.summary() == found.summary()
 
-    heldout = [(t, f) for t, f in pairs if has_heldout(t)]
+    blocks = sum(len(t.blocks) for t, _ in pairs)
     return {
-        "one_block_color_cell": rate([p for p in pairs if len(p[0].blocks) == 1]),
-        "two_block_color_cell": rate([p for p in pairs if len(p[0].blocks) == 2]),
-        "shape_accuracy": shapes(pairs),
-        "heldout_combo_color_cell": rate(heldout),
-        "heldout_combo_shape_accuracy": shapes(heldout),
+        "one_block_exact": rate(exact, 1),
+        "two_block_exact": rate(exact, 2),
+        "one_block_color_cell": rate(color_cell_match, 1),
+        "two_block_color_cell": rate(color_cell_match, 2),
+        "shape_accuracy": sum(shape_hits(t, f) for t, f in pairs) / blocks if blocks else None,
     }
 
 
@@ -120,14 +124,14 @@ def placement(model: ViT, colors: tuple[str, ...] = ("red", "blue", "green")) ->
     }
 
 
-def sensitivity(model: ViT, vq: VQTokenizer, n: int = 100, seed: int = 0) -> dict[str, float]:
+def sensitivity(model: ViT, vq: VQTokenizer, n: int = 100, seed: int = 0, which: str = "test") -> dict[str, float]:
     """:func:`word_sensitivity` of a ViT."""
 
     def predict(texts: list[str], drop: bool, codes: Tensor) -> Tensor:
         text, mask = (t.to(codes.device) for t in encode_prompts(model, texts))
         return model(text, mask, codes, torch.full((len(texts),), drop, device=codes.device))
 
-    return word_sensitivity(predict, vq, n, seed, next(model.parameters()).device)
+    return word_sensitivity(predict, vq, n, seed, next(model.parameters()).device, which)
 
 
 @torch.no_grad()
@@ -137,12 +141,14 @@ def word_sensitivity(
     n: int = 100,
     seed: int = 0,
     device: torch.device | str = "cpu",
+    which: str = "test",
 ) -> dict[str, float]:
     """Which caption words a text-to-image model's fully masked prediction reads (see the module
     docstring): mean cross-entropy per block code with the true caption (``block_code_nll``), the
-    rises when the colour or the shape word is changed, and when the caption is dropped.
+    rises when the colour or the shape word is changed, and when the caption is dropped; the
+    scenes are the first ``n`` one-block scenes of evaluation set ``which``.
     ``predict(captions, dropped, codes [n, N])`` returns image logits [n, N, codebook]."""
-    scenes = [split_scene("test", seed, i, max_blocks=1) for i in range(n)]
+    scenes = [scene for _, scene in evaluation_scenes(which, n, seed, max_blocks=1)]
     images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
     codes = vq.encode(torch.from_numpy(images).to(device)).flatten(1)
     side = int(codes.shape[1] ** 0.5)
@@ -178,37 +184,36 @@ def word_sensitivity(
 
 
 def evaluate_t2i(
-    model: ViT, vq: VQTokenizer, n: int = 500, seed: int = 0, guidance: float = DEFAULT_GUIDANCE, iterations: int = 8
+    model: ViT,
+    vq: VQTokenizer,
+    n: int = 500,
+    seed: int = 0,
+    guidance: float = DEFAULT_GUIDANCE,
+    iterations: int = 8,
+    sets: tuple[str, ...] = EVALUATION_SETS,
+    progress: bool = False,
 ) -> dict:
-    """Generate one image per held-out prompt (and once more with the caption dropped) and score
-    them; see the module docstring. Keys as ``gats-mm eval t2i`` writes them."""
+    """Generate one image per prompt of each evaluation set in ``sets`` (``n`` each; and once more
+    with the caption dropped) and score them; see the module docstring. Keys as ``gats-mm eval
+    t2i`` writes them: one entry per set, then the set-free ``placement`` figures and the settings."""
     if n < 1:
         raise ValueError("--n must be >= 1")
-    cases = prompts(n, seed)
-    texts = [text for _, text in cases]
-    conditional = generate_images(model, vq, texts, iterations, guidance, seed)
-    unconditional = generate_images(model, vq, texts, iterations, 0.0, seed, unconditional=True)
-    found = [detect(image) for image in conditional]
-    results = score([(scene, f) for (scene, _), f in zip(cases, found, strict=True)])
-    chance = score([(scene, detect(image)) for (scene, _), image in zip(cases, unconditional, strict=True)])
-    results["unconditional_color_cell"] = chance["one_block_color_cell"]
-    results["unconditional_two_block_color_cell"] = chance["two_block_color_cell"]
-    results["no_block_found"] = sum(not f.blocks for f in found) / n
-    results["color_found"] = (
-        sum(
-            any(b.color in {t.color for t in scene.blocks} for b in f.blocks)
-            for (scene, _), f in zip(cases, found, strict=True)
-        )
-        / n
-    )
-    results |= placement(model)
-    results |= sensitivity(model, vq, min(n, 100), seed)
-    results |= {
-        "guidance": guidance,
-        "steps": iterations,
-        "n": n,
-        "one_block_prompts": sum(len(s.blocks) == 1 for s, _ in cases),
-        "heldout_combo_prompts": sum(has_heldout(s) for s, _ in cases),
-        "seed": seed,
-    }
-    return results
+    results = {}
+    for which in tqdm(sets, desc="evaluation sets", unit="set", disable=not progress):
+        cases = prompts(n, seed, which)
+        texts = [text for _, text in cases]
+        conditional = generate_images(model, vq, texts, iterations, guidance, seed)
+        unconditional = generate_images(model, vq, texts, iterations, 0.0, seed, unconditional=True)
+        found = [detect(image) for image in conditional]
+        figures = score([(scene, f) for (scene, _), f in zip(cases, found, strict=True)])
+        chance = score([(scene, detect(image)) for (scene, _), image in zip(cases, unconditional, strict=True)])
+        figures["unconditional_exact"] = chance["one_block_exact"]
+        figures["unconditional_color_cell"] = chance["one_block_color_cell"]
+        figures["no_block_found"] = sum(not f.blocks for f in found) / n
+        pairs = zip([scene for scene, _ in cases], found, strict=True)
+        named = [{b.color for b in truth.blocks} & {b.color for b in seen.blocks} for truth, seen in pairs]
+        figures["color_found"] = sum(map(bool, named)) / n
+        figures |= sensitivity(model, vq, min(n, 100), seed, which)
+        figures |= {"n": n, "one_block_prompts": sum(len(s.blocks) == 1 for s, _ in cases)}
+        results[which] = figures
+    return results | placement(model) | {"guidance": guidance, "steps": iterations, "seed": seed}

@@ -9,6 +9,12 @@ never a training image whatever seeds a user picks.
 - ``train``: training combinations only.
 - ``val``: training combinations only, other random streams (validation losses, early stopping).
 - ``test``: every combination; scenes drawn so that about half of them hold a held-out combination.
+
+The evaluations of drawing and captioning (``gats-mm eval t2i|caption|cycle``) score two sets
+apart, both taken from the ``test`` stream (:func:`evaluation_scenes`): ``test``, its scenes of
+training combinations only (new scenes of what training saw), and ``compositional``, its scenes
+that hold a held-out combination. A scene either holds one or not, so the two never share a
+scene, and neither shares a stream with ``train`` or ``val``.
 """
 
 from __future__ import annotations
@@ -63,3 +69,24 @@ def is_heldout(block: Block) -> bool:
 
 def has_heldout(scene: Scene) -> bool:
     return any(is_heldout(b) for b in scene.blocks)
+
+
+EVALUATION_SETS = ("test", "compositional")
+
+
+def evaluation_scenes(which: str, n: int, seed: int = 0, max_blocks: int = 2) -> list[tuple[int, Scene]]:
+    """The first ``n`` scenes of an evaluation set (see the module docstring), each with its index
+    in the test split's stream: ``split_scene("test", seed, index, max_blocks)`` for the indices
+    whose scene holds no held-out combination (``which="test"``) or holds one
+    (``"compositional"``), in order."""
+    if which not in EVALUATION_SETS:
+        raise ValueError(f"unknown evaluation set {which!r}; known: {', '.join(EVALUATION_SETS)}")
+    if n < 1:
+        raise ValueError("--n must be >= 1")
+    wanted, found, index = which == "compositional", [], 0
+    while len(found) < n:
+        scene = split_scene("test", seed, index, max_blocks)
+        if has_heldout(scene) == wanted:
+            found.append((index, scene))
+        index += 1
+    return found
