@@ -19,6 +19,7 @@ from gats_mm.presets import sized
 # choice lists defined beside torch code are kept equal to them by tests.
 DEFAULT_GUIDANCE = 1.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 SCHEDULE_CHOICES = ("cosine", "constant")  # gats_mm.train.optim.SCHEDULES
+DEFAULT_TRAITS = 0.5  # gats_mm.train.lm.DEFAULT_TRAITS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,8 +61,11 @@ def _parser() -> argparse.ArgumentParser:
     corpus = data.add_parser("corpus", help="write the language model's text corpus (grammar only, no images)")
     corpus.add_argument("--out", type=Path, required=True, help="text file, one caption or instruction per line")
     corpus.add_argument("--n", type=int, default=50_000, help="number of texts (default 50000)")
-    corpus.add_argument("--seed", type=int, default=0, help="seed of the training split's scenes (default 0)")
+    corpus.add_argument("--seed", type=int, default=0, help="seed of the text split's scenes (default 0)")
     corpus.add_argument("--max-blocks", type=int, default=4, help="blocks per scene, 1 to this (default 4)")
+    corpus.add_argument(
+        "--traits", type=float, default=DEFAULT_TRAITS, help=f"as `train lm --traits` (default {DEFAULT_TRAITS})"
+    )
 
     train = commands.add_parser("train", help="train a stage")
     train = train.add_subparsers(dest="action", metavar="STAGE", required=True)
@@ -75,6 +79,12 @@ def _parser() -> argparse.ArgumentParser:
     lm.add_argument("--seed", type=int, default=0, help="random seed of the corpus and training (default 0)")
     lm.add_argument("--texts", type=int, default=50_000, help="training texts (default 50000)")
     lm.add_argument("--data", type=Path, default=None, help="train on an import's captions (`gats-mm data import`)")
+    lm.add_argument(
+        "--traits",
+        type=float,
+        default=DEFAULT_TRAITS,
+        help=f"share of the corpus's captions that say each block's shape trait (default {DEFAULT_TRAITS})",
+    )
     lm.add_argument("--log", type=Path, default=Path("runs/lm/log.jsonl"), help="JSON-lines log (default %(default)s)")
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
     _run_arguments(lm)
@@ -175,6 +185,10 @@ def _parser() -> argparse.ArgumentParser:
     vq_eval = evaluate.add_parser("vq", help="VQ reconstructions: PSNR, codebook use, detector agreement")
     vq_eval.add_argument("--checkpoint", type=Path, default=DEFAULT_VQ, help=f"tokenizer folder (default {DEFAULT_VQ})")
     detector = evaluate.add_parser("detector", help="the scene detector on ground-truth renders")
+    lm_eval = evaluate.add_parser(
+        "lm", help="the language model: held-out perplexity, and how its states carry a caption's shape and colour"
+    )
+    lm_eval.add_argument("--checkpoint", type=Path, default=DEFAULT_LM, help=f"LM folder (default {DEFAULT_LM})")
     t2i = evaluate.add_parser("t2i", help="text to image: held-out prompts, images read back by the scene detector")
     _generation_arguments(t2i)
     caption_eval = evaluate.add_parser("caption", help="captions of held-out renders, parsed and compared")
@@ -184,8 +198,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     cycle = evaluate.add_parser("cycle", help="text -> image -> caption: does the caption give back the prompt?")
     _generation_arguments(cycle, DEFAULT_BIMODAL)
-    for sub in (vq_eval, detector, t2i, caption_eval, cycle):
-        n = {t2i: 500, caption_eval: 500, cycle: 200}.get(sub, 1000)
+    for sub in (vq_eval, detector, lm_eval, t2i, caption_eval, cycle):
+        n = {t2i: 500, caption_eval: 500, cycle: 200, lm_eval: 2000}.get(sub, 1000)
         where = "per evaluation set, test and compositional" if sub in (t2i, caption_eval, cycle) else "held-out"
         sub.add_argument("--n", type=int, default=n, help=f"scenes {where} (default {n})")
         sub.add_argument(
@@ -280,7 +294,9 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         if args.n < 1:
             raise ValueError("--n must be >= 1")
-        texts = corpus(args.n, args.seed, args.max_blocks)
+        if not 0 <= args.traits <= 1:
+            raise ValueError("--traits must lie in [0, 1]")
+        texts = corpus(args.n, args.seed, args.max_blocks, split="text", traits=args.traits)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("\n".join(texts) + "\n")
         print(f"{len(texts)} texts written to {args.out}")
@@ -314,7 +330,15 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         sizes = sized(args.preset, "lm")
         return train_lm(
-            args.out, args.steps, args.seed, args.texts, log=args.log, resume=args.resume, data=args.data, **sizes
+            args.out,
+            args.steps,
+            args.seed,
+            args.texts,
+            log=args.log,
+            resume=args.resume,
+            data=args.data,
+            traits=args.traits,
+            **sizes,
         )[1]
     elif args.command == "train" and args.action == "vit":
         from gats_mm.train.vit import train_vit
@@ -466,6 +490,11 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         model, vq = _load(args)
         return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.steps, progress=True)
+    elif args.command == "eval" and args.action == "lm":
+        from gats_mm.evaluate.lm import evaluate_lm
+        from gats_mm.transformer import Transformer
+
+        return evaluate_lm(Transformer.from_pretrained(args.checkpoint), args.n, args.seed)
     elif args.command == "eval" and args.action == "vq":
         from gats_mm.evaluate.vq import evaluate_vq
         from gats_mm.vq import VQTokenizer

@@ -27,7 +27,7 @@ from gats_mm.vit import CODEBOOK, MASK_CODE, ViT
 from gats_mm.vq import VQTokenizer
 from gats_mm.world.dataset import build
 from gats_mm.world.description import Block, Scene
-from gats_mm.world.splits import has_heldout, split_scene
+from gats_mm.world.splits import split_scene
 
 CAPTIONS = ["An image of a red cube in the center.", "An image of a blue moon at the top left and a green star."]
 
@@ -225,13 +225,12 @@ def test_caption_and_cycle_evaluations_report_their_keys(vq):
 
     model = tiny_bimodal()
     result = evaluate_caption(model, vq, n=4)
-    keys = {"one_block_exact", "two_block_exact", "attribute_f1", "lm_alone_exact", "heldout_combo_exact", "n"}
-    assert keys <= set(result) and result["n"] == 4
-    assert 0.0 <= result["attribute_f1"] <= 1.0 and result["lm_alone_caption"].startswith("An image of")
-    assert 0.0 <= result["teacher_forced_shape"] <= 1.0
-    trained, heldout = result["by_combination"]["trained"], result["by_combination"]["heldout"]
-    assert trained["n"] + heldout["n"] == 4 and heldout["n"] == sum(
-        has_heldout(split_scene("test", 0, i, max_blocks=2)) for i in range(4)
-    )
+    assert result["lm_alone_caption"].startswith("An image of")
+    for which in ("test", "compositional"):
+        figures = result[which]
+        assert {"one_block_exact", "two_block_exact", "attribute_f1", "lm_alone_exact", "parsed"} <= set(figures)
+        assert figures["n"] == 4 and 0.0 <= figures["attribute_f1"] <= 1.0
+        assert 0.0 <= figures["teacher_forced_shape"] <= 1.0
     cycle = evaluate_cycle(model, vq, n=2, iterations=2)
-    assert 0.0 <= cycle["cycle_exact"] <= 1.0 and cycle["n"] == 2
+    for which in ("test", "compositional"):
+        assert 0.0 <= cycle[which]["cycle_exact"] <= 1.0 and cycle[which]["n"] == 2

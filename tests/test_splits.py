@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 
 from gats_mm.world.description import BLOCK_RADIUS, CELL_MARGIN, MAX_BLOCKS, cell_of, sample_scene
-from gats_mm.world.splits import ALL_COMBOS, HELDOUT_COMBOS, TRAIN_COMBOS, has_heldout, split_scene
+from gats_mm.world.splits import (
+    ALL_COMBOS,
+    HELDOUT_COMBOS,
+    TRAIN_COMBOS,
+    evaluation_scenes,
+    has_heldout,
+    split_scene,
+)
 
 
 @pytest.mark.parametrize("split", ["train", "val"])
@@ -48,3 +55,19 @@ def test_cells_and_errors():
         sample_scene(np.random.default_rng(0), 9, ALL_COMBOS)
     with pytest.raises(ValueError, match="unknown split"):
         split_scene("holdout", 0, 0)
+
+
+def test_evaluation_sets_are_disjoint_from_training_and_from_each_other():
+    """test: new scenes of training combinations; compositional: a held-out combination in every
+    scene. Both come from the test split's own stream, so no training or validation scene is one."""
+    test, compositional = evaluation_scenes("test", 300, 0), evaluation_scenes("compositional", 300, 0)
+    assert not any(has_heldout(scene) for _, scene in test)
+    assert all(has_heldout(scene) for _, scene in compositional)
+    assert not {i for i, _ in test} & {i for i, _ in compositional}  # indices of one stream
+    assert [s for _, s in test] == [split_scene("test", 0, i, 2) for i, _ in test]
+    training = [split_scene(split, 0, i, 2) for split in ("train", "val") for i in range(2000)]
+    positions = {(b.x, b.y) for scene in training for b in scene.blocks}
+    assert not positions & {(b.x, b.y) for _, s in test for b in s.blocks}  # other streams, other scenes
+    assert {len(s.blocks) for _, s in test} == {len(s.blocks) for _, s in compositional} == {1, 2}
+    with pytest.raises(ValueError, match="unknown evaluation set"):
+        evaluation_scenes("train", 1, 0)

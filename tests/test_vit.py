@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -229,11 +230,14 @@ def test_scoring_reads_colour_cell_and_shape():
 
 def test_ground_truth_renders_score_perfectly():
     """The metric can reach 1.0: the detector reads rendered prompt scenes back exactly."""
-    cases = prompts(40, seed=0)
-    assert {len(s.blocks) for s, _ in cases} == {1, 2}
-    figures = score([(scene, detect(render(scene, 64))) for scene, _ in cases])
-    assert figures["one_block_color_cell"] == figures["two_block_color_cell"] == 1.0
-    assert figures["shape_accuracy"] == 1.0 and figures["heldout_combo_color_cell"] == 1.0
+    for which in ("test", "compositional"):
+        cases = prompts(40, seed=0, which=which)
+        assert {len(s.blocks) for s, _ in cases} == {1, 2}
+        figures = score([(scene, detect(render(scene, 64))) for scene, _ in cases])
+        assert figures["one_block_exact"] == figures["two_block_exact"] == figures["shape_accuracy"] == 1.0
+        assert figures["one_block_color_cell"] == figures["two_block_color_cell"] == 1.0
+    wrong = Scene(tuple(replace(b, shape="star" if b.shape != "star" else "moon") for b in cases[0][0].blocks))
+    assert score([(cases[0][0], wrong)])["shape_accuracy"] == 0.0
 
 
 def test_placement_of_a_caption_blind_model_is_chance():
@@ -296,16 +300,7 @@ def test_cli_eval_t2i_writes_every_key(tmp_path, capsys):
         == 0
     )
     result = json.loads(out.read_text())
-    for key in (
-        "one_block_color_cell",
-        "two_block_color_cell",
-        "shape_accuracy",
-        "heldout_combo_color_cell",
-        "unconditional_color_cell",
-        "placement_cell",
-        "guidance",
-        "steps",
-        "n",
-    ):
-        assert key in result
-    assert result["n"] == 6 and result["steps"] == 2
+    for which in ("test", "compositional"):
+        keys = ("one_block_exact", "two_block_exact", "one_block_color_cell", "shape_accuracy", "shape_swap_gap")
+        assert set(keys) | {"unconditional_exact", "n"} <= set(result[which]) and result[which]["n"] == 6
+    assert {"placement_cell", "guidance", "steps", "seed"} <= set(result) and result["steps"] == 2

@@ -1,11 +1,15 @@
 """Recipe: pretrain the language model on the world's text alone (``gats-mm train lm``).
 
 The paper's language models are pretrained on text and then frozen (sections 3.2, 5.2); ours is
-a causal :class:`Transformer` trained with next-token loss on the grammar's corpus (captions and
-instructions of training-split scenes, never an image). Held-out perplexity is measured on texts
-of the ``val`` split (other scenes and wordings) and of the ``test`` split (which also names the
-held-out colour x shape combinations). With ``data`` (a folder from ``gats-mm data import``) the
-corpus is its training captions instead, and perplexity is measured on its held-out captions.
+a causal :class:`Transformer` trained with next-token loss on the grammar's corpus: captions and
+instructions of the ``text`` split's scenes, which hold every colour x shape combination (no
+image is ever made of them), with each block's shape trait said in a share ``traits`` of the
+captions (:func:`gats_mm.world.language.corpus`). Held-out perplexity is measured on plain
+grammar texts of the ``val`` split (other scenes and wordings) and of the ``test`` split (which
+also names the held-out colour x shape combinations); :func:`gats_mm.evaluate.lm.attribute_probes`
+says how the trained states carry a caption's shape and colour. With ``data`` (a folder from
+``gats-mm data import``) the corpus is its training captions instead, and perplexity is measured
+on its held-out captions.
 One JSON line per step goes to ``log`` (the validation perplexity every ``log_every`` steps).
 Under torchrun each rank trains on its rows of the global batch (:mod:`gats_mm.train.distributed`).
 """
@@ -27,6 +31,8 @@ from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
 from gats_mm.transformer import Transformer
 from gats_mm.world.language import corpus
+
+DEFAULT_TRAITS = 0.5  # the share of the corpus's captions that say their blocks' shape traits
 
 
 @torch.no_grad()
@@ -61,6 +67,7 @@ def train_lm(
     resume: bool = False,
     progress: bool = True,
     data: str | Path | None = None,
+    traits: float = DEFAULT_TRAITS,
 ) -> tuple[Transformer, dict]:
     """Train, save the model in ``out`` and return it with its held-out figures; ``resume``
     continues the run logged at ``log`` from its last saved state (:class:`Run`)."""
@@ -71,7 +78,10 @@ def train_lm(
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     if data is None:
-        train_texts, held = corpus(texts, seed), {s: corpus(held_out, seed, split=s) for s in ("val", "test")}
+        if not 0 <= traits <= 1:
+            raise ValueError(f"--traits must lie in [0, 1], got {traits}")
+        train_texts = corpus(texts, seed, split="text", traits=traits)
+        held = {s: corpus(held_out, seed, split=s) for s in ("val", "test")}
     elif not is_import(data):  # a world build is one split: its "held-out" texts would be its own
         raise ValueError(f"{data}: --data takes a folder from `gats-mm data import`; the world's text is its grammar")
     else:
@@ -104,5 +114,9 @@ def train_lm(
         run.end_of(step)
     model.eval()
     results = {f"{s}_perplexity": perplexity(model, *t) for s, t in held.items()}
+    if data is None:  # the probes ask about the world's captions
+        from gats_mm.evaluate.lm import attribute_probes
+
+        results["probes"] = attribute_probes(model, seed=seed)
     results |= {"steps": steps, "seed": seed, "texts": len(train_texts), "held_out_texts": len(val[0])}
     return model, results

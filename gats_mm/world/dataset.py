@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from gats_mm.world.description import MAX_BLOCKS, Scene
-from gats_mm.world.splits import split_scene
+from gats_mm.world.splits import IMAGE_SPLITS, split_scene
 
 MANIFEST = "dataset.json"
 
@@ -50,7 +50,9 @@ def build(
         "max_blocks": max_blocks,
         "shard_size": shard_size,
     }
-    split_scene(split, seed, 0, max_blocks)  # validates split, seed and max_blocks before any work
+    if split not in IMAGE_SPLITS:
+        raise ValueError(f"images are rendered of the splits {', '.join(IMAGE_SPLITS)}, not {split!r}")
+    split_scene(split, seed, 0, max_blocks)  # validates seed and max_blocks before any work
     out.mkdir(parents=True, exist_ok=True)
     manifest = out / MANIFEST
     if manifest.exists():

@@ -62,6 +62,18 @@ RELATION_WORDS = {
     "below": ("below",),
 }
 
+# What each shape is like, said right after its word in some of the language model's texts (never
+# in a caption a model is trained on or scored by): the words after a shape word then depend on
+# the shape, so the LM's states at it and after it must keep the shape (docs/text_to_image.md).
+SHAPE_TRAITS = {
+    "cube": "with flat faces",
+    "star": "with sharp points",
+    "moon": "with curved horns",
+    "pentagon": "with five sides",
+    "triangle": "with three sides",
+    "circle": "with round edges",
+}
+
 # ---- captions ----------------------------------------------------------------------------------
 # A template is a structure (how blocks are listed) times a region style (how a cell is said).
 STRUCTURES = ("list", "count", "relation")
@@ -106,7 +118,7 @@ def _reading_order(block: Block) -> tuple:
     return (row, column, -block.y, block.x)
 
 
-def caption(scene: Scene, rng: np.random.Generator, template: str | None = None) -> str:
+def caption(scene: Scene, rng: np.random.Generator, template: str | None = None, traits: float = 0.0) -> str:
     """A caption of ``scene``, e.g. "An image of a red star in the top left corner and a blue moon
     at the center." Blocks come in reading order (top row first, left to right); ``template``
     (one of ``TEMPLATES``) is drawn from ``rng`` when not given, and so are the synonyms.
@@ -117,6 +129,11 @@ def caption(scene: Scene, rng: np.random.Generator, template: str | None = None)
       corner, left of a blue moon in the top right corner, ..." (``relation(first, second)``)
 
     Region styles: ``in`` "in the top left corner", ``at`` "at the top left", ``comma`` ", top left".
+
+    ``traits``: the probability that a block's shape word is followed by its ``SHAPE_TRAITS``
+    phrase ("a red star with sharp points in the top left corner"), for the language model's
+    corpus only: such a text is no caption, and ``parse`` refuses it. At 0 (the default) no
+    extra random number is drawn, so every caption is what it was.
     """
     if not 1 <= len(scene.blocks) <= MAX_BLOCKS:
         raise ValueError(f"a caption describes 1 to {MAX_BLOCKS} blocks, got {len(scene.blocks)}")
@@ -127,7 +144,9 @@ def caption(scene: Scene, rng: np.random.Generator, template: str | None = None)
     blocks = sorted(scene.blocks, key=_reading_order)
 
     def located(b: Block) -> str:
-        return f"{article(b.color)} {b.color} {_pick(rng, SHAPE_WORDS[b.shape])}{_region(b.cell, style, rng)}"
+        shape = _pick(rng, SHAPE_WORDS[b.shape])
+        trait = f" {SHAPE_TRAITS[b.shape]}" if traits and rng.random() < traits else ""
+        return f"{article(b.color)} {b.color} {shape}{trait}{_region(b.cell, style, rng)}"
 
     if structure == "relation":
         items = []
@@ -474,19 +493,20 @@ def vocabulary() -> list[str]:
     return sorted({w for p in phrases for w in _tokens(re.sub(r"\{\w+\}", " ", p.lower()))})
 
 
-def corpus(n: int, seed: int, max_blocks: int = 4, split: str = "train") -> list[str]:
+def corpus(n: int, seed: int, max_blocks: int = 4, split: str = "train", traits: float = 0.0) -> list[str]:
     """``n`` texts for the language model, from the grammar alone: text ``i`` describes scene ``i``
-    of ``split`` (``split_scene(split, seed, i, max_blocks)``; the training split holds no
-    held-out colour x shape pair, ``val`` and ``test`` give held-out texts), a caption for even
-    ``i`` and an instruction of a family drawn among those the scene allows for odd ``i``. The
-    wording is drawn from its own stream ``default_rng([seed, SPLIT_IDS[split], i, 1])``, so the
-    texts are reproducible and do not change the scenes."""
+    of ``split`` (``split_scene(split, seed, i, max_blocks)``: ``text``, the LM's own split, holds
+    every colour x shape combination, ``val`` and ``test`` give held-out texts), a caption for
+    even ``i`` (its blocks' shape traits said with probability ``traits``, see :func:`caption`)
+    and an instruction of a family drawn among those the scene allows for odd ``i``. The wording
+    is drawn from its own stream ``default_rng([seed, SPLIT_IDS[split], i, 1])``, so the texts
+    are reproducible and do not change the scenes."""
     texts = []
     for i in range(n):
         scene = split_scene(split, seed, i, max_blocks)
         rng = np.random.default_rng([seed, SPLIT_IDS[split], i, 1])
         if i % 2 == 0:
-            texts.append(caption(scene, rng))
+            texts.append(caption(scene, rng, traits=traits))
         else:
             families = [f for f in FAMILIES if len(scene.blocks) >= (2 if f in _PAIR_FAMILIES else 1)]
             texts.append(instruction(families[int(rng.integers(len(families)))], scene, rng).text)

@@ -9,6 +9,9 @@ never a training image whatever seeds a user picks.
 - ``train``: training combinations only.
 - ``val``: training combinations only, other random streams (validation losses, early stopping).
 - ``test``: every combination; scenes drawn so that about half of them hold a held-out combination.
+- ``text``: every combination, for the language model's corpus alone. No image is rendered from it
+  (``world.dataset`` refuses it), so the held-out combinations are held out of paired image-text
+  data only, as in the paper, whose LM has read of things no training image shows.
 
 The evaluations of drawing and captioning (``gats-mm eval t2i|caption|cycle``) score two sets
 apart, both taken from the ``test`` stream (:func:`evaluation_scenes`): ``test``, its scenes of
@@ -35,7 +38,8 @@ HELDOUT_COMBOS = frozenset(
 )
 ALL_COMBOS = [(c, s) for c in COLORS for s in SHAPES]
 TRAIN_COMBOS = [combo for combo in ALL_COMBOS if combo not in HELDOUT_COMBOS]
-SPLIT_IDS = {"train": 0, "val": 1, "test": 2}
+SPLIT_IDS = {"train": 0, "val": 1, "test": 2, "text": 3}
+IMAGE_SPLITS = ("train", "val", "test")  # those images are rendered from
 
 
 def scene_rng(split: str, seed: int, index: int) -> np.random.Generator:
@@ -51,6 +55,8 @@ def split_scene(split: str, seed: int, index: int, max_blocks: int = 4) -> Scene
     """Scene ``index`` of a split: 1..max_blocks blocks from the split's combinations."""
     rng = scene_rng(split, seed, index)
     n_blocks = int(rng.integers(1, max_blocks + 1))
+    if split == "text":
+        return sample_scene(rng, n_blocks, ALL_COMBOS)
     if split != "test":
         return sample_scene(rng, n_blocks, TRAIN_COMBOS)
     if rng.random() < 0.5:  # make sure one held-out combination is in the scene
