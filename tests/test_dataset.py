@@ -59,3 +59,10 @@ def test_bad_arguments_give_a_one_line_error(tmp_path, args, message):
     )
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and message in result.stderr, result.stderr
+
+
+def test_no_image_is_rendered_of_the_lm_s_text_split(tmp_path):
+    """The text split holds the held-out combinations; paired image-text data must never."""
+    with pytest.raises(ValueError, match="not 'text'"):
+        build(tmp_path / "x", 4, 0, split="text")
+    assert not (tmp_path / "x").exists()

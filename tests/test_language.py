@@ -13,6 +13,7 @@ from gats_mm.world.language import (
     INSTRUCTION_TEMPLATES,
     RELATION_WORDS,
     ROW_COLUMN,
+    SHAPE_TRAITS,
     SHAPE_WORDS,
     SIDE_WORDS,
     TEMPLATES,
@@ -275,6 +276,36 @@ def test_corpus_holds_no_heldout_combination():
     everything = "\n".join(texts).lower()
     spoken = [f"{c} {w}" for c, s in HELDOUT_COMBOS for w in SHAPE_WORDS[s]]
     assert [p for p in spoken if re.search(rf"\b{p}\b", everything)] == []
+
+
+def test_the_lm_corpus_names_every_combination_with_shape_traits_in_some_captions():
+    """The LM reads of all 36 combinations (paired image-text data holds no held-out one:
+    test_splits, test_dataset); the shape traits follow shape words in a share of its captions."""
+    texts = corpus(3000, seed=0, split="text", traits=0.5)
+    named = set()
+    for text in texts:
+        plain = text
+        for trait in SHAPE_TRAITS.values():
+            plain = plain.replace(f" {trait}", "")
+        if text.startswith("An image of"):
+            named |= {(c, s) for c, s, _ in parse(plain)}
+        else:
+            named |= set(parse_instruction(text).blocks)
+    assert named == set(ALL_COMBOS)
+    captions = texts[::2]
+    with_traits = [t for t in captions if any(trait in t for trait in SHAPE_TRAITS.values())]
+    assert 0.4 < len(with_traits) / len(captions) < 0.95  # each block's trait is said half of the time
+    for text in with_traits[:50]:
+        with pytest.raises(ParseError):  # such a text is no caption
+            parse(text)
+
+
+def test_shape_traits_follow_their_shape_word_and_leave_plain_captions_as_they_were():
+    scene = Scene((Block("red", "star", -0.6, 0.6), Block("blue", "moon", 0.6, -0.6)))
+    text = caption(scene, np.random.default_rng(0), "list/in", traits=1.0)
+    assert "red star with sharp points in the" in text and "blue moon with curved horns in the" in text
+    for seed in range(20):
+        assert caption(scene, np.random.default_rng(seed), traits=0.0) == caption(scene, np.random.default_rng(seed))
 
 
 def test_vocabulary_holds_every_word_written():
