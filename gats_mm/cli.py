@@ -100,7 +100,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     _run_arguments(vq)
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
-    _text_image_training_arguments(vit, "vit", DEFAULT_VIT, 1600)
+    _text_image_training_arguments(vit, "vit", DEFAULT_VIT, None)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
     vit.add_argument(
         "--language",
@@ -209,7 +209,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, out: Path, steps: int) -> None:
+def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, out: Path, steps: int | None) -> None:
     """The flags ``train vit`` and ``train bimodal`` share."""
     parser.add_argument(
         "--data", type=Path, required=True, help="training dataset folder (`gats-mm data build` or `data import`)"
@@ -219,7 +219,16 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     )
     parser.add_argument("--out", type=Path, default=out, help=f"checkpoint folder (default {out})")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
-    parser.add_argument("--steps", type=int, default=steps, help=f"optimiser steps (default {steps})")
+    if steps is None:  # train vit: the whole schedule unless one stage is asked for
+        parser.add_argument(
+            "--steps",
+            type=int,
+            default=None,
+            help="train one stage of this many optimiser steps, with the flags below (default: the shipped "
+            "five-stage schedule, gats_mm.train.vit.SCHEDULE, in one run that --resume continues anywhere)",
+        )
+    else:
+        parser.add_argument("--steps", type=int, default=steps, help=f"optimiser steps (default {steps})")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
@@ -349,6 +358,23 @@ def _run(args: argparse.Namespace) -> dict | None:
         if args.init is not None and args.language != "lm":
             raise ValueError("--init takes the language model from its checkpoint; give no --language")
         fresh = args.init is None
+        vision = sized(args.preset, "vision", width=args.width, depth=args.depth) if fresh else None
+        gats = sized(args.preset, "vit_gats", width=args.gats_width, depth=args.gats_depth) if fresh else None
+        if args.steps is None:
+            from gats_mm.train.vit import train_vit_schedule
+
+            one_stage = {"--init": args.init, "--steer-text": args.steer_text or None, "--warmup": args.warmup}
+            one_stage |= {"--lr": args.lr != 1e-3 or None, "--schedule": args.schedule != "cosine" or None}
+            given = [flag for flag, value in one_stage.items() if value is not None]
+            if given:
+                raise ValueError(f"{', '.join(given)} shape one stage: give --steps too (the schedule sets its own)")
+            train_vit_schedule(
+                args.data, args.val_data, args.out, args.lm, args.vq, log=args.log, resume=args.resume,
+                vision=vision, gats=gats, seed=args.seed, batch_size=args.batch_size,
+                caption_drop=args.caption_drop, language=args.language,
+            )  # fmt: skip
+            print(f"ViT saved in {args.out}; each stage's log beside {args.log}")
+            return None
         train_vit(
             args.data,
             args.val_data,
@@ -360,8 +386,8 @@ def _run(args: argparse.Namespace) -> dict | None:
             args.batch_size,
             args.lr,
             caption_drop=args.caption_drop,
-            vision=sized(args.preset, "vision", width=args.width, depth=args.depth) if fresh else None,
-            gats=sized(args.preset, "vit_gats", width=args.gats_width, depth=args.gats_depth) if fresh else None,
+            vision=vision,
+            gats=gats,
             log=args.log,
             resume=args.resume,
             schedule=args.schedule,

@@ -1,4 +1,5 @@
 import json
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -15,7 +16,7 @@ from gats_mm.paths import DEFAULT_VQ
 from gats_mm.text import tokenize
 from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images, tile
 from gats_mm.train.text_image import prepare
-from gats_mm.train.vit import steering_text, train_vit
+from gats_mm.train.vit import Stage, stage_paths, steering_text, train_vit, train_vit_schedule
 from gats_mm.transformer import Transformer
 from gats_mm.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, ViT, vision_model, vit_gats
 from gats_mm.vq import VQTokenizer
@@ -155,6 +156,40 @@ def test_a_few_vit_steps_lower_the_maskgit_loss(tmp_path):
     assert records[-1]["val_loss"] < records[0]["val_loss"]
     loaded = ViT.from_pretrained(tmp_path / "vit")
     assert all(torch.equal(a, b) for a, b in zip(vit.vision.parameters(), loaded.vision.parameters(), strict=True))
+
+
+def test_a_schedule_runs_its_stages_in_one_call_and_resumes_after_the_finished_ones(tmp_path, capsys):
+    build(tmp_path / "train", 16, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
+    stages = (Stage(3, 3e-3, 1, "cosine", False, 0), Stage(2, 1e-3, 1, "constant", True, 1))
+
+    def run(out: str, resume: bool = False) -> ViT:
+        return train_vit_schedule(
+            tmp_path / "train", tmp_path / "val", tmp_path / out, DEFAULT_LM, stages=stages,
+            log=tmp_path / "runs" / out / "log.jsonl", resume=resume, vision={"width": 32, "depth": 2, "heads": 2},
+            gats={"width": 16, "heads": 2}, batch_size=4, val_images=8, log_every=1, progress=False,
+        )  # fmt: skip
+
+    whole = run("a")
+    first_log, first_model = stage_paths(tmp_path / "runs" / "a" / "log.jsonl", 1)
+    assert [json.loads(line)["step"] for line in first_log.read_text().splitlines()] == [1, 2, 3]
+    assert (first_model / "model.safetensors").is_file() and whole.gats.modalities[TEXT].steered
+    second_log = stage_paths(tmp_path / "runs" / "a" / "log.jsonl", 2)[0]
+    assert [json.loads(line)["step"] for line in second_log.read_text().splitlines()] == [1, 2]
+    # Interrupted after the first stage: a resume keeps it and runs the second to the same weights.
+    before = first_log.read_text()
+    second_log.unlink()
+    shutil.rmtree(second_log.with_name(second_log.name + ".states"))
+    shutil.rmtree(tmp_path / "a")
+    resumed = run("a", resume=True)
+    assert first_log.read_text() == before
+    pairs = zip(whole.state_dict().values(), resumed.state_dict().values(), strict=True)
+    assert all(torch.equal(x, y) for x, y in pairs)
+    logged = second_log.read_text()
+    run("a", resume=True)  # a finished schedule: nothing is trained again
+    assert second_log.read_text() == logged
+    assert main(["train", "vit", "--data", "x", "--val-data", "x", "--lr", "0.1"]) == 2
+    assert "--lr shape one stage: give --steps too" in capsys.readouterr().err
 
 
 def test_validation_is_the_same_whatever_the_runs_seed(tmp_path):

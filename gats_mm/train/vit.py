@@ -13,7 +13,8 @@ worth).
 
 from __future__ import annotations
 
-from dataclasses import asdict
+import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -113,3 +114,83 @@ def steering_text(gats: GATS, steer: bool) -> GATS:
     missing, unexpected = copy.load_state_dict(gats.state_dict(), strict=False)
     assert not unexpected and all(f".{TEXT}." in name for name in missing), (missing, unexpected)
     return copy
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a ViT schedule: ``steps`` optimiser steps from the previous stage's weights
+    (the first from scratch) with a fresh Adam, peak ``lr`` after ``warmup`` steps, then
+    ``schedule``; ``steer_text``: the GATS writes into the caption stream (from this stage on);
+    ``seed``: the stage's batches and maskings."""
+
+    steps: int
+    lr: float
+    warmup: int
+    schedule: str
+    steer_text: bool
+    seed: int
+
+
+# The shipped ViT's schedule (docs/text_to_image.md): image steering first, then the caption steered too.
+SCHEDULE = (
+    Stage(1600, 1e-3, 100, "cosine", False, 0),
+    Stage(600, 5e-4, 50, "constant", True, 0),
+    Stage(400, 5e-4, 50, "constant", True, 1),
+    Stage(600, 5e-4, 50, "constant", True, 2),
+    Stage(600, 5e-4, 50, "constant", True, 3),
+)
+
+
+def stage_paths(log: str | Path, k: int) -> tuple[Path, Path]:
+    """(log, checkpoint folder) of stage ``k`` (1-based) of a schedule logged at ``log``:
+    ``runs/vit/log.jsonl`` -> ``runs/vit/log.stage1.jsonl`` and ``runs/vit/log.stage1/``."""
+    log = Path(log)
+    return log.with_name(f"{log.stem}.stage{k}.jsonl"), log.with_name(f"{log.stem}.stage{k}")
+
+
+def finished(log: Path, steps: int) -> bool:
+    """Did the stage logged at ``log`` reach its last step (and save its model there)?"""
+    try:
+        lines = [line for line in log.read_text().splitlines() if line.strip()]
+        return bool(lines) and json.loads(lines[-1])["step"] == steps
+    except (FileNotFoundError, json.JSONDecodeError):
+        return False
+
+
+def train_vit_schedule(
+    data: str | Path,
+    val_data: str | Path,
+    out: str | Path,
+    lm: str | Path,
+    vq: str | Path = DEFAULT_VQ,
+    stages: tuple[Stage, ...] = SCHEDULE,
+    log: str | Path = "runs/vit/log.jsonl",
+    resume: bool = False,
+    vision: dict | None = None,
+    gats: dict | None = None,
+    seed: int = 0,
+    **options,
+) -> ViT:
+    """``stages`` (default the shipped :data:`SCHEDULE`) in one run, each through
+    :func:`train_vit` from the one before; the last stage's model is saved in ``out``. Each stage
+    logs to and saves its model beside ``log`` (:func:`stage_paths`). ``resume`` skips the stages
+    that finished and resumes the first that did not from its newest saved state, so an
+    interrupted schedule goes on from wherever it stopped. ``seed`` is added to every stage's
+    own. ``options``: :func:`train_vit`'s others (batch size, caption drop, language, ...)."""
+    if not stages:
+        raise ValueError("a schedule needs at least one stage")
+    previous = None
+    for k, stage in enumerate(stages, 1):
+        stage_log, stage_out = stage_paths(log, k)
+        if k == len(stages):
+            stage_out = Path(out)
+        if resume and finished(stage_log, stage.steps) and (stage_out / "model.safetensors").is_file():
+            previous = stage_out  # done before the interruption
+            continue
+        train_vit(
+            data, val_data, stage_out, lm, vq, stage.steps, stage.seed + seed, lr=stage.lr, warmup=stage.warmup,
+            schedule=stage.schedule, steer_text=stage.steer_text, log=stage_log, resume=resume, init=previous,
+            vision=None if previous else vision, gats=None if previous else gats, **options,
+        )  # fmt: skip
+        previous = stage_out
+    return ViT.from_pretrained(out, lm=lm if read_config(out).get("language", "lm") == "lm" else None)
