@@ -7,6 +7,7 @@ from gats_mm.world import language
 from gats_mm.world.description import MAX_BLOCKS, Block, Scene, sample_scene
 from gats_mm.world.language import (
     CELL_WORDS,
+    COLOUR_TRAITS,
     DIRECTION_STEPS,
     DIRECTION_WORDS,
     FAMILIES,
@@ -278,14 +279,14 @@ def test_corpus_holds_no_heldout_combination():
     assert [p for p in spoken if re.search(rf"\b{p}\b", everything)] == []
 
 
-def test_the_lm_corpus_names_every_combination_with_shape_traits_in_some_captions():
+def test_the_lm_corpus_names_every_combination_with_traits_in_some_captions():
     """The LM reads of all 36 combinations (paired image-text data holds no held-out one:
-    test_splits, test_dataset); the shape traits follow shape words in a share of its captions."""
+    test_splits, test_dataset); shape and colour traits follow shape words in a share of its captions."""
     texts = corpus(3000, seed=0, split="text", traits=0.5)
     named = set()
     for text in texts:
         plain = text
-        for trait in SHAPE_TRAITS.values():
+        for trait in [*SHAPE_TRAITS.values(), *COLOUR_TRAITS.values()]:
             plain = plain.replace(f" {trait}", "")
         if text.startswith("An image of"):
             named |= {(c, s) for c, s, _ in parse(plain)}
@@ -300,10 +301,11 @@ def test_the_lm_corpus_names_every_combination_with_shape_traits_in_some_caption
             parse(text)
 
 
-def test_shape_traits_follow_their_shape_word_and_leave_plain_captions_as_they_were():
+def test_traits_follow_their_shape_word_and_leave_plain_captions_as_they_were():
     scene = Scene((Block("red", "star", -0.6, 0.6), Block("blue", "moon", 0.6, -0.6)))
     text = caption(scene, np.random.default_rng(0), "list/in", traits=1.0)
-    assert "red star with sharp points in the" in text and "blue moon with curved horns in the" in text
+    assert "a red star with sharp points like a cherry in the" in text
+    assert "a blue moon with curved horns like the sky in the" in text
     for seed in range(20):
         assert caption(scene, np.random.default_rng(seed), traits=0.0) == caption(scene, np.random.default_rng(seed))
 

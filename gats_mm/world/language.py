@@ -62,9 +62,12 @@ RELATION_WORDS = {
     "below": ("below",),
 }
 
-# What each shape is like, said right after its word in some of the language model's texts (never
-# in a caption a model is trained on or scored by): the words after a shape word then depend on
-# the shape, so the LM's states at it and after it must keep the shape (docs/text_to_image.md).
+# What each shape and each colour is like, said after a block's shape word in some of the language
+# model's texts (never in a caption a model is trained on or scored by). With every colour x shape
+# combination in its text, nothing that follows a colour or shape word in a caption depends on it,
+# and a causal LM keeps at a token what predicts the next ones: the traits make the words after a
+# block's name depend on its shape and its colour, so the LM's states carry both on to the
+# caption's end (docs/text_to_image.md).
 SHAPE_TRAITS = {
     "cube": "with flat faces",
     "star": "with sharp points",
@@ -72,6 +75,14 @@ SHAPE_TRAITS = {
     "pentagon": "with five sides",
     "triangle": "with three sides",
     "circle": "with round edges",
+}
+COLOUR_TRAITS = {
+    "red": "like a cherry",
+    "orange": "like a carrot",
+    "yellow": "like a lemon",
+    "green": "like a leaf",
+    "blue": "like the sky",
+    "purple": "like a plum",
 }
 
 # ---- captions ----------------------------------------------------------------------------------
@@ -131,9 +142,10 @@ def caption(scene: Scene, rng: np.random.Generator, template: str | None = None,
     Region styles: ``in`` "in the top left corner", ``at`` "at the top left", ``comma`` ", top left".
 
     ``traits``: the probability that a block's shape word is followed by its ``SHAPE_TRAITS``
-    phrase ("a red star with sharp points in the top left corner"), for the language model's
-    corpus only: such a text is no caption, and ``parse`` refuses it. At 0 (the default) no
-    extra random number is drawn, so every caption is what it was.
+    phrase, and, drawn apart, by its ``COLOUR_TRAITS`` one ("a red star with sharp points like a
+    cherry in the top left corner"), for the language model's corpus only: such a text is no
+    caption, and ``parse`` refuses it. At 0 (the default) no extra random number is drawn, so
+    every caption is what it was.
     """
     if not 1 <= len(scene.blocks) <= MAX_BLOCKS:
         raise ValueError(f"a caption describes 1 to {MAX_BLOCKS} blocks, got {len(scene.blocks)}")
@@ -145,8 +157,9 @@ def caption(scene: Scene, rng: np.random.Generator, template: str | None = None,
 
     def located(b: Block) -> str:
         shape = _pick(rng, SHAPE_WORDS[b.shape])
-        trait = f" {SHAPE_TRAITS[b.shape]}" if traits and rng.random() < traits else ""
-        return f"{article(b.color)} {b.color} {shape}{trait}{_region(b.cell, style, rng)}"
+        traited = ((SHAPE_TRAITS, b.shape), (COLOUR_TRAITS, b.color))
+        said = [table[key] for table, key in traited if traits and rng.random() < traits]
+        return f"{article(b.color)} {b.color} {' '.join([shape, *said])}{_region(b.cell, style, rng)}"
 
     if structure == "relation":
         items = []
