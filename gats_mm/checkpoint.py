@@ -32,7 +32,15 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(model: nn.Module, config: dict, directory: str | Path) -> Path:
-    """Write ``config`` and ``model.state_dict()`` to ``directory`` atomically."""
+    """Write ``config`` and ``model.state_dict()`` to ``directory`` atomically. The folder is
+    replaced whole, so one that holds anything else (a run's log, another model) is refused with
+    a ``CheckpointError`` instead of emptied."""
+    directory = Path(directory)
+    held = directory.iterdir() if directory.is_dir() else ()
+    others = sorted(p.name for p in held if p.name not in (CONFIG, WEIGHTS))
+    if others:
+        listed = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
+        raise CheckpointError(f"{directory}: holds {listed} besides a checkpoint; not replacing it (save elsewhere)")
 
     def write(folder: Path) -> None:
         (folder / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")

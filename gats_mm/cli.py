@@ -83,7 +83,8 @@ def _parser() -> argparse.ArgumentParser:
         "--traits",
         type=float,
         default=DEFAULT_TRAITS,
-        help=f"share of the corpus's captions that say each block's shape trait (default {DEFAULT_TRAITS})",
+        help="probability that a corpus caption says a block's shape trait, and apart its colour trait "
+        f"(gats_mm.world.language; default {DEFAULT_TRAITS})",
     )
     lm.add_argument("--log", type=Path, default=Path("runs/lm/log.jsonl"), help="JSON-lines log (default %(default)s)")
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
@@ -200,10 +201,12 @@ def _parser() -> argparse.ArgumentParser:
     _generation_arguments(cycle, DEFAULT_BIMODAL)
     for sub in (vq_eval, detector, lm_eval, t2i, caption_eval, cycle):
         n = {t2i: 500, caption_eval: 500, cycle: 200, lm_eval: 2000}.get(sub, 1000)
-        where = "per evaluation set, test and compositional" if sub in (t2i, caption_eval, cycle) else "held-out"
-        sub.add_argument("--n", type=int, default=n, help=f"scenes {where} (default {n})")
+        what = {lm_eval: "texts of each held-out split"}.get(sub, "held-out scenes")
+        if sub in (t2i, caption_eval, cycle):
+            what = "scenes of each evaluation set, test and compositional"
+        sub.add_argument("--n", type=int, default=n, help=f"{what} (default {n})")
         sub.add_argument(
-            "--seed", type=int, default=0, help="seed of the test split's scene stream (default 0; choose on another)"
+            "--seed", type=int, default=0, help="seed of the held-out scenes (default 0; choose settings on another)"
         )
         sub.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
     return parser
@@ -289,7 +292,15 @@ def _load(args: argparse.Namespace, captions: bool = False):
     return model, VQTokenizer.from_pretrained(args.vq)
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """A run's log must not lie inside its checkpoint folder, which each save replaces whole."""
+    out, log = getattr(args, "out", None), getattr(args, "log", None)
+    if isinstance(out, Path) and isinstance(log, Path) and log.resolve().is_relative_to(out.resolve()):
+        raise ValueError(f"--log {log} lies inside --out {out}, a checkpoint folder each save replaces; log elsewhere")
+
+
 def _run(args: argparse.Namespace) -> dict | None:
+    _check_outputs(args)
     if args.command == "agent" or (args.command == "train" and args.action in ("agent", "goal")):
         return agent_commands.run(args)
     if args.command == "example":

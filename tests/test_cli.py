@@ -105,6 +105,23 @@ def test_the_parsers_choice_lists_are_the_code_s():
     from gats_mm import cli
     from gats_mm.agent import commands
     from gats_mm.languages import LANGUAGES
+    from gats_mm.train.lm import DEFAULT_TRAITS
     from gats_mm.train.optim import SCHEDULES
 
     assert cli.SCHEDULE_CHOICES == SCHEDULES and commands.LANGUAGE_CHOICES == LANGUAGES
+    assert cli.DEFAULT_TRAITS == DEFAULT_TRAITS
+
+
+def test_a_checkpoint_folder_holding_a_run_s_log_is_never_emptied(tmp_path, capsys):
+    """Each save replaces the checkpoint folder whole: one holding anything else is refused."""
+    from gats_mm import Transformer
+    from gats_mm.checkpoint import CheckpointError
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "log.jsonl").write_text('{"step": 1}\n')
+    with pytest.raises(CheckpointError, match=r"holds log\.jsonl besides a checkpoint"):
+        Transformer(vocab_size=8, width=8, depth=1, heads=2).save_pretrained(tmp_path / "run")
+    assert (tmp_path / "run" / "log.jsonl").read_text() == '{"step": 1}\n'
+    args = ["train", "lm", "--out", str(tmp_path / "run"), "--log", str(tmp_path / "run" / "log.jsonl")]
+    assert main([*args, "--steps", "1"]) == 2
+    assert "lies inside --out" in capsys.readouterr().err

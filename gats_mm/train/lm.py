@@ -3,8 +3,8 @@
 The paper's language models are pretrained on text and then frozen (sections 3.2, 5.2); ours is
 a causal :class:`Transformer` trained with next-token loss on the grammar's corpus: captions and
 instructions of the ``text`` split's scenes, which hold every colour x shape combination (no
-image is ever made of them), with each block's shape trait said in a share ``traits`` of the
-captions (:func:`gats_mm.world.language.corpus`). Held-out perplexity is measured on plain
+image is ever made of them), each block's shape and colour traits said with probability
+``traits`` (:func:`gats_mm.world.language.corpus`). Held-out perplexity is measured on plain
 grammar texts of the ``val`` split (other scenes and wordings) and of the ``test`` split (which
 also names the held-out colour x shape combinations); :func:`gats_mm.evaluate.lm.attribute_probes`
 says how the trained states carry a caption's shape and colour. With ``data`` (a folder from
@@ -32,7 +32,7 @@ from gats_mm.train.run import Run
 from gats_mm.transformer import Transformer
 from gats_mm.world.language import corpus
 
-DEFAULT_TRAITS = 0.5  # the share of the corpus's captions that say their blocks' shape traits
+DEFAULT_TRAITS = 0.5  # how often a corpus caption says a block's shape trait, and its colour trait (docs/shapes.md)
 
 
 @torch.no_grad()
