@@ -67,7 +67,7 @@ RELATION_WORDS = {
 # combination in its text, nothing that follows a colour or shape word in a caption depends on it,
 # and a causal LM keeps at a token what predicts the next ones: the traits make the words after a
 # block's name depend on its shape and its colour, so the LM's states carry both on to the
-# caption's end (docs/text_to_image.md).
+# caption's end (docs/shapes.md).
 SHAPE_TRAITS = {
     "cube": "with flat faces",
     "star": "with sharp points",
@@ -510,7 +510,7 @@ def corpus(n: int, seed: int, max_blocks: int = 4, split: str = "train", traits:
     """``n`` texts for the language model, from the grammar alone: text ``i`` describes scene ``i``
     of ``split`` (``split_scene(split, seed, i, max_blocks)``: ``text``, the LM's own split, holds
     every colour x shape combination, ``val`` and ``test`` give held-out texts), a caption for
-    even ``i`` (its blocks' shape traits said with probability ``traits``, see :func:`caption`)
+    even ``i`` (its blocks' shape and colour traits said with probability ``traits``, see :func:`caption`)
     and an instruction of a family drawn among those the scene allows for odd ``i``. The wording
     is drawn from its own stream ``default_rng([seed, SPLIT_IDS[split], i, 1])``, so the texts
     are reproducible and do not change the scenes."""
