@@ -66,8 +66,8 @@ def probe_accuracy(features: Tensor, labels: Tensor, ridge: float = 0.1) -> floa
 def _changed_at(a: Tensor, b: Tensor) -> int:
     """The last position where two equally long id rows differ (the changed word; a changed
     colour may change its article too, which comes before it)."""
-    (where,) = torch.nonzero(a != b, as_tuple=True)
-    if a.shape != b.shape or len(where) == 0:
+    where = torch.nonzero(a != b).flatten() if a.shape == b.shape else []
+    if len(where) == 0:
         raise ValueError("the changed caption must differ from the original in place, token for token")
     return int(where[-1])
 
