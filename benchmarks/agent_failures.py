@@ -1,4 +1,4 @@
-"""Where the agent fails (issue 7's diagnosis): does it push the block the instruction names?
+"""Where the agent fails: does it push the block the instruction names?
 
 Runs the agent on the evaluation's held-out episodes (``gats_mm.agent.evaluate``: split ``val``,
 the same seeds per family) and, per episode, compares the blocks' positions at its end with

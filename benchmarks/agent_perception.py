@@ -1,4 +1,4 @@
-"""What the agent perceives, and where it loses it (section 4.2, issue 7).
+"""What the agent perceives, and where it loses it (section 4.2).
 
 On the held-out demonstrations (the last ``--val-episodes`` successful episodes of the folder, as
 ``gats-mm train agent`` holds them out), frame by frame, how far from the named block's true

@@ -1,4 +1,4 @@
-"""Attention's cost against its heads' width on this device (issue 8).
+"""Attention's cost against its heads' width on this device.
 
 One forward and backward of attention at the bimodal GATS's shapes in training: batch 32, 256
 image queries, 320 keys (the image's 256 and a 64-slot caption window) with a key mask, total

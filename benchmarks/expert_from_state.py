@@ -1,4 +1,4 @@
-"""How much of the agent's gap is perception? Imitate the expert from simulator state (issue 7).
+"""How much of the agent's gap is perception? Imitate the expert from simulator state.
 
 The agent must read from its frame where the named block, the reference block and the others
 are. Here an MLP is given them instead, with what the instruction says: the effector's (x, y),

@@ -1,4 +1,4 @@
-"""Why text-to-image learns the row before the column (issues 4 and 5's diagnosis, section 5.2).
+"""Why text-to-image learns the row before the column (section 5.2).
 
 Both the ViT and the bimodal model learn to draw a prompted block in its row long before its
 column (`eval t2i`'s ``placement``). This isolates the read that drawing needs: one fresh GATS

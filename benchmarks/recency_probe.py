@@ -7,7 +7,7 @@ lr 1e-3, batch 32), the rest are held out. Prints the held-out cross-entropy (bo
 every 100 steps for the image stream's recency table started at N(0, 0.02) and at the frame's
 2-D patch positions (``Modality(grid=16)``). The bins' marginal entropy is about 2.15.
 
-    python benchmarks/recency_probe.py --demos /work/data/demos-prop
+    python benchmarks/recency_probe.py --demos data/demos-prop
 """
 
 from __future__ import annotations

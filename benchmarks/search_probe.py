@@ -13,7 +13,7 @@ The last ``--held-out`` episodes are held out. Prints the held-out cross-entropy
 nats) every 100 steps (Adam, lr 1e-3, batch 16) and the marginal entropy of the bins, the
 loss of a model that sees nothing.
 
-    python benchmarks/search_probe.py --demos /work/data/demos10k
+    python benchmarks/search_probe.py --demos data/demos10k
 """
 
 from __future__ import annotations

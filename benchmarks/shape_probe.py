@@ -1,4 +1,4 @@
-"""Does the pretrained vision model see a block's shape where the block is? (issue 5's diagnosis)
+"""Does the pretrained vision model see a block's shape where the block is?
 
 The bimodal model's captions name a block's colour and cell but its shape at chance. This asks
 whether the shape is there to be read: for every block of the first ``--images`` renders of a

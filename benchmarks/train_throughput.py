@@ -1,5 +1,5 @@
 """Training throughput per stage: achieved FLOP/s of one optimiser step over this machine's
-matmul FLOP/s, both measured in the same run (issue 8).
+matmul FLOP/s, both measured in the same run.
 
 Each stage takes the shipped (tiny) sizes and the batch its recipe uses, on random inputs of the
 recipe's shapes: ``lm`` (64 texts of 48 tokens), ``vq`` (32 images), ``vit`` (32 captions of 40

@@ -8,7 +8,7 @@ step and the image one step later. Every 100 steps the sensitivity of
 :func:`gats_mm.evaluate.t2i.word_sensitivity` is measured on the same 100 held-out one-block test
 renders and appended as a JSON line to the log.
 
-    python experiments/minilm_vit.py --steps 3000 --log minilm-vit.jsonl --data /work/data/train20k
+    python experiments/minilm_vit.py --steps 3000 --log minilm-vit.jsonl --data data/train
 """
 
 import argparse
@@ -33,7 +33,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--log", required=True, help="JSON lines of the sensitivity every 100 steps")
-    parser.add_argument("--data", default="/work/data/train20k", help="a `gats-mm data build` training folder")
+    parser.add_argument("--data", default="data/train", help="a `gats-mm data build` training folder")
     parser.add_argument("--vq", default=str(DEFAULT_VQ))
     args = parser.parse_args()
 

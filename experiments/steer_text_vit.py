@@ -12,7 +12,7 @@ identity) and fine-tunes both at a constant learning rate
 after warm-up, the rest as ``gats-mm train vit``; logs the validation loss, ``placement`` and
 the word sensitivity every ``--log-every`` steps.
 
-    python experiments/steer_text_vit.py --init checkpoints/tiny/vit --steps 600 --out /work/data/vit-steer-text
+    python experiments/steer_text_vit.py --init checkpoints/tiny/vit --steps 600 --out data/vit-steer-text
 
 (the shipped ``checkpoints/tiny/vit`` is this run's output; the first stage is that folder at
 commit 2df13e0.) ``gats-mm train vit --init ... --steer-text`` trains the same recipe.
@@ -39,8 +39,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--lr", type=float, default=5e-4)
     parser.add_argument("--log-every", type=int, default=100)
-    parser.add_argument("--data", default="/work/data/train20k")
-    parser.add_argument("--val-data", default="/work/data/val1k")
+    parser.add_argument("--data", default="data/train")
+    parser.add_argument("--val-data", default="data/val")
     parser.add_argument("--init", type=Path, required=True, help="the ViT to continue (the first stage)")
     args = parser.parse_args()
 

@@ -7,7 +7,7 @@ window) is added (rank 0 is the most recent), and one pre-LN transformer block o
 (self-attention over G, GELU MLP) is evaluated at the query. Its output z scatters back into the
 steered stream as x <- x + g_m(z) * r_m(z).
 
-Readings of the paper that it does not spell out (DESIGN.md section 2):
+Readings of the paper that it does not spell out:
 
 - The gate. "A linear transformation followed by a layer norm" of a scalar is degenerate; we use
   g_m(z) = sigmoid(w_m . LayerNorm(z) + b_m), a scalar in [0, 1] per token.

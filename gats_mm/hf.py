@@ -7,7 +7,7 @@ pretrained models that someone else trained).
 ``attention_context``, ``blocks`` and ``norm``. Nothing of the model is changed: no class is
 swapped, no method patched, no parameter copied. Each block calls the model's own submodules
 (its projections, layer norms and MLPs) in the model's order; only the attention kernel is ours,
-so that it follows the components' block-causal rule over steps (DESIGN.md section 1) and
+so that it follows the components' block-causal rule over steps and
 returns its keys and values for a :class:`gats_mm.Session`'s cache.
 
 Attention: a token sees its stream's tokens of earlier or equal steps. Fed as one step, a

@@ -1,4 +1,4 @@
-"""The frozen language model that reads a caption or an instruction: ours or MiniLM (issue 9).
+"""The frozen language model that reads a caption or an instruction: ours or MiniLM.
 
 ``"lm"``: our causal LM (:mod:`gats_mm.text`'s BPE), one step per token, so each token sees only
 the ones before it, as the LM was trained. ``"minilm"``: all-MiniLM-L6-v2 (bidirectional, from

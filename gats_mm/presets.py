@@ -1,4 +1,4 @@
-"""Model sizes by name (issue 8): ``tiny``, what ships here and trains on 2 CPU cores in minutes,
+"""Model sizes by name: ``tiny``, what ships here and trains on 2 CPU cores in minutes,
 and ``paper``, the paper's Supplementary tables ("ViT vision module", "ViT GATS module" and
 "Agent GATS module" hyperparameters).
 

@@ -1,6 +1,6 @@
 """Where each token of a stream sits in time: steps, padding, segments and positions.
 
-Every token carries an integer *step*, the moment it arrives (DESIGN.md section 1). Steps are
+Every token carries an integer *step*, the moment it arrives. Steps are
 non-decreasing along a stream. Attention everywhere follows the block-causal rule: a token at
 step s sees tokens with step <= s; tokens of one step see each other. Padded tokens (``valid`` is
 False) are never seen, never counted, and their steps are ignored.

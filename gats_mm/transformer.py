@@ -1,7 +1,7 @@
 """The one transformer every component model uses (paper, Supplementary Materials).
 
 Pre-layer-norm blocks (Xiong et al., 2020) with GELU MLPs, rotary positions over each stream's
-valid tokens, and block-causal attention over steps (DESIGN.md section 1): a token at step s sees
+valid tokens, and block-causal attention over steps: a token at step s sees
 the stream's tokens with step <= s, and, when the model has a ``context`` of C steps, only those
 of the stream's last C distinct steps up to its own (the paper's vision model sees the last 4
 frames). Rotary positions are relative, so a bounded context can run for ever.

@@ -190,7 +190,7 @@ def reconstruction_loss(
     """Mean squared error with saturated (block) pixels weighted ``block_weight`` times.
 
     Blocks cover a few percent of a render; unweighted, the autoencoder learns the grey table
-    and washes colours out (DESIGN.md section 6). target: float [B, 3, H, W] in [0, 1].
+    and washes colours out. target: float [B, 3, H, W] in [0, 1].
     ``across``, in data-parallel training, averages the mean pixel weight over the ranks' equal
     shards (:func:`gats_mm.train.distributed.mean`), so that the ranks' mean loss is the global
     batch's and DDP's average of their gradients its gradient.

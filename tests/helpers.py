@@ -91,7 +91,7 @@ def truncated_png(path):
     return written(path, whole.read_bytes()[: whole.stat().st_size // 2])
 
 
-# What a user may hand to `gats-mm caption` or the demo's upload (issue 6): name -> (build the
+# What a user may hand to `gats-mm caption` or the demo's upload: name -> (build the
 # file in a folder, the message naming the problem, or None where it must be captioned).
 USER_FILES = {
     "missing path": (lambda d: d / "missing.png", "no such file"),

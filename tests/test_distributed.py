@@ -1,4 +1,4 @@
-"""Data-parallel training (issue 8, item 1): two CPU processes under torchrun (gloo), each on its
+"""Data-parallel training: two CPU processes under torchrun (gloo), each on its
 half of the global batch, end with the weights one process reaches on the whole batch.
 
 lm, vit, bimodal (two passes through one GATS, both loss kinds) and the agent (with its finder's

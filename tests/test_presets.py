@@ -1,4 +1,4 @@
-"""The paper preset's GATS sizes against the paper's parameter counts (issue 8), built on the
+"""The paper preset's GATS sizes against the paper's parameter counts, built on the
 meta device (no memory is allocated)."""
 
 import pytest

@@ -1,4 +1,4 @@
-"""Exact resume (issue 8): run state saved atomically, verified on load, and a run killed with
+"""Exact resume: run state saved atomically, verified on load, and a run killed with
 SIGKILL that resumes to the very weights of an uninterrupted run."""
 
 import json

@@ -1,4 +1,4 @@
-"""Finding the named block: a perception target for training the agent (section 4.2, issue 7).
+"""Finding the named block: a perception target for training the agent (section 4.2).
 
 To act, the agent must find in its frame the block its instruction names (by colour and shape)
 and read where it is; behaviour cloning alone teaches that search slowly once four blocks share

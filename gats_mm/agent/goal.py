@@ -1,4 +1,4 @@
-"""Estimating the goal: where the instruction sends the named block (issue 7).
+"""Estimating the goal: where the instruction sends the named block.
 
 Told the expert's goal point and the named block's position, the agent learns as fast as told
 the whole state; told where the blocks are but not the goal, hardly faster than told nothing

@@ -2,7 +2,7 @@
 model trained from scratch, joined by a GATS that steers vision and action (Figure 5).
 
 Streams and steps. The instruction is the ``text`` stream, one step per token when the language
-model is our causal LM, all at one step when it is a bidirectional encoder (MiniLM, issue 9:
+model is our causal LM, all at one step when it is a bidirectional encoder (MiniLM:
 ``language="minilm"``); either way it runs once per episode and is cached in a rollout.
 Environment step t puts each camera's frame (its 256 VQ codes) and ``tokens_per_step`` learned
 action-input tokens at step L + t, L being the instruction's padded length: a frame's codes see

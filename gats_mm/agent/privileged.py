@@ -1,4 +1,4 @@
-"""Privileged state: what the simulator knows and the agent must otherwise read (issue 7).
+"""Privileged state: what the simulator knows and the agent must otherwise read.
 
 A diagnostic, not the paper's recipe. An agent built with ``privileged`` parts gets at every step
 a linear map of them added to each of its action-input tokens, as proprioception is

@@ -1,5 +1,5 @@
 """Views of the table with the effector placed apart from the named block: frames for the
-finder (:mod:`gats_mm.agent.find`; issue 7, a training aid beyond the paper).
+finder (:mod:`gats_mm.agent.find`; a training aid beyond the paper).
 
 The expert pushes the block its instruction names, so in its demonstrations the effector is
 mostly beside that block (within 0.4 table units in 63% of ``demos10k``'s frames), and a finder

@@ -1,4 +1,4 @@
-"""How well the VQ tokenizer keeps what matters (DESIGN.md section 6): PSNR says little about
+"""How well the VQ tokenizer keeps what matters: PSNR says little about
 blocks covering a few percent of an image, so the scene detector reads each held-out render and
 its reconstruction, and we count the blocks it reads the same way in both."""
 

@@ -1,4 +1,4 @@
-"""Data-parallel training under ``torchrun`` (issue 8, item 1: "Distributed").
+"""Data-parallel training under ``torchrun``.
 
 ``torchrun --nproc_per_node=N`` starts N copies of a recipe and tells each, in the environment
 variables ``WORLD_SIZE``, ``RANK`` and ``LOCAL_RANK``, who it is. :func:`init` joins them into one

@@ -1,5 +1,5 @@
 """The bookkeeping every recipe's loop shares: exact resume, the JSON-lines log, periodic saves
-and the progress bar with its ETA (issue 8).
+and the progress bar with its ETA.
 
 The log has one JSON line per optimiser step: the step, its losses, the gradient norm, the
 learning rate and the throughput (items per second of that step), and on validation steps the

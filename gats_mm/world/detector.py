@@ -1,5 +1,5 @@
-"""Scene detector: the blocks in a top-down tabletop image, from its RGB pixels alone (issue 3's
-evaluation tool; later issues score generated and decoded images with it, paper section 4.1).
+"""Scene detector: the blocks in a top-down tabletop image, from its RGB pixels alone
+(an evaluation tool: generated and decoded images are scored with it, paper section 4.1).
 
 Method. (1) Every pixel takes the nearest colour of the palette (``COLORS`` plus the table's grey)
 in RGB; a pixel on the line between a block colour and the table flips at the midpoint, so a
