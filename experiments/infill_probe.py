@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gats_mm.evaluate.t2i import block_patches
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.text_to_image import decode_codes, encode_prompts
 from gats_mm.vit import MASK_CODE, ViT
@@ -29,16 +30,13 @@ from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import SHAPES, Scene
 from gats_mm.world.detector import detect
 from gats_mm.world.language import caption
-from gats_mm.world.scene import TABLE_RGB, render
+from gats_mm.world.scene import render
 from gats_mm.world.splits import evaluation_scenes
 
 
 def square_mask(image: np.ndarray, side: int) -> np.ndarray:
     """[side * side] bool: the bounding square of the codes holding block pixels, one code wider."""
-    patch = image.shape[0] // side
-    table = np.round(np.asarray(TABLE_RGB) * 255)
-    off = (np.abs(image.astype(np.float64) - table).max(-1) > 24).reshape(side, patch, side, patch).any((1, 3))
-    rows, cols = np.nonzero(off)
+    rows, cols = np.nonzero(block_patches(image[None], side).reshape(side, side))
     mask = np.zeros((side, side), bool)
     mask[max(rows.min() - 1, 0) : rows.max() + 2, max(cols.min() - 1, 0) : cols.max() + 2] = True
     return mask.ravel()

@@ -31,13 +31,12 @@ import torch
 import torch.nn.functional as F
 
 from gats_mm.data import load
-from gats_mm.evaluate.t2i import evaluate_t2i, sensitivity
+from gats_mm.evaluate.t2i import block_patches, evaluate_t2i, sensitivity
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, image_codes, prepare, validation_loss
 from gats_mm.vit import CODEBOOK, ViT
 from gats_mm.vq import VQTokenizer
-from gats_mm.world.scene import TABLE_RGB
 
 VARIANTS = ("baseline", "text", "image", "both")
 
@@ -50,16 +49,11 @@ class JointViT(ViT):
 
 def block_codes(data: Path, vq: Path, n: int = 4000) -> torch.Tensor:
     """[CODEBOOK] bool: codes that show block pixels in most of the patches they encode, over
-    the first ``n`` training renders (a patch shows a block when one of its pixels is off the
-    table's colour by more than 24 of 255, as ``word_sensitivity`` decides)."""
+    the first ``n`` training renders (:func:`gats_mm.evaluate.t2i.block_patches`)."""
     images, _ = load(data)
     codes, _ = image_codes(data, vq)
     images, codes = images[:n], codes[:n].astype(np.int64)
-    side = int(codes.shape[1] ** 0.5)
-    patch = images.shape[1] // side
-    table = np.round(np.asarray(TABLE_RGB) * 255)
-    off = (np.abs(images.astype(np.float64) - table).max(-1) > 24).reshape(len(images), side, patch, side, patch)
-    on_block = off.any((2, 4)).reshape(len(images), -1)
+    on_block = block_patches(images, int(codes.shape[1] ** 0.5))
     shown = np.bincount(codes.ravel(), weights=on_block.ravel(), minlength=CODEBOOK)
     used = np.bincount(codes.ravel(), minlength=CODEBOOK)
     return torch.from_numpy(shown > used / 2)

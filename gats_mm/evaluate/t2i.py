@@ -124,6 +124,16 @@ def placement(model: ViT, colors: tuple[str, ...] = ("red", "blue", "green")) ->
     }
 
 
+def block_patches(images: np.ndarray, side: int) -> np.ndarray:
+    """Which of the ``side`` x ``side`` patches of each render show a block: uint8 images
+    [B, H, W, 3] -> bool [B, side * side], True where a pixel is off the table's colour by more
+    than 24 of 255 (the table is one flat grey; blocks and their edges are not)."""
+    patch = images.shape[1] // side
+    table = np.round(np.asarray(TABLE_RGB) * 255)
+    off = np.abs(images.astype(np.float64) - table).max(-1) > 24
+    return off.reshape(len(images), side, patch, side, patch).any((2, 4)).reshape(len(images), -1)
+
+
 def sensitivity(model: ViT, vq: VQTokenizer, n: int = 100, seed: int = 0, which: str = "test") -> dict[str, float]:
     """:func:`word_sensitivity` of a ViT."""
 
@@ -151,11 +161,7 @@ def word_sensitivity(
     scenes = [scene for _, scene in evaluation_scenes(which, n, seed, max_blocks=1)]
     images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
     codes = vq.encode(torch.from_numpy(images).to(device)).flatten(1)
-    side = int(codes.shape[1] ** 0.5)
-    patch = images.shape[1] // side
-    table = np.round(np.asarray(TABLE_RGB) * 255)
-    off_table = (np.abs(images.astype(np.float64) - table).max(-1) > 24).reshape(n, side, patch, side, patch)
-    block = torch.from_numpy(off_table.any((2, 4)).reshape(n, -1)).to(device)
+    block = torch.from_numpy(block_patches(images, int(codes.shape[1] ** 0.5))).to(device)
     colours, shapes = list(COLORS), list(SHAPES)
 
     def told(change) -> list[str]:
