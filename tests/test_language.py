@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from gats_mm.world import language
-from gats_mm.world.description import MAX_BLOCKS, Block, Scene, sample_scene
+from gats_mm.text import load_tokenizer
+from gats_mm.world.description import COLORS, MAX_BLOCKS, SHAPES, Block, Scene, sample_scene
 from gats_mm.world.language import (
     CELL_WORDS,
     COLOUR_TRAITS,
@@ -301,11 +302,20 @@ def test_the_lm_corpus_names_every_combination_with_traits_in_some_captions():
             parse(text)
 
 
-def test_traits_follow_their_shape_word_and_leave_plain_captions_as_they_were():
+def test_each_trait_starts_with_a_token_of_its_own():
+    """What makes the LM's state at a colour or shape word tell them apart: the very next token."""
+    tokenizer = load_tokenizer()
+    for table in (SHAPE_TRAITS, COLOUR_TRAITS):
+        first = {tokenizer.encode(f"a {trait}").tokens[2] for trait in table.values()}
+        assert len(first) == len(table)
+        assert not first & {tokenizer.encode(f"a {word}").tokens[2] for word in [*COLORS, *SHAPES]}
+
+
+def test_traits_follow_their_word_and_leave_plain_captions_as_they_were():
     scene = Scene((Block("red", "star", -0.6, 0.6), Block("blue", "moon", 0.6, -0.6)))
     text = caption(scene, np.random.default_rng(0), "list/in", traits=1.0)
-    assert "a red star with sharp points like a cherry in the" in text
-    assert "a blue moon with curved horns like the sky in the" in text
+    assert "a red fire-coloured star ten-sided in the" in text
+    assert "a blue sea-coloured moon two-horned in the" in text
     for seed in range(20):
         assert caption(scene, np.random.default_rng(seed), traits=0.0) == caption(scene, np.random.default_rng(seed))
 

@@ -62,27 +62,27 @@ RELATION_WORDS = {
     "below": ("below",),
 }
 
-# What each shape and each colour is like, said after a block's shape word in some of the language
+# What each colour and each shape is like, said right after its word in some of the language
 # model's texts (never in a caption a model is trained on or scored by). With every colour x shape
 # combination in its text, nothing that follows a colour or shape word in a caption depends on it,
-# and a causal LM keeps at a token what predicts the next ones: the traits make the words after a
-# block's name depend on its shape and its colour, so the LM's states carry both on to the
-# caption's end (docs/shapes.md).
+# and a causal LM keeps at a token what predicts the very next one: each trait's first token is its
+# own (a word of the shipped tokenizer's, or a piece no other trait starts with), so the LM's state
+# at the colour or shape word itself must tell them apart (docs/shapes.md).
 SHAPE_TRAITS = {
-    "cube": "with flat faces",
-    "star": "with sharp points",
-    "moon": "with curved horns",
-    "pentagon": "with five sides",
-    "triangle": "with three sides",
-    "circle": "with round edges",
+    "cube": "four-sided",
+    "star": "ten-sided",
+    "moon": "two-horned",
+    "pentagon": "five-sided",
+    "triangle": "three-sided",
+    "circle": "one-edged",
 }
 COLOUR_TRAITS = {
-    "red": "like a cherry",
-    "orange": "like a carrot",
-    "yellow": "like a lemon",
-    "green": "like a leaf",
-    "blue": "like the sky",
-    "purple": "like a plum",
+    "red": "fire-coloured",
+    "orange": "carrot-coloured",
+    "yellow": "lemon-coloured",
+    "green": "sprout-coloured",
+    "blue": "sea-coloured",
+    "purple": "plum-coloured",
 }
 
 # ---- captions ----------------------------------------------------------------------------------
@@ -141,9 +141,9 @@ def caption(scene: Scene, rng: np.random.Generator, template: str | None = None,
 
     Region styles: ``in`` "in the top left corner", ``at`` "at the top left", ``comma`` ", top left".
 
-    ``traits``: the probability that a block's shape word is followed by its ``SHAPE_TRAITS``
-    phrase, and, drawn apart, by its ``COLOUR_TRAITS`` one ("a red star with sharp points like a
-    cherry in the top left corner"), for the language model's corpus only: such a text is no
+    ``traits``: the probability that a block's colour word is followed by its ``COLOUR_TRAITS``
+    word, and, drawn apart, its shape word by its ``SHAPE_TRAITS`` one ("a red fire-coloured star
+    ten-sided in the top left corner"), for the language model's corpus only: such a text is no
     caption, and ``parse`` refuses it. At 0 (the default) no extra random number is drawn, so
     every caption is what it was.
     """
@@ -157,9 +157,10 @@ def caption(scene: Scene, rng: np.random.Generator, template: str | None = None,
 
     def located(b: Block) -> str:
         shape = _pick(rng, SHAPE_WORDS[b.shape])
-        traited = ((SHAPE_TRAITS, b.shape), (COLOUR_TRAITS, b.color))
-        said = [table[key] for table, key in traited if traits and rng.random() < traits]
-        return f"{article(b.color)} {b.color} {' '.join([shape, *said])}{_region(b.cell, style, rng)}"
+        traited = ((SHAPE_TRAITS, b.shape), (COLOUR_TRAITS, b.color))  # drawn in this order, as before
+        shape_trait, colour_trait = ([table[key]] if traits and rng.random() < traits else [] for table, key in traited)
+        words = [b.color, *colour_trait, shape, *shape_trait]
+        return f"{article(b.color)} {' '.join(words)}{_region(b.cell, style, rng)}"
 
     if structure == "relation":
         items = []
