@@ -23,8 +23,8 @@ import torch
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import EVAL_SPLIT, held_out_seed, policy_generator, run_agent, run_expert
 from gats_mm.agent.policy import Agent
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_AGENT
-from gats_mm.vq import VQTokenizer
 
 MOVED = 0.1  # table units: a block pushed at all (a block's radius is at most 0.2)
 

@@ -28,8 +28,8 @@ import torch
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.find import keypoint, patch_centres
 from gats_mm.agent.policy import Agent
+from gats_mm.agent.train import Episodes, split_episodes
 from gats_mm.paths import DEFAULT_AGENT
-from gats_mm.train.agent import Episodes, split_episodes
 
 POSITIONS = ("effector", "named", "reference", "goal")
 

@@ -1,7 +1,7 @@
 """The agent in real time (paper section 4.2): control steps per second through a session, and
 latency early vs late in an episode.
 
-The agent is the shipped one's widths and depths (``gats_mm.train.agent.build_agent`` on the
+The agent is the shipped one's widths and depths (``gats_mm.agent.train.build_agent`` on the
 shipped ViT: the tiny LM and vision model, an action model of width 64 and depth 4, a 2-layer
 GATS of width 64) with a frame context of ``--context`` (the paper's 4 by default; the shipped
 agent's is 1), freshly initialised: cost does not depend on the trained weights. Per control step a
@@ -28,8 +28,8 @@ import torch
 from timing import processor, time_ms
 
 from gats_mm.agent.policy import Agent
-from gats_mm.train.agent import build_agent
-from gats_mm.vq import VQTokenizer
+from gats_mm.agent.train import build_agent
+from gats_mm.models.vq import VQTokenizer
 
 
 def main() -> None:

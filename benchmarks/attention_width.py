@@ -4,7 +4,7 @@ One forward and backward of attention at the bimodal GATS's shapes in training: 
 image queries, 320 keys (the image's 256 and a 64-slot caption window) with a key mask, total
 width 128 cut into 16 heads of 8, 8 of 16 or 4 of 32 channels; and the image-only shape (256
 keys, no mask). Two columns: PyTorch's ``F.scaled_dot_product_attention`` as called, and
-:func:`gats_mm.gats.attention`, which on CPU zero-pads heads narrower than 16 channels to 16. The
+:func:`gats_mm.core.gats.attention`, which on CPU zero-pads heads narrower than 16 channels to 16. The
 same FLOPs in every row of a shape: a kernel that cost what the FLOPs cost would give one time.
 Medians of ``--repeats`` timed calls after two warm-ups.
 """
@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from timing import processor, time_ms
 
-from gats_mm.gats import attention
+from gats_mm.core.gats import attention
 
 WIDTH, BATCH, QUERIES = 128, 32, 256
 

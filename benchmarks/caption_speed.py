@@ -1,7 +1,7 @@
 """Caption decoding speed: our KV-cached Session, the same decoder re-run without a cache, and
 HuggingFace transformers' ``GPT2LMHeadModel.generate`` (section 5.1).
 
-Ours is a :class:`gats_mm.bimodal.Bimodal` with the shipped bimodal model's shapes (its LM, vision
+Ours is a :class:`gats_mm.models.bimodal.Bimodal` with the shipped bimodal model's shapes (its LM, vision
 model and GATS: depth, width, heads, MLP width), all randomly initialised: cost does not depend on
 the weights. Per image it feeds the 256 VQ codes as one step, then [BOS] + "An image
 of", then decodes greedily, running the GATS layers at every token. The reference is GPT-2 with
@@ -24,12 +24,12 @@ import torch
 from timing import time_ms
 from transformers import GPT2Config, GPT2LMHeadModel
 
-from gats_mm.bimodal import swap
-from gats_mm.captioning import PROMPT, prompt_ids
-from gats_mm.checkpoint import read_config
-from gats_mm.text import BOS_ID, EOS_ID
-from gats_mm.transformer import Transformer
-from gats_mm.vit import CODEBOOK, ViT, vit_gats
+from gats_mm.core.checkpoint import read_config
+from gats_mm.core.transformer import Transformer
+from gats_mm.inference.captioning import PROMPT, prompt_ids
+from gats_mm.models.bimodal import swap
+from gats_mm.models.text import BOS_ID, EOS_ID
+from gats_mm.models.vit import CODEBOOK, ViT, vit_gats
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib
 import statistics
 import subprocess
 import sys
@@ -28,15 +29,31 @@ from pathlib import Path
 
 import torch
 
-import gats_mm.bimodal
-import gats_mm.train.agent
-import gats_mm.transformer
-import gats_mm.vit
-from gats_mm.captioning import PROMPT, prompt_ids
-from gats_mm.checkpoint import read_config
-from gats_mm.text import EOS_ID
+import gats_mm
+from gats_mm.core.checkpoint import read_config
+from gats_mm.inference.captioning import PROMPT, prompt_ids
+from gats_mm.models.text import EOS_ID
 
 ROOT = Path(__file__).resolve().parents[1]
+# Where each module used here lives: in this layout's subpackages, or in the flat layout of the
+# commits before them (a base may be either).
+LAYOUTS = {
+    "transformer": ("core.transformer", "transformer"),
+    "vit": ("models.vit", "vit"),
+    "bimodal": ("models.bimodal", "bimodal"),
+    "train_agent": ("agent.train", "train.agent"),
+}
+
+
+def module(pkg, name: str):
+    """Package ``pkg``'s module ``name`` (a key of :data:`LAYOUTS`), wherever its layout puts it."""
+    for path in LAYOUTS[name]:
+        try:
+            return importlib.import_module(f"{pkg.__name__}.{path}")
+        except ModuleNotFoundError as error:
+            if not f"{pkg.__name__}.{path}".startswith(error.name or "?"):
+                raise
+    raise ModuleNotFoundError(f"{pkg.__name__} has no module {name} in any known layout")
 
 
 def import_base(rev: str, where: Path):
@@ -51,10 +68,7 @@ def import_base(rev: str, where: Path):
     for shipped in ("checkpoints", "tokenizers"):  # its default paths resolve beside the package
         (where / shipped).symlink_to(ROOT / shipped)
     sys.path.insert(0, str(where))
-    import gats_base.bimodal
-    import gats_base.train.agent
-    import gats_base.transformer
-    import gats_base.vit
+    import gats_base
 
     return gats_base
 
@@ -64,11 +78,12 @@ def captioner(pkg):
     lm_config = {k: v for k, v in read_config(ROOT / "checkpoints" / "tiny" / "lm").items() if k != "kind"}
     shipped = read_config(ROOT / "checkpoints" / "tiny" / "bimodal")
     shape = {k: shipped["gats"][k] for k in ("depth", "width", "heads", "mlp_width")}
+    transformer, vit, bimodal = (module(pkg, name) for name in ("transformer", "vit", "bimodal"))
     torch.manual_seed(0)
-    lm, vision = pkg.transformer.Transformer(**lm_config), pkg.transformer.Transformer(**shipped["vision"])
+    lm, vision = transformer.Transformer(**lm_config), transformer.Transformer(**shipped["vision"])
     with torch.no_grad():
         lm.tokens.weight[EOS_ID] = 0
-    return pkg.bimodal.swap(pkg.vit.ViT(lm, vision, pkg.vit.vit_gats(lm.width, vision.width)), **shape).eval()
+    return bimodal.swap(vit.ViT(lm, vision, vit.vit_gats(lm.width, vision.width)), **shape).eval()
 
 
 def alternate(calls: dict, rounds: int) -> dict[str, float]:
@@ -110,7 +125,7 @@ def main() -> None:
         agents = {}
         for k, pkg in (("base", base), ("this", gats_mm)):
             torch.manual_seed(0)
-            agents[k] = pkg.train.agent.build_agent(context=1).eval()
+            agents[k] = module(pkg, "train_agent").build_agent(context=1).eval()
         agents["this"].load_state_dict(agents["base"].state_dict())
         text, mask = agents["this"].tokenize(["push the red moon to the top left corner"])
         frame, effector = {"top": torch.randint(0, 512, (1, 256))}, torch.zeros(1, 2)

@@ -5,7 +5,7 @@ Measures forward + backward of one ``gats_mm.GATSLayer`` over three interleaved,
 split 1/4, 1/2, 1/4 across the streams. Each stream spreads its tokens evenly over the same T/4
 steps, so the streams interleave in time and several tokens share a step. The readout weights are
 randomised so the layer does real work. Beside it, the dense-masked reference
-``gats_mm.reference.dense_gats_layer`` (O(T^2 d) time and memory), skipped where its estimated
+``gats_mm.core.reference.dense_gats_layer`` (O(T^2 d) time and memory), skipped where its estimated
 memory or time would be too large. Defaults: T = 1k, 2k, 4k, 8k; the fast layer is timed in 7
 rounds of every size (median per size); the dense one at 1k only (~1.5 GB; 2k needs ~5.8 GB).
 
@@ -23,7 +23,7 @@ from timing import time_ms
 from torch import nn
 
 from gats_mm import GATSLayer, Modality
-from gats_mm.reference import dense_gats_layer
+from gats_mm.core.reference import dense_gats_layer
 
 STREAMS = {"text": (48, 16, 0.25), "image": (96, 16, 0.5), "action": (32, 8, 0.25)}  # width, N_m, share of T
 

@@ -25,9 +25,9 @@ from pathlib import Path
 import torch
 from timing import time_ms
 
-from gats_mm.bimodal import load_model
-from gats_mm.text_to_image import encode_prompts
-from gats_mm.vit import IMAGE, MASK_CODE, TEXT, ViT
+from gats_mm.inference.text_to_image import encode_prompts
+from gats_mm.models.bimodal import load_model
+from gats_mm.models.vit import IMAGE, MASK_CODE, TEXT, ViT
 
 ROOT = Path(__file__).resolve().parents[1]
 PROMPT = "An image of a red cube in the top left corner."

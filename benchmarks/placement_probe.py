@@ -24,11 +24,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from gats_mm.bimodal import bimodal_gats
-from gats_mm.gats import layouts_for
-from gats_mm.text_to_image import encode_prompts
-from gats_mm.transformer import Transformer
-from gats_mm.vit import IMAGE, MASK_CODE, TEXT, ViT
+from gats_mm.core.gats import layouts_for
+from gats_mm.core.transformer import Transformer
+from gats_mm.inference.text_to_image import encode_prompts
+from gats_mm.models.bimodal import bimodal_gats
+from gats_mm.models.vit import IMAGE, MASK_CODE, TEXT, ViT
 from gats_mm.world.description import CELLS, COLORS, SHAPES
 
 EVERY = 25

@@ -1,4 +1,4 @@
-"""Where a GATS query finds a patch: the recency embedding's start (``gats_mm.gats.recency_init``).
+"""Where a GATS query finds a patch: the recency embedding's start (``gats_mm.core.gats.recency_init``).
 
 One real GATS layer, 8 learned queries and an MLP head learn to read the end effector's (x, y),
 9 bins per axis, from frozen frame features: block ``--block`` of the shipped ViT's vision model
@@ -21,10 +21,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from gats_mm.agent.demos import Demos
-from gats_mm.gats import GATSLayer, Modality
-from gats_mm.streams import StreamLayout
-from gats_mm.transformer import Transformer
-from gats_mm.vit import ViT
+from gats_mm.core.gats import GATSLayer, Modality
+from gats_mm.core.streams import StreamLayout
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.vit import ViT
 
 QUERIES = 8
 

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.find import position_bins
-from gats_mm.train.agent import build_agent
+from gats_mm.agent.train import build_agent
 
 TARGETS = ("named", "effector")
 

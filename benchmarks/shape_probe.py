@@ -25,11 +25,11 @@ import torch
 import torch.nn.functional as F
 from recency_probe import frame_features
 
-from gats_mm.captioning import encode_images
+from gats_mm.inference.captioning import encode_images
+from gats_mm.models.vit import CODEBOOK, ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.text_image import image_codes
-from gats_mm.vit import CODEBOOK, ViT
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import SHAPES
 from gats_mm.world.scene import render
 from gats_mm.world.splits import is_heldout, split_scene

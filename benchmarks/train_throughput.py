@@ -6,7 +6,7 @@ recipe's shapes: ``lm`` (64 texts of 48 tokens), ``vq`` (32 images), ``vit`` (32
 tokens and 256 masked codes; the LM frozen), ``bimodal`` (the same batch through both passes).
 FLOPs of a step (forward, backward, Adam) are counted by ``torch.utils.flop_counter`` (matmuls
 and attention; the counter has no formula for PyTorch's CPU attention kernel, so the CUDA
-kernels' formulas are given it here), with :func:`gats_mm.gats.attention`'s zero-padding of
+kernels' formulas are given it here), with :func:`gats_mm.core.gats.attention`'s zero-padding of
 narrow heads turned off: the padded channels are work the machine does, not work the model needs.
 The machine's rate is that of a float32 square matmul (side ``--matmul``, default 1024), timed
 right after each of the ``--repeats`` timed steps (after a warm-up), so that a shared machine's
@@ -24,14 +24,14 @@ import torch
 from timing import processor, time_ms
 from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
-from gats_mm import gats
-from gats_mm.bimodal import swap
-from gats_mm.language_model import next_token_loss, tied_logits
-from gats_mm.maskgit import mask_tokens, maskgit_loss
-from gats_mm.presets import preset
-from gats_mm.transformer import Transformer
-from gats_mm.vit import CODEBOOK, MASK_CODE, ViT, vision_model, vit_gats
-from gats_mm.vq import GRIDS, VQTokenizer, reconstruction_loss
+from gats_mm.core import gats
+from gats_mm.core.maskgit import mask_tokens, maskgit_loss
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.bimodal import swap
+from gats_mm.models.language_model import next_token_loss, tied_logits
+from gats_mm.models.presets import preset
+from gats_mm.models.vit import CODEBOOK, MASK_CODE, ViT, vision_model, vit_gats
+from gats_mm.models.vq import GRIDS, VQTokenizer, reconstruction_loss
 
 
 def stages(device: str) -> dict[str, tuple[torch.nn.Module, Callable[[], torch.Tensor]]]:

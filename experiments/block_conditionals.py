@@ -28,10 +28,10 @@ import torch.nn.functional as F
 from infill_probe import square_mask
 
 from gats_mm.evaluate.t2i import block_patches
+from gats_mm.inference.text_to_image import decode_codes, encode_prompts
+from gats_mm.models.vit import CODEBOOK, MASK_CODE, ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
-from gats_mm.text_to_image import decode_codes, encode_prompts
-from gats_mm.vit import CODEBOOK, MASK_CODE, ViT
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import COLORS, SHAPES, Scene
 from gats_mm.world.detector import detect
 from gats_mm.world.language import caption

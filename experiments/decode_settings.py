@@ -18,10 +18,10 @@ from pathlib import Path
 import torch
 
 from gats_mm.evaluate.t2i import prompts
+from gats_mm.inference.text_to_image import decode_codes, encode_prompts
+from gats_mm.models.vit import ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
-from gats_mm.text_to_image import decode_codes, encode_prompts
-from gats_mm.vit import ViT
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.detector import detect
 
 SETTINGS = [(8, 4.5, 1.0), (24, 4.5, 1.0), (8, 1.0, 1.0), (24, 1.0, 1.0), (8, 4.5, 3.0), (24, 1.0, 3.0)]

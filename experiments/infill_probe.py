@@ -23,10 +23,10 @@ import numpy as np
 import torch
 
 from gats_mm.evaluate.t2i import block_patches
+from gats_mm.inference.text_to_image import decode_codes, encode_prompts
+from gats_mm.models.vit import MASK_CODE, ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
-from gats_mm.text_to_image import decode_codes, encode_prompts
-from gats_mm.vit import MASK_CODE, ViT
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import SHAPES, Scene
 from gats_mm.world.detector import detect
 from gats_mm.world.language import caption

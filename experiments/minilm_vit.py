@@ -19,13 +19,13 @@ import numpy as np
 import torch
 
 from gats_mm import Composite
+from gats_mm.core.maskgit import mask_tokens, maskgit_loss
 from gats_mm.evaluate.t2i import word_sensitivity
-from gats_mm.hf import minilm, wrap
-from gats_mm.maskgit import mask_tokens, maskgit_loss
+from gats_mm.models.hf import minilm, wrap
+from gats_mm.models.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, vision_model, vit_gats
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.text_image import image_codes
-from gats_mm.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, vision_model, vit_gats
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.language import caption
 
 

@@ -41,11 +41,11 @@ import torch.nn.functional as F
 
 from gats_mm.data import load
 from gats_mm.evaluate.t2i import block_patches, evaluate_t2i, sensitivity
+from gats_mm.models.vit import CODEBOOK, MASK_CODE, ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, image_codes, prepare, validation_loss
-from gats_mm.vit import CODEBOOK, MASK_CODE, ViT
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.dataset import MANIFEST, save_array_atomic, write_atomic
 from gats_mm.world.dataset import load as load_world
 from gats_mm.world.description import Scene

@@ -23,14 +23,14 @@ from pathlib import Path
 
 import torch
 
+from gats_mm.core.maskgit import maskgit_loss
 from gats_mm.evaluate.t2i import placement, sensitivity
-from gats_mm.languages import tokenizer
-from gats_mm.maskgit import maskgit_loss
+from gats_mm.models.languages import tokenizer
+from gats_mm.models.vit import ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
 from gats_mm.train.vit import steering_text
-from gats_mm.vit import ViT
-from gats_mm.vq import VQTokenizer
 
 
 def main() -> None:

@@ -12,20 +12,20 @@ from typing import TYPE_CHECKING
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "Composite": "gats_mm.compose",
-    "Session": "gats_mm.compose",
-    "placement": "gats_mm.compose",
-    "GATS": "gats_mm.gats",
-    "GATSLayer": "gats_mm.gats",
-    "Modality": "gats_mm.gats",
-    "Transformer": "gats_mm.transformer",
+    "Composite": "gats_mm.core.compose",
+    "Session": "gats_mm.core.compose",
+    "placement": "gats_mm.core.compose",
+    "GATS": "gats_mm.core.gats",
+    "GATSLayer": "gats_mm.core.gats",
+    "Modality": "gats_mm.core.gats",
+    "Transformer": "gats_mm.core.transformer",
 }
 __all__ = ["GATS", "Composite", "GATSLayer", "Modality", "Session", "Transformer", "placement"]
 
 if TYPE_CHECKING:
-    from gats_mm.compose import Composite, Session, placement
-    from gats_mm.gats import GATS, GATSLayer, Modality
-    from gats_mm.transformer import Transformer
+    from gats_mm.core.compose import Composite, Session, placement
+    from gats_mm.core.gats import GATS, GATSLayer, Modality
+    from gats_mm.core.transformer import Transformer
 
 
 def __getattr__(name: str):

@@ -12,12 +12,12 @@ from pathlib import Path
 
 from gats_mm import __version__
 from gats_mm.agent import commands as agent_commands
+from gats_mm.models.presets import sized
 from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_TEXT_TOKENIZER, DEFAULT_VIT, DEFAULT_VQ
-from gats_mm.presets import sized
 
 # The parsers import neither torch, gradio nor mujoco, so `--help` is fast; these copies of
 # choice lists defined beside torch code are kept equal to them by tests.
-DEFAULT_GUIDANCE = 1.0  # gats_mm.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
+DEFAULT_GUIDANCE = 1.0  # gats_mm.inference.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 SCHEDULE_CHOICES = ("cosine", "constant")  # gats_mm.train.optim.SCHEDULES
 DEFAULT_TRAITS = 0.5  # gats_mm.train.lm.DEFAULT_TRAITS
 
@@ -253,7 +253,7 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
 def _run_arguments(parser: argparse.ArgumentParser) -> None:
     """``--preset`` and ``--resume``, the flags every stage takes."""
     parser.add_argument(
-        "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
+        "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.models.presets; default tiny)"
     )
     parser.add_argument(
         "--resume", action="store_true", help="continue the run logged at --log from its last saved state (LOG.states/)"
@@ -281,8 +281,8 @@ def _generation_arguments(parser: argparse.ArgumentParser, default: Path = DEFAU
 
 def _load(args: argparse.Namespace, captions: bool = False):
     """(model, VQ tokenizer) named by ``--checkpoint`` and ``--vq``; ``captions``: it must caption."""
-    from gats_mm.bimodal import Bimodal, load_model
-    from gats_mm.vq import VQTokenizer
+    from gats_mm.models.bimodal import Bimodal, load_model
+    from gats_mm.models.vq import VQTokenizer
 
     if getattr(args, "steps", 1) < 1:
         raise ValueError("--steps must be >= 1")
@@ -304,7 +304,7 @@ def _run(args: argparse.Namespace) -> dict | None:
     if args.command == "agent" or (args.command == "train" and args.action in ("agent", "goal")):
         return agent_commands.run(args)
     if args.command == "example":
-        from gats_mm.example import run
+        from gats_mm.core.example import run
 
         if args.train_steps < 0:
             raise ValueError("--train-steps must be >= 0")
@@ -339,7 +339,7 @@ def _run(args: argparse.Namespace) -> dict | None:
         build(args.out, args.images, args.seed, args.split, args.size, args.max_blocks, args.shard_size, args.workers)
         print(f"dataset ready in {args.out}")
     elif args.command == "train" and args.action == "tokenizer":
-        from gats_mm import text
+        from gats_mm.models import text
 
         out = text.build_default_tokenizer(
             args.out or DEFAULT_TEXT_TOKENIZER, args.n or text.DEFAULT_CORPUS_SIZE, args.seed
@@ -409,8 +409,8 @@ def _run(args: argparse.Namespace) -> dict | None:
         )
         print(f"ViT saved in {args.out}; log in {args.log}")
     elif args.command == "train" and args.action == "vq":
+        from gats_mm.models.vq import GRIDS
         from gats_mm.train.vq import train_vq
-        from gats_mm.vq import GRIDS
 
         if args.preset != "tiny":
             raise ValueError("the paper gives no sizes of its VQ tokenizer (it adapts Parti's); --preset paper "
@@ -423,7 +423,7 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "generate":
         from PIL import Image
 
-        from gats_mm.text_to_image import generate_images, tile
+        from gats_mm.inference.text_to_image import generate_images, tile
 
         if not 1 <= args.grid <= 64 or not 1 <= args.scale <= 16:
             raise ValueError("--grid must lie in 1..64 and --scale in 1..16")
@@ -443,11 +443,11 @@ def _run(args: argparse.Namespace) -> dict | None:
             if error.name != "gradio":
                 raise
             raise ImportError('the demo needs Gradio: pip install "gats-mm[demo]"') from None
-        from gats_mm.loop import Loop
+        from gats_mm.inference.loop import Loop
 
         serve(Loop.from_pretrained(args.checkpoint, args.vq), args.host, args.port, args.concurrency)
     elif args.command == "plot":
-        from gats_mm.curves import plot, read_log
+        from gats_mm.train.curves import plot, read_log
 
         runs = []
         for spec in args.log:
@@ -455,7 +455,7 @@ def _run(args: argparse.Namespace) -> dict | None:
             runs.append((label or Path(path).parent.name, read_log(path)))
         print(f"curves saved to {plot(runs, args.key, args.out, args.title)}")
     elif args.command == "swap":
-        from gats_mm.curves import read_log, swap_figure, swap_ratio
+        from gats_mm.train.curves import read_log, swap_figure, swap_ratio
 
         vit, bimodal = read_log(args.vit_log), read_log(args.bimodal_log)
         swap_figure(vit, bimodal, args.out)
@@ -465,8 +465,8 @@ def _run(args: argparse.Namespace) -> dict | None:
 
         import numpy as np
 
-        from gats_mm.captioning import MAX_CAPTION_TOKENS, caption_images
         from gats_mm.images import load_image
+        from gats_mm.inference.captioning import MAX_CAPTION_TOKENS, caption_images
 
         if not 1 <= args.max_tokens <= MAX_CAPTION_TOKENS:
             raise ValueError(f"--max-tokens must be between 1 and {MAX_CAPTION_TOKENS}")
@@ -528,13 +528,13 @@ def _run(args: argparse.Namespace) -> dict | None:
         model, vq = _load(args)
         return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.steps, progress=True)
     elif args.command == "eval" and args.action == "lm":
+        from gats_mm.core.transformer import Transformer
         from gats_mm.evaluate.lm import evaluate_lm
-        from gats_mm.transformer import Transformer
 
         return evaluate_lm(Transformer.from_pretrained(args.checkpoint), args.n, args.seed)
     elif args.command == "eval" and args.action == "vq":
         from gats_mm.evaluate.vq import evaluate_vq
-        from gats_mm.vq import VQTokenizer
+        from gats_mm.models.vq import VQTokenizer
 
         return evaluate_vq(VQTokenizer.from_pretrained(args.checkpoint), args.n, args.seed)
     elif args.command == "eval":

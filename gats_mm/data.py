@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from gats_mm.images import ImageError, load_image
-from gats_mm.text import load_tokenizer, normalise, tokenize
+from gats_mm.models.text import load_tokenizer, normalise, tokenize
 from gats_mm.world import dataset
 from gats_mm.world.description import Scene
 from gats_mm.world.language import caption

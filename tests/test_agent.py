@@ -16,11 +16,11 @@ from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import evaluate_agent
 from gats_mm.agent.policy import Agent, Rollout, action_model, agent_gats
 from gats_mm.agent.rollout import rollout
+from gats_mm.agent.train import Episodes, build_agent, train_agent, validation
 from gats_mm.cli import main
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import Episodes, build_agent, train_agent, validation
-from gats_mm.transformer import Transformer
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.language import FAMILIES
 
 

@@ -10,10 +10,10 @@ from gats_mm.agent.dagger import relabel
 from gats_mm.agent.demos import POSITIONS, Demos, positions_of
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import expert_bins, frame_codes
+from gats_mm.agent.train import folder_weights, split_episodes, train_agent
 from gats_mm.cli import main
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import folder_weights, split_episodes, train_agent
-from gats_mm.vq import VQTokenizer
 
 SMALL = {"actor": {"width": 32, "depth": 2, "heads": 2}, "gats": {"width": 32, "heads": 2}}
 

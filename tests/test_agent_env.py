@@ -15,7 +15,7 @@ from gats_mm.agent.demos import Demos, episode_seed, record
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.expert import act
 from gats_mm.agent.tasks import success
-from gats_mm.vq import VQTokenizer
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.language import FAMILIES, Goal
 from gats_mm.world.scene import EFFECTOR_RADIUS, World

@@ -14,10 +14,10 @@ from gats_mm.agent.evaluate import evaluate_agent
 from gats_mm.agent.find import Finder, covered_by_effector, find_loss, find_target, keypoint, patch_centres
 from gats_mm.agent.policy import Agent
 from gats_mm.agent.tasks import cell_centre, position, relative_target
+from gats_mm.agent.train import Episodes, privileged_state, train_agent, validation
 from gats_mm.cli import main
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import Episodes, privileged_state, train_agent, validation
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.language import FAMILIES
 from gats_mm.world.scene import World, render

@@ -12,11 +12,11 @@ from gats_mm.agent.evaluate import evaluate_agent, privileged_state
 from gats_mm.agent.find import covered_by_effector, keypoint
 from gats_mm.agent.goal import Starts, geometry, goal_errors, pooled, stand_ins, train_goal
 from gats_mm.agent.policy import Agent, Perception
+from gats_mm.agent.train import Episodes, effector_state, loss_steps, train_agent
+from gats_mm.agent.train import privileged_state as windows_state
 from gats_mm.cli import main
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import Episodes, effector_state, loss_steps, train_agent
-from gats_mm.train.agent import privileged_state as windows_state
-from gats_mm.vq import VQTokenizer
 
 SMALL = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}
 ARGS = {"steps": 2, "batch_size": 4, "window": 1, "context": 1, "val_episodes": 1, "progress": False}

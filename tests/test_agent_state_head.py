@@ -11,8 +11,8 @@ import torch
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.policy import Agent, action_model, agent_gats
 from gats_mm.agent.privileged import StateHead
-from gats_mm.train.agent import Episodes, fit_state_head, privileged_state, train_agent
-from gats_mm.transformer import Transformer
+from gats_mm.agent.train import Episodes, fit_state_head, privileged_state, train_agent
+from gats_mm.core.transformer import Transformer
 
 SMALL = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}
 ARGS = {"steps": 1, "batch_size": 4, "window": 1, "context": 1, "val_episodes": 1, "progress": False}

@@ -11,11 +11,11 @@ from gats_mm.agent.demos import POSITIONS, Demos, positions_of
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import expert_bins, finder_hits, frame_codes
 from gats_mm.agent.policy import Agent
+from gats_mm.agent.train import Episodes, train_agent
 from gats_mm.agent.views import BESIDE, TOUCH, place_effector, record
 from gats_mm.cli import main
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.train.agent import Episodes, train_agent
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.scene import EFFECTOR_RADIUS
 
 SMALL = {"actor": {"width": 16, "depth": 1, "heads": 2}, "gats": {"width": 16, "heads": 2}}

@@ -7,10 +7,9 @@ from helpers import randomize_scatter
 from PIL import Image
 from test_vit import tiny_vit
 
-from gats_mm.bimodal import Bimodal, load_model, swap
-from gats_mm.captioning import caption_images, lm_alone, prompt_ids
-from gats_mm.checkpoint import CheckpointError
 from gats_mm.cli import DEFAULT_LM, main
+from gats_mm.core.checkpoint import CheckpointError
+from gats_mm.core.maskgit import mask_tokens, maskgit_loss
 from gats_mm.evaluate.caption import (
     attribute_f1,
     exact_rate,
@@ -19,12 +18,13 @@ from gats_mm.evaluate.caption import (
     shape_word_at,
     teacher_forced_shape,
 )
-from gats_mm.language_model import next_token_loss
-from gats_mm.maskgit import mask_tokens, maskgit_loss
-from gats_mm.text import tokenize
+from gats_mm.inference.captioning import caption_images, lm_alone, prompt_ids
+from gats_mm.models.bimodal import Bimodal, load_model, swap
+from gats_mm.models.language_model import next_token_loss
+from gats_mm.models.text import tokenize
+from gats_mm.models.vit import CODEBOOK, MASK_CODE, ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.train.bimodal import train_bimodal
-from gats_mm.vit import CODEBOOK, MASK_CODE, ViT
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.dataset import build
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.splits import split_scene

@@ -104,7 +104,7 @@ def test_the_parsers_choice_lists_are_the_code_s():
     """The CLI keeps copies of choice lists defined beside torch code, so that --help needs no torch."""
     from gats_mm import cli
     from gats_mm.agent import commands
-    from gats_mm.languages import LANGUAGES
+    from gats_mm.models.languages import LANGUAGES
     from gats_mm.train.lm import DEFAULT_TRAITS
     from gats_mm.train.optim import SCHEDULES
 
@@ -115,7 +115,7 @@ def test_the_parsers_choice_lists_are_the_code_s():
 def test_a_checkpoint_folder_holding_a_run_s_log_is_never_emptied(tmp_path, capsys):
     """Each save replaces the checkpoint folder whole: one holding anything else is refused."""
     from gats_mm import Transformer
-    from gats_mm.checkpoint import CheckpointError
+    from gats_mm.core.checkpoint import CheckpointError
 
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "log.jsonl").write_text('{"step": 1}\n')

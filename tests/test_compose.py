@@ -5,8 +5,8 @@ import torch
 from helpers import agent_episode, randomize_scatter, three_streams
 
 from gats_mm import GATS, Composite, Modality, Transformer, placement
-from gats_mm.compose import GATHERED, needed
-from gats_mm.streams import StreamLayout
+from gats_mm.core.compose import GATHERED, needed
+from gats_mm.core.streams import StreamLayout
 
 
 def test_placement_paper_formula():

@@ -3,7 +3,7 @@ import json
 import pytest
 
 from gats_mm.cli import main
-from gats_mm.curves import plot, read_log, swap_ratio
+from gats_mm.train.curves import plot, read_log, swap_ratio
 
 
 def write_log(path, records):

@@ -2,7 +2,7 @@ import pytest
 import torch
 from helpers import three_streams
 
-from gats_mm.decoding import Decoder
+from gats_mm.core.decoding import Decoder
 
 
 def _prefilled(contexts, gats_contexts, drop=None, outputs=None):

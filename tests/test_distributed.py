@@ -37,8 +37,8 @@ def train_stages(data: Path, out: Path, demos: Path, frozen: Path | None = None,
     that run's ViT, so that both runs train from the same models. ``interrupt``: the lm run stops
     before step 4 and resumes from its state of step 2."""
     import gats_mm.train.lm as lm
+    from gats_mm.agent.train import train_agent
     from gats_mm.train import distributed
-    from gats_mm.train.agent import train_agent
     from gats_mm.train.bimodal import train_bimodal
     from gats_mm.train.vit import train_vit
 

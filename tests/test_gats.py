@@ -4,9 +4,9 @@ import torch.nn.functional as F
 from helpers import randomize_scatter
 
 from gats_mm import GATSLayer, Modality
-from gats_mm.gats import CPU_PAD_MIN_QUERIES, RECENCY_GRID_RMS, attention, query_units, recency_init
-from gats_mm.reference import dense_gats_layer
-from gats_mm.transformer import patch_positions
+from gats_mm.core.gats import CPU_PAD_MIN_QUERIES, RECENCY_GRID_RMS, attention, query_units, recency_init
+from gats_mm.core.reference import dense_gats_layer
+from gats_mm.core.transformer import patch_positions
 
 # Figure 2 (bottom) of the paper, in our terms: three modalities, every N_m = 2, arrivals
 # interleaved over steps 0..7 (a at 0, b at 1, a at 2, c at 3, b at 4, a at 5, a and b at 6, c at 7).
@@ -87,7 +87,7 @@ def test_gather_never_sees_later_steps():
 @pytest.mark.parametrize("contexts", [(3, 5, 2), (9, 20, 6), (3, 14, 2)], ids=["built", "factored", "mixed"])
 def test_gather_matches_dense_reference(seed, contexts):
     """Windows shorter than their streams are built; streams no longer than a window are
-    attended factored (:class:`gats_mm.gats.Window`)."""
+    attended factored (:class:`gats_mm.core.gats.Window`)."""
     g = torch.Generator().manual_seed(seed)
     mods = [
         Modality("a", 8, contexts[0], steered=False),
@@ -130,7 +130,7 @@ def test_shared_and_unseen_windows_match_dense_reference(image_first, text_conte
 @pytest.mark.parametrize("length", [3, 6, 9])
 def test_one_step_of_unpadded_queries_matches_dense_reference(length):
     """A frame's codes (one step, no padding) take the window of their stream's newest tokens
-    without a search (:meth:`gats_mm.gats.Window.newest`): shorter than, as long as and longer
+    without a search (:meth:`gats_mm.core.gats.Window.newest`): shorter than, as long as and longer
     than the window of 6, after another stream's tokens."""
     g = torch.Generator().manual_seed(length)
     layer = GATSLayer([Modality("text", 12, 4), Modality("image", 8, 6)], 16, 4, 32)

@@ -1,4 +1,4 @@
-"""HuggingFace models as GATS components (gats_mm.hf): identity at init against the models' own
+"""HuggingFace models as GATS components (gats_mm.models.hf): identity at init against the models' own
 hidden states, streaming, and MiniLM steering our vision model."""
 
 import numpy as np
@@ -7,10 +7,10 @@ import torch
 import transformers
 
 from gats_mm import GATS, Composite, Modality, Transformer
-from gats_mm.hf import minilm, wrap
-from gats_mm.maskgit import mask_tokens, maskgit_loss
+from gats_mm.core.maskgit import mask_tokens, maskgit_loss
+from gats_mm.models.hf import minilm, wrap
+from gats_mm.models.vit import CODEBOOK, MASK_CODE, vision_model
 from gats_mm.train.text_image import image_codes
-from gats_mm.vit import CODEBOOK, MASK_CODE, vision_model
 from gats_mm.world.dataset import build
 from gats_mm.world.language import caption
 

@@ -3,8 +3,8 @@ import re
 import numpy as np
 import pytest
 
+from gats_mm.models.text import load_tokenizer
 from gats_mm.world import language
-from gats_mm.text import load_tokenizer
 from gats_mm.world.description import COLORS, MAX_BLOCKS, SHAPES, Block, Scene, sample_scene
 from gats_mm.world.language import (
     CELL_WORDS,

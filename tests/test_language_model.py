@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from gats_mm import Transformer
-from gats_mm.checkpoint import CheckpointError
-from gats_mm.language_model import next_token_loss, tied_logits
-from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.core.checkpoint import CheckpointError
+from gats_mm.models.language_model import next_token_loss, tied_logits
+from gats_mm.models.text import load_tokenizer, tokenize
 from gats_mm.train.lm import train_lm
 
 

@@ -7,7 +7,7 @@ import torch
 from gats_mm import Transformer
 from gats_mm.cli import main
 from gats_mm.evaluate.lm import attribute_probes, probe_accuracy
-from gats_mm.text import load_tokenizer
+from gats_mm.models.text import load_tokenizer
 
 
 def tiny_lm(depth: int = 2) -> Transformer:

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from gats_mm.maskgit import cosine_schedule, decode, guided_logits, mask_tokens, maskgit_loss
+from gats_mm.core.maskgit import cosine_schedule, decode, guided_logits, mask_tokens, maskgit_loss
 
 MASK = 16  # codes 0..15, [MASK] = 16
 

@@ -82,7 +82,7 @@ def test_the_shipped_tokenizer_loads_without_the_training_half_of_tokenizers():
     probe = (
         "import sys\n"
         "sys.modules['tokenizers.trainers'] = None  # any import of it now fails\n"
-        "from gats_mm.text import decode, encode, load_tokenizer\n"
+        "from gats_mm.models.text import decode, encode, load_tokenizer\n"
         "tokenizer = load_tokenizer()\n"
         "print(decode(tokenizer, encode(tokenizer, 'An image of a red star.')))"
     )
@@ -98,6 +98,6 @@ def test_the_package_imports_its_core_names_lazily():
         text=True,
         check=True,
     )
-    assert result.stdout.split() == ["False", "gats_mm.gats"]
+    assert result.stdout.split() == ["False", "gats_mm.core.gats"]
     assert set(gats_mm.__all__) == set(gats_mm._EXPORTS) and all(hasattr(gats_mm, name) for name in gats_mm.__all__)
     assert re.fullmatch(r"\d+\.\d+\.\d+", gats_mm.__version__)

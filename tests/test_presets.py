@@ -4,10 +4,10 @@ meta device (no memory is allocated)."""
 import pytest
 import torch
 
-from gats_mm.bimodal import bimodal_gats
-from gats_mm.presets import PRESETS, preset
-from gats_mm.transformer import Transformer
-from gats_mm.vit import vision_model, vit_gats
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.bimodal import bimodal_gats
+from gats_mm.models.presets import PRESETS, preset
+from gats_mm.models.vit import vision_model, vit_gats
 
 
 def count(module) -> int:

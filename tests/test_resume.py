@@ -160,7 +160,7 @@ def test_an_interrupted_agent_run_resumes_to_the_same_weights(tmp_path, monkeypa
     """The agent's loop (its numpy generator draws the windows and the dropped instructions)."""
     from test_bimodal import tiny_vit
 
-    import gats_mm.train.agent as agent
+    import gats_mm.agent.train as agent
 
     tiny_vit().save_pretrained(tmp_path / "vit")
 

@@ -3,7 +3,7 @@ import re
 import numpy as np
 import pytest
 
-from gats_mm import text
+from gats_mm.models import text
 from gats_mm.paths import DEFAULT_TEXT_TOKENIZER
 from gats_mm.world import language
 from gats_mm.world.description import MAX_BLOCKS, sample_scene
@@ -74,7 +74,7 @@ def test_unseen_words_spell_out_instead_of_unk(shipped):
 def test_default_path_is_the_repos_data_folder():
     root = DEFAULT_TEXT_TOKENIZER.parents[2]
     assert root / "tokenizers" / "text" / "tokenizer.json" == DEFAULT_TEXT_TOKENIZER
-    assert (root / "gats_mm" / "text.py").is_file()
+    assert (root / "gats_mm" / "models" / "text.py").is_file()
     assert not (root / "tokenizers" / "__init__.py").exists()  # a data folder, not a package
 
 

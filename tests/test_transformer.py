@@ -2,8 +2,8 @@ import pytest
 import torch
 
 from gats_mm import Transformer
-from gats_mm.streams import StreamLayout
-from gats_mm.transformer import patch_positions
+from gats_mm.core.streams import StreamLayout
+from gats_mm.core.transformer import patch_positions
 
 
 def test_later_steps_never_seen_and_same_step_bidirectional():

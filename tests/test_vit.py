@@ -7,19 +7,19 @@ import pytest
 import torch
 from helpers import randomize_scatter
 
-from gats_mm.bimodal import swap
-from gats_mm.checkpoint import CheckpointError
 from gats_mm.cli import DEFAULT_GUIDANCE as CLI_GUIDANCE
 from gats_mm.cli import DEFAULT_LM, main
+from gats_mm.core.checkpoint import CheckpointError
+from gats_mm.core.transformer import Transformer
 from gats_mm.evaluate.t2i import color_cell_match, placement, prompts, score, sensitivity, shape_hits
+from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images, tile
+from gats_mm.models.bimodal import swap
+from gats_mm.models.text import tokenize
+from gats_mm.models.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, ViT, vision_model, vit_gats
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.text import tokenize
-from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images, tile
 from gats_mm.train.text_image import prepare
 from gats_mm.train.vit import Stage, stage_paths, steering_text, train_vit, train_vit_schedule
-from gats_mm.transformer import Transformer
-from gats_mm.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, ViT, vision_model, vit_gats
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.dataset import build
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.detector import detect

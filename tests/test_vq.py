@@ -3,8 +3,8 @@ import json
 import pytest
 import torch
 
-from gats_mm.checkpoint import CheckpointError
-from gats_mm.vq import GRIDS, VQConfig, VQTokenizer, psnr, reconstruction_loss
+from gats_mm.core.checkpoint import CheckpointError
+from gats_mm.models.vq import GRIDS, VQConfig, VQTokenizer, psnr, reconstruction_loss
 
 TINY = VQConfig(image_size=16, downsample=2, channels=(16, 16), code_dim=8, codebook_size=32)
 

@@ -12,7 +12,7 @@ from gats_mm.paths import DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
 
 DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Table results)
 CAMERA_CHOICES = ("top", "side")  # gats_mm.world.scene.CAMERAS
-LANGUAGE_CHOICES = ("lm", "minilm")  # gats_mm.languages.LANGUAGES
+LANGUAGE_CHOICES = ("lm", "minilm")  # gats_mm.models.languages.LANGUAGES
 PRIVILEGED = ("named", "goal", "reference", "family")  # gats_mm.agent.privileged.PARTS
 
 
@@ -154,7 +154,7 @@ def add_train_parser(train) -> None:
     log = Path("runs/agent/log.jsonl")
     stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
     stage.add_argument(
-        "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.presets; default tiny)"
+        "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.models.presets; default tiny)"
     )
     stage.add_argument("--gats-heads", type=int, default=None, help="GATS attention heads (default: the preset's)")
     stage.add_argument(
@@ -290,8 +290,8 @@ def run(args: argparse.Namespace) -> dict | None:
             args.agent, args.demos, args.out, args.starts, args.steps, args.batch_size, args.seed, args.held_out
         )
     if args.command == "train":
-        from gats_mm.presets import preset, sized
-        from gats_mm.train.agent import train_agent
+        from gats_mm.agent.train import train_agent
+        from gats_mm.models.presets import preset, sized
 
         train_agent(
             args.demos,
@@ -365,7 +365,7 @@ def run(args: argparse.Namespace) -> dict | None:
         from gats_mm.agent.evaluate import finder_hits
 
         return finder_hits(Agent.from_pretrained(args.checkpoint), args.demos, args.last)
-    from gats_mm.vq import VQTokenizer
+    from gats_mm.models.vq import VQTokenizer
 
     agent, vq = Agent.from_pretrained(args.checkpoint), VQTokenizer.from_pretrained(args.vq)
     if args.action == "eval":

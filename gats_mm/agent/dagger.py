@@ -31,9 +31,9 @@ from gats_mm.agent.demos import episode_seed, manifest, open_folder, positions_o
 from gats_mm.agent.env import MAX_STEPS, TableEnv
 from gats_mm.agent.evaluate import expert_bins, policy_generator, run_agent
 from gats_mm.agent.policy import Agent
-from gats_mm.checkpoint import weights_sha256
+from gats_mm.core.checkpoint import weights_sha256
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
-from gats_mm.vq import VQTokenizer
 
 
 def relabel(

@@ -48,7 +48,7 @@ from tqdm import tqdm
 from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.env import MAX_STEPS, SUBSTEPS, TIMESTEP, TableEnv
 from gats_mm.agent.expert import goal_point
-from gats_mm.checkpoint import weights_sha256
+from gats_mm.core.checkpoint import weights_sha256
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.world.dataset import write_atomic
 
@@ -268,7 +268,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     import torch
 
     from gats_mm.agent.expert import act
-    from gats_mm.vq import VQTokenizer
+    from gats_mm.models.vq import VQTokenizer
 
     out, k, start, stop, request, vq_path = job
     tokenizer = VQTokenizer.from_pretrained(vq_path)

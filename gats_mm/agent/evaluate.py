@@ -23,8 +23,8 @@ from gats_mm.agent.demos import Demos, positions_of
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.find import RADIUS
 from gats_mm.agent.policy import Agent
-from gats_mm.train.agent import Episodes, trainable, validation
-from gats_mm.vq import VQTokenizer
+from gats_mm.agent.train import Episodes, trainable, validation
+from gats_mm.models.vq import VQTokenizer
 
 EVAL_SPLIT = "val"
 

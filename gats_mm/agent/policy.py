@@ -40,7 +40,7 @@ from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS
 from gats_mm.agent.find import Finder, Found, covered_by_effector, keypoint
 from gats_mm.agent.goal import GoalEstimator, pooled
-from gats_mm.checkpoint import (
+from gats_mm.core.checkpoint import (
     described_by,
     find_referenced,
     load_weights,
@@ -48,13 +48,13 @@ from gats_mm.checkpoint import (
     reference,
     save_checkpoint,
 )
-from gats_mm.compose import GATHERED, Below, Composite, Feed
-from gats_mm.gats import GATS, Modality
-from gats_mm.languages import ReadsText, check, minilm_component
-from gats_mm.maskgit import guided_logits
+from gats_mm.core.compose import GATHERED, Below, Composite, Feed
+from gats_mm.core.gats import GATS, Modality
+from gats_mm.core.maskgit import guided_logits
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.languages import ReadsText, check, minilm_component
+from gats_mm.models.vit import ViT
 from gats_mm.paths import DEFAULT_VIT
-from gats_mm.transformer import Transformer
-from gats_mm.vit import ViT
 
 TEXT, ACTION = "text", "action"
 CAMERAS = ("top",)  # the top-down camera; a second camera (the paper's YCB case) is another name
@@ -81,7 +81,7 @@ def agent_gats(
     step's action tokens. The text is never steered; the cameras only when ``steer_vision``
     (the paper's Table 1 ablation turns it off). ``frame_grid`` (a frame's side in patches)
     starts the cameras' recency embeddings at the patches' positions
-    (:func:`gats_mm.gats.recency_init`)."""
+    (:func:`gats_mm.core.gats.recency_init`)."""
     return GATS(
         [
             Modality(TEXT, width=text_width, context=text_context, steered=False),
@@ -153,9 +153,10 @@ class Agent(ReadsText, nn.Module):
         goal_width: give the agent a goal estimator of this hidden width (None: none), which,
             when acting, stands in for the simulator's goal: see :meth:`add_goal_estimator`.
         vit_path: the ViT checkpoint the vision model (and LM) came from, recorded on save.
-        language: which language model ``lm`` is, one of :data:`gats_mm.languages.LANGUAGES` ("lm": the ViT's
-            causal LM, one step per token; "minilm": MiniLM wrapped by :func:`gats_mm.hf.wrap`,
-            the instruction as one step), and so which tokenizer :meth:`tokenize` uses (:mod:`gats_mm.languages`).
+        language: which language model ``lm`` is, one of :data:`gats_mm.models.languages.LANGUAGES`
+            ("lm": the ViT's causal LM, one step per token; "minilm": MiniLM wrapped by
+            :func:`gats_mm.models.hf.wrap`, the instruction as one step), and so which tokenizer
+            :meth:`tokenize` uses (:mod:`gats_mm.models.languages`).
     """
 
     kind = "agent"
@@ -299,7 +300,7 @@ class Agent(ReadsText, nn.Module):
         return pooled(self.lm(text, self.text_steps(text.shape[1], text.device), text_mask), text_mask)
 
     def feed(self) -> Feed | None:
-        """The :data:`gats_mm.compose.Feed` of an agent with a keypoint (None without): each
+        """The :data:`gats_mm.core.compose.Feed` of an agent with a keypoint (None without): each
         step's keypoints [B, W, 2], from the top camera's activations as the last GATS layer
         gathers them, mapped and added to the step's action tokens."""
         if self.keypoint is None:
@@ -418,7 +419,7 @@ class Agent(ReadsText, nn.Module):
     def finder_outputs(self) -> tuple[tuple[str, ...], tuple[str, ...]]:
         """The streams whose final hidden states, and those whose activations as the last GATS
         layer gathers them, the finder reads (``find_final``): for ``outputs`` and ``gathered`` of
-        :meth:`gats_mm.compose.Composite.forward`."""
+        :meth:`gats_mm.core.compose.Composite.forward`."""
         return ((FIND_CAMERA,), ()) if self.find_final else ((), (FIND_CAMERA,))
 
     def finder_input(self, hidden: Mapping[str, Tensor]) -> Tensor:
@@ -509,14 +510,14 @@ class Agent(ReadsText, nn.Module):
 
 class Perception:
     """The finder's marks of one step's frames (:meth:`Agent.perceive`) through a
-    :class:`gats_mm.compose.Session` that holds the instructions: they run through the LM once,
+    :class:`gats_mm.core.compose.Session` that holds the instructions: they run through the LM once,
     then each :meth:`marks` evaluates one step, its frames and action tokens told zeros in place
     of any privileged state (and of the effector's position, for an agent with
     ``untold_effector``), at the step after the instruction and without keeping it, so that
     each mark comes from its step alone, as in a one-step window of training. The session stops
     where the finder reads the top camera (:meth:`Agent.finder_outputs`): below the last GATS
     layer, which does not run (nor does anything else the finder does not read:
-    :func:`gats_mm.compose.needed`), or, with ``find_final``, at the camera's output.
+    :func:`gats_mm.core.compose.needed`), or, with ``find_final``, at the camera's output.
     ``below`` holds the last :meth:`marks`' frames below the first GATS layer (else None), which
     the policy's session of a rollout takes instead of running its lower vision blocks again."""
 
@@ -572,7 +573,7 @@ def marks_in(agent: Agent, hidden: Mapping[str, Tensor], effector: Tensor | None
 
 
 class Rollout:
-    """The agent acting step by step through a :class:`gats_mm.compose.Session` (section 4.2):
+    """The agent acting step by step through a :class:`gats_mm.core.compose.Session` (section 4.2):
     the instruction runs through the LM once, then each :meth:`act` feeds one frame per camera
     and the action tokens at the next step. Caches stay bounded (the vision and action models'
     contexts, GATS windows), so a step costs the same at step 5 as at step 200.

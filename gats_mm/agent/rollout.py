@@ -19,7 +19,7 @@ from PIL import Image
 from gats_mm.agent.env import CONTROL_HZ, TableEnv
 from gats_mm.agent.evaluate import EVAL_SPLIT, frame_codes, policy_generator, privileged_state, proprioception
 from gats_mm.agent.policy import Agent
-from gats_mm.vq import VQTokenizer
+from gats_mm.models.vq import VQTokenizer
 
 
 def rollout(

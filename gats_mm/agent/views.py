@@ -93,7 +93,7 @@ def _record_shard(job: tuple[Path, int, int, int, dict, str]) -> int:
     import torch
 
     from gats_mm.agent.evaluate import expert_bins
-    from gats_mm.vq import VQTokenizer
+    from gats_mm.models.vq import VQTokenizer
 
     out, k, start, stop, request, vq_path = job
     tokenizer = VQTokenizer.from_pretrained(vq_path)

@@ -5,7 +5,7 @@ decodes them; the same model then captions them, and each caption is compared wi
 (both parsed by the world's grammar). "Use the caption as the prompt" closes the loop. Tab
 "Caption an image": upload a PNG or JPEG and read the model's caption.
 
-Every model call goes through :class:`gats_mm.loop.Loop`; this file is the page and its
+Every model call goes through :class:`gats_mm.inference.loop.Loop`; this file is the page and its
 handlers only. Run it with ``gats-mm demo`` (or, from a checkout, ``python app/demo.py``: the same
 flags). Gradio is the ``demo`` extra: ``pip install "gats-mm[demo]"``.
 """
@@ -20,8 +20,8 @@ os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")  # the demo never cal
 import gradio as gr
 import numpy as np
 
-from gats_mm.loop import MAX_ITERATIONS, MAX_SAMPLES, Loop, compare
-from gats_mm.text_to_image import DEFAULT_GUIDANCE, MAX_PROMPT_CHARACTERS, tile
+from gats_mm.inference.loop import MAX_ITERATIONS, MAX_SAMPLES, Loop, compare
+from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, MAX_PROMPT_CHARACTERS, tile
 
 EXAMPLES = [
     "An image of a red star in the top left corner.",

@@ -28,27 +28,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from gats_mm.bimodal import Bimodal
-from gats_mm.captioning import caption_codes, caption_images, encode_images, lm_alone
 from gats_mm.data import load
 from gats_mm.evaluate.t2i import prompts
-from gats_mm.text import normalise
-from gats_mm.text_to_image import DEFAULT_GUIDANCE, generate_images
-from gats_mm.vq import VQTokenizer
+from gats_mm.inference.captioning import caption_codes, caption_images, encode_images, lm_alone
+from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, generate_images
+from gats_mm.models.bimodal import Bimodal
+from gats_mm.models.text import normalise
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
-from gats_mm.world.language import SHAPE_WORDS, ParseError, article, caption, parse
+from gats_mm.world.language import SHAPE_WORDS, article, caption, read
 from gats_mm.world.scene import render
 from gats_mm.world.splits import EVALUATION_SETS, evaluation_scenes
 
 ATTRIBUTES = ("color", "shape", "cell")
-
-
-def read(text: str) -> list[tuple[str, str, str]] | None:
-    """The (colour, shape, cell) summary a caption states, or None if it does not parse."""
-    try:
-        return parse(text)
-    except ParseError:
-        return None
 
 
 def exact_rate(scenes: list[Scene], stated: list[list | None]) -> float | None:

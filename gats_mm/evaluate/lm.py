@@ -14,7 +14,7 @@ block k):
   and colour at the caption's last token ([EOS], the newest token an image query gathers).
   Chance is 1 / 6.
 
-:func:`evaluate_lm` adds the held-out perplexities (:func:`gats_mm.train.lm.perplexity`).
+:func:`evaluate_lm` adds the held-out perplexities (:func:`gats_mm.models.language_model.perplexity`).
 """
 
 from __future__ import annotations
@@ -25,9 +25,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gats_mm.streams import StreamLayout
-from gats_mm.text import tokenize
-from gats_mm.transformer import Transformer
+from gats_mm.core.streams import StreamLayout
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.language_model import perplexity
+from gats_mm.models.text import tokenize
 from gats_mm.world.description import COLORS, SHAPES
 from gats_mm.world.language import SHAPE_WORDS, article, caption
 from gats_mm.world.splits import split_scene
@@ -128,7 +129,6 @@ def evaluate_lm(lm: Transformer, n: int = 2000, seed: int = 0, probes: int = 120
     """``gats-mm eval lm``: perplexity per token on ``n`` texts of the ``val`` split (other scenes
     and wordings) and of the ``test`` split (also naming the held-out combinations), and the
     :func:`attribute_probes` on ``probes`` captions."""
-    from gats_mm.train.lm import perplexity
     from gats_mm.world.language import corpus
 
     if n < 1:

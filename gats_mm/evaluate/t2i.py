@@ -36,9 +36,9 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from gats_mm.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images
-from gats_mm.vit import MASK_CODE, ViT
-from gats_mm.vq import VQTokenizer
+from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images
+from gats_mm.models.vit import MASK_CODE, ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.world.description import CELLS, COLORS, SHAPES, Scene
 from gats_mm.world.detector import detect
 from gats_mm.world.language import caption

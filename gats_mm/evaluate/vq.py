@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from gats_mm.vq import VQTokenizer, psnr
+from gats_mm.models.vq import VQTokenizer, psnr
 from gats_mm.world.detector import detect, match_blocks
 from gats_mm.world.scene import render
 from gats_mm.world.splits import split_scene

@@ -1,7 +1,7 @@
 """Recipe: the bimodal model, after the GATS swap (``gats-mm train bimodal``, sections 5.1, 5.3).
 
 The pretrained ViT's LM and vision model are kept, both frozen; its GATS is discarded and a new,
-larger one (:func:`gats_mm.bimodal.bimodal_gats`) is trained from scratch. Each batch runs twice
+larger one (:func:`gats_mm.models.bimodal.bimodal_gats`) is trained from scratch. Each batch runs twice
 through the same GATS: (a) caption then masked image, MaskGIT loss (caption dropped with
 probability ``caption_drop``, for guidance); (b) the unmasked image then the caption, next-token
 loss on the caption. loss = ``maskgit_weight`` * (a) + ``caption_weight`` * (b); a pass weighted 0 is skipped.
@@ -17,16 +17,16 @@ from pathlib import Path
 
 import torch
 
-from gats_mm.bimodal import Bimodal, swap
-from gats_mm.checkpoint import read_config
-from gats_mm.language_model import next_token_loss, token_pairs
-from gats_mm.languages import tokenizer
-from gats_mm.maskgit import maskgit_loss
+from gats_mm.core.checkpoint import read_config
+from gats_mm.core.maskgit import maskgit_loss
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.bimodal import Bimodal, swap
+from gats_mm.models.language_model import next_token_loss, token_pairs
+from gats_mm.models.languages import tokenizer
+from gats_mm.models.vit import ViT
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
-from gats_mm.transformer import Transformer
-from gats_mm.vit import ViT
 
 
 @torch.no_grad()

@@ -17,36 +17,21 @@ Under torchrun each rank trains on its rows of the global batch (:mod:`gats_mm.t
 from __future__ import annotations
 
 import functools
-import math
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from gats_mm.core.transformer import Transformer
 from gats_mm.data import describe, is_import, load
-from gats_mm.language_model import next_token_loss, tied_logits, token_pairs
-from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.models.language_model import next_token_loss, perplexity, tied_logits, token_pairs
+from gats_mm.models.text import load_tokenizer, tokenize
 from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
-from gats_mm.transformer import Transformer
 from gats_mm.world.language import corpus
 
 DEFAULT_TRAITS = 0.5  # how often a corpus caption says a block's shape trait, and its colour trait (docs/shapes.md)
-
-
-@torch.no_grad()
-def perplexity(model: Transformer, ids: torch.Tensor, mask: torch.Tensor, batch_size: int = 256) -> float:
-    """exp of the mean next-token cross-entropy over every real token pair of ``ids``."""
-    model.eval()
-    total, count = 0.0, 0
-    for start in range(0, len(ids), batch_size):
-        x, m = ids[start : start + batch_size], mask[start : start + batch_size]
-        pairs = int(token_pairs(m).sum())
-        total += next_token_loss(tied_logits(model, model(x, mask=m)), x, m).item() * pairs
-        count += pairs
-    model.train()
-    return math.exp(total / count)
 
 
 def train_lm(

@@ -9,7 +9,7 @@ A state folder ``state-00000250/`` (the step, zero-padded) holds:
   batches, which is the data position), the recipe's own counters, and each file's SHA-256.
 
 No pickle: tensors in safetensors, everything else JSON. A folder is written under a temporary
-name, fsynced and renamed (:func:`gats_mm.checkpoint.write_atomically`), and the last ``keep``
+name, fsynced and renamed (:func:`gats_mm.core.checkpoint.write_atomically`), and the last ``keep``
 are kept. :func:`load_latest` restores the newest folder whose files match their digests; a
 truncated or corrupted one is reported by name and the one before it is used.
 """
@@ -28,7 +28,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from gats_mm.checkpoint import CheckpointError, write_atomically
+from gats_mm.core.checkpoint import CheckpointError, write_atomically
 
 STATE = "state.json"
 _NAME = re.compile(r"state-(\d{8})")

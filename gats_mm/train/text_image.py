@@ -27,14 +27,14 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from gats_mm.core.maskgit import mask_tokens, maskgit_loss
 from gats_mm.data import describe, is_import, load
-from gats_mm.maskgit import mask_tokens, maskgit_loss
+from gats_mm.models.vit import MASK_CODE, ViT
+from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
-from gats_mm.vit import MASK_CODE, ViT
-from gats_mm.vq import VQTokenizer
 from gats_mm.world.dataset import save_array_atomic
 
 Tokenize = Callable[[list[str]], tuple[Tensor, Tensor]]  # texts -> ids, mask [B, L]

@@ -19,15 +19,15 @@ from pathlib import Path
 
 import torch
 
-from gats_mm.checkpoint import read_config
-from gats_mm.gats import GATS, Modality
-from gats_mm.languages import minilm_component, tokenizer
-from gats_mm.maskgit import maskgit_loss
+from gats_mm.core.checkpoint import read_config
+from gats_mm.core.gats import GATS, Modality
+from gats_mm.core.maskgit import maskgit_loss
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.languages import minilm_component, tokenizer
+from gats_mm.models.vit import TEXT, ViT, vision_model, vit_gats
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train import distributed
 from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
-from gats_mm.transformer import Transformer
-from gats_mm.vit import TEXT, ViT, vision_model, vit_gats
 
 
 def train_vit(

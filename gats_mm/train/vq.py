@@ -25,10 +25,10 @@ from torch import Tensor
 from vector_quantize_pytorch.vector_quantize_pytorch import batched_sample_vectors
 
 from gats_mm.data import load
+from gats_mm.models.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
 from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
-from gats_mm.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
 
 
 def sample_global(samples: Tensor, num: int) -> Tensor:

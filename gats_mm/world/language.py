@@ -443,6 +443,14 @@ def parse(caption: str) -> list[tuple[str, str, str]]:
     return _read_caption(caption)[0]
 
 
+def read(text: str) -> list[tuple[str, str, str]] | None:
+    """The (colour, shape, cell) summary a caption states, or None if it does not parse."""
+    try:
+        return parse(text)
+    except ParseError:
+        return None
+
+
 def parse_relations(caption: str) -> list[tuple[tuple[str, str], str, tuple[str, str]]]:
     """The relations a caption states, as ((colour, shape), relation, (colour, shape)) in order."""
     return _read_caption(caption)[1]

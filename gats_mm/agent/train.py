@@ -53,12 +53,12 @@ from gats_mm.agent.actions import BINS, MAX_DELTA
 from gats_mm.agent.demos import POSITIONS, Demos
 from gats_mm.agent.find import Finder, Found, find_hits, find_loss, locate_loss
 from gats_mm.agent.policy import Agent, action_model, agent_gats, with_context
-from gats_mm.languages import minilm_component
+from gats_mm.models.languages import minilm_component
+from gats_mm.models.vit import ViT
 from gats_mm.paths import DEFAULT_VIT
 from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
-from gats_mm.vit import ViT
 from gats_mm.world.language import FAMILIES
 
 
@@ -470,7 +470,7 @@ def train_agent(
     share of the episodes) and save it in ``out``. ``cameras``
     defaults to every camera the demonstrations recorded; ``context``: the frames the vision and
     action models see (the paper's 4); ``language``: the frozen instruction encoder, the ViT's
-    LM or MiniLM (:data:`gats_mm.languages.LANGUAGES`); ``proprioception``: the action model reads
+    LM or MiniLM (:data:`gats_mm.models.languages.LANGUAGES`); ``proprioception``: the action model reads
     the effector's position (which the demonstrations must hold); ``init``: an agent checkpoint to
     start from (a curriculum's earlier stage, e.g. trained on scenes of fewer blocks), whose
     configuration then replaces ``vit``, ``steer_vision``, ``context``, ``actor``, ``gats``,

@@ -20,8 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gats_mm.checkpoint import described_by, load_weights, read_config, save_checkpoint
-from gats_mm.streams import StreamLayout, as_batch
+from gats_mm.core.checkpoint import described_by, load_weights, read_config, save_checkpoint
+from gats_mm.core.streams import StreamLayout, as_batch
 
 KV = tuple[Tensor, Tensor]
 

@@ -3,7 +3,7 @@
 Every (query, token) pair is tested for membership in the query's gathered set G with a dense
 [T_q, T] mask, and each gathered token is embedded with its recency rank, layer-normed and
 projected per pair, exactly as section 2.1 reads. O(T^2 d): use it on small inputs only.
-:meth:`gats_mm.gats.GATSLayer.run` must agree with it.
+:meth:`gats_mm.core.gats.GATSLayer.run` must agree with it.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from gats_mm.gats import GATSLayer, _gatherable, layouts_for
+from gats_mm.core.gats import GATSLayer, _gatherable, layouts_for
 
 
 def dense_gats_layer(

@@ -33,7 +33,7 @@ no longer than its window (a caption) is not built per query at all: scores agai
 and against the recency slots are taken apart and combined per slot (:class:`Window`). In a
 streaming session a stream that gets no new tokens keeps its built window (:meth:`Memory.whole`):
 a caption's tokens reuse the image's. Only queries inside their own window finish the block.
-:mod:`gats_mm.reference` computes the same layer the direct, quadratic way.
+:mod:`gats_mm.core.reference` computes the same layer the direct, quadratic way.
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from gats_mm.streams import StreamLayout
-from gats_mm.transformer import patch_positions
+from gats_mm.core.streams import StreamLayout
+from gats_mm.core.transformer import patch_positions
 
 _BIG = torch.iinfo(torch.long).max
 _IDENTITY_GATE_BIAS = -6.0
@@ -87,7 +87,7 @@ def recency_init(modality: Modality, width: int) -> Tensor:
 
     N(0, 0.02) in general. For a stream of G x G frames (``modality.grid``) the slots of a
     window that ends at a frame's last patch hold that frame in reverse raster order, so slot j
-    starts at the fixed 2-D sine-cosine position (:func:`gats_mm.transformer.patch_positions`)
+    starts at the fixed 2-D sine-cosine position (:func:`gats_mm.core.transformer.patch_positions`)
     of patch (G² - 1 - j) mod G², at RMS ``RECENCY_GRID_RMS`` per channel. The table is still
     learned. From a random table a query can tell where a gathered patch lies only from the
     component's own activations: one GATS layer reading the effector's position off a
@@ -347,7 +347,7 @@ class GATSLayer(nn.Module):
         """What :meth:`_factors` needs of the parameters alone, for stream ``name``: the folded
         key/value weight (:meth:`_kv_weight`) with the centred recency embedding e_c scaled by
         2 / d below it, [2d + N, d], and e_c's mean square per slot [N]. A decoder computes them
-        once (:mod:`gats_mm.decoding`)."""
+        once (:mod:`gats_mm.core.decoding`)."""
         e = self.recency[name]
         ec = e - e.mean(-1, keepdim=True)
         return torch.cat([self._kv_weight(), ec * (2 / self.width)]), ec.pow(2).mean(-1)

@@ -2,7 +2,7 @@
 codes, joined by a small GATS and trained for text-to-image generation with the MaskGIT loss.
 
 Streams. The caption is the ``text`` stream, one step per token when our causal LM reads it, all
-at one step when MiniLM does (``language="minilm"``, :mod:`gats_mm.languages`); the image is
+at one step when MiniLM does (``language="minilm"``, :mod:`gats_mm.models.languages`); the image is
 the ``image`` stream, all of its codes at one step after the caption (the vision model attends
 over the whole image at once, as MaskGIT needs). By default GATS steers only the image: the loss
 is on the image alone, and the text tokens come before the image, so their gathered sets never
@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from gats_mm.checkpoint import (
+from gats_mm.core.checkpoint import (
     CheckpointError,
     described_by,
     find_referenced,
@@ -36,14 +36,14 @@ from gats_mm.checkpoint import (
     save_checkpoint,
     weights_sha256,
 )
-from gats_mm.compose import Composite
-from gats_mm.gats import GATS, Modality
-from gats_mm.languages import LANGUAGES, ReadsText, check, minilm_component
-from gats_mm.maskgit import decode, guided_logits
+from gats_mm.core.compose import Composite
+from gats_mm.core.gats import GATS, Modality
+from gats_mm.core.maskgit import decode, guided_logits
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.languages import LANGUAGES, ReadsText, check, minilm_component
 from gats_mm.paths import DEFAULT_LM
-from gats_mm.transformer import Transformer
 
-CODEBOOK = 512  # VQ codes 0..511 (gats_mm.vq's codebook); the vision model's [MASK] id follows them
+CODEBOOK = 512  # VQ codes 0..511 (gats_mm.models.vq's codebook); the vision model's [MASK] id follows them
 MASK_CODE = CODEBOOK
 TEXT, IMAGE = "text", "image"
 
@@ -73,7 +73,7 @@ def vit_gats(
     """A GATS over (text, image). Every image query gathers the whole image and the last
     ``text_context`` caption tokens; the image is steered, the text only when ``steer_text``.
     ``image_grid`` (the image's side in patches) starts the image's recency embedding at the
-    patches' positions (:func:`gats_mm.gats.recency_init`); None keeps the N(0, 0.02) start
+    patches' positions (:func:`gats_mm.core.gats.recency_init`); None keeps the N(0, 0.02) start
     the shipped ViT was trained from."""
     return GATS(
         [
@@ -94,8 +94,8 @@ class ViT(ReadsText, nn.Module):
         lm: the pretrained language model (frozen here). vision: the vision model (trained).
         gats: a GATS over ``text`` and ``image`` (see :func:`vit_gats`).
         lm_path: where ``lm`` was loaded from, recorded in the checkpoint (with its hash).
-        language: which language model ``lm`` is (:data:`gats_mm.languages.LANGUAGES`): "lm",
-            ours, or "minilm", MiniLM wrapped by :func:`gats_mm.hf.wrap` (no ``lm_path``: the
+        language: which language model ``lm`` is (:data:`gats_mm.models.languages.LANGUAGES`): "lm",
+            ours, or "minilm", MiniLM wrapped by :func:`gats_mm.models.hf.wrap` (no ``lm_path``: the
             checkpoint names it).
     """
 

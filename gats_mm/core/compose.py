@@ -15,9 +15,9 @@ from dataclasses import fields, replace
 import torch
 from torch import Tensor, nn
 
-from gats_mm.gats import GATS, Memory, layouts_for
-from gats_mm.streams import StreamLayout, StreamTail, as_batch
-from gats_mm.transformer import KV, AttentionContext
+from gats_mm.core.gats import GATS, Memory, layouts_for
+from gats_mm.core.streams import StreamLayout, StreamTail, as_batch
+from gats_mm.core.transformer import KV, AttentionContext
 
 GATHERED = ":gathered"  # key suffix of a stream's activations as the last GATS layer gathers them
 # feed(xs, seen) -> xs: called after the last GATS layer with the streams' activations after it
@@ -267,7 +267,7 @@ class Session:
         self.memory: list[dict[str, Memory]] = [{} for _ in model.gats.layers]
         self.last_step: int | None = None
         self.below: dict[str, Below] = {}  # the last call's streams below their first GATS layer
-        self.decoder = None  # the gats_mm.decoding.Decoder that holds a stream, while one does
+        self.decoder = None  # the gats_mm.core.decoding.Decoder that holds a stream, while one does
 
     def step(
         self,

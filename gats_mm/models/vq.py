@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from vector_quantize_pytorch import VectorQuantize
 
-from gats_mm.checkpoint import described_by, load_weights, read_config, save_checkpoint
+from gats_mm.core.checkpoint import described_by, load_weights, read_config, save_checkpoint
 from gats_mm.paths import DEFAULT_VQ
 
 

@@ -12,8 +12,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
-from gats_mm.vit import MASK_CODE, TEXT, ViT
-from gats_mm.vq import VQTokenizer
+from gats_mm.models.vit import MASK_CODE, TEXT, ViT
+from gats_mm.models.vq import VQTokenizer
 
 DEFAULT_GUIDANCE = 1.0  # picked by the sweep in docs/text_to_image.md
 MAX_PROMPT_CHARACTERS = 1000

@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from gats_mm.bimodal import Bimodal, load_model
-from gats_mm.captioning import CaptionResult, caption_images
-from gats_mm.evaluate.caption import read
 from gats_mm.images import load_image
-from gats_mm.text_to_image import DEFAULT_GUIDANCE, generate_images
-from gats_mm.vq import VQTokenizer
+from gats_mm.inference.captioning import CaptionResult, caption_images
+from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, generate_images
+from gats_mm.models.bimodal import Bimodal, load_model
+from gats_mm.models.vq import VQTokenizer
+from gats_mm.world.language import read
 
 MAX_SAMPLES = 16
 MAX_ITERATIONS = 32

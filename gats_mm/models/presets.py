@@ -3,9 +3,9 @@ and ``paper``, the paper's Supplementary tables ("ViT vision module", "ViT GATS 
 "Agent GATS module" hyperparameters).
 
 Each preset gives keyword arguments: ``lm`` for the language model :class:`Transformer`,
-``vision`` for :func:`gats_mm.vit.vision_model`, ``vit_gats`` for the ViT pretraining GATS
-(:func:`gats_mm.vit.vit_gats`), ``bimodal_gats`` for the GATS the swap trains
-(:func:`gats_mm.bimodal.bimodal_gats`), ``agent_gats`` for the image agent's and ``actor`` for
+``vision`` for :func:`gats_mm.models.vit.vision_model`, ``vit_gats`` for the ViT pretraining GATS
+(:func:`gats_mm.models.vit.vit_gats`), ``bimodal_gats`` for the GATS the swap trains
+(:func:`gats_mm.models.bimodal.bimodal_gats`), ``agent_gats`` for the image agent's and ``actor`` for
 its action model (:func:`gats_mm.agent.policy.action_model`).
 
 What the paper does not give is assumed, and named here: its 1.3B language model's shape

@@ -10,7 +10,7 @@ Both passes run through the same GATS parameters. The GATS swap (section 5.3): t
 discarded; :func:`swap` builds a bimodal model from a ViT's vision model and LM (our LM, when the
 ViT read its captions with MiniLM) and a fresh GATS.
 Captioning decodes through a :class:`Session`: the image step once, then the prompt, then one
-token per step against the KV caches, through a :class:`gats_mm.decoding.Decoder` of the session.
+token per step against the KV caches, through a :class:`gats_mm.core.decoding.Decoder` of the session.
 """
 
 from __future__ import annotations
@@ -21,12 +21,12 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from gats_mm.checkpoint import CheckpointError, read_config
-from gats_mm.decoding import Decoder
-from gats_mm.language_model import tied_logits
-from gats_mm.text import BOS_ID, EOS_ID
-from gats_mm.transformer import Transformer
-from gats_mm.vit import IMAGE, TEXT, ViT, vit_gats
+from gats_mm.core.checkpoint import CheckpointError, read_config
+from gats_mm.core.decoding import Decoder
+from gats_mm.core.transformer import Transformer
+from gats_mm.models.language_model import tied_logits
+from gats_mm.models.text import BOS_ID, EOS_ID
+from gats_mm.models.vit import IMAGE, TEXT, ViT, vit_gats
 
 
 def bimodal_gats(text_width: int, image_width: int, depth: int = 2, width: int = 128, heads: int = 16, **kwargs):
@@ -34,7 +34,7 @@ def bimodal_gats(text_width: int, image_width: int, depth: int = 2, width: int =
     times its heads (the paper's tables go from 512 wide, 8 heads to 2048, 16 for the bimodal
     model; with 16 heads of 8 rather than 8 of 16 the shipped recipe reaches the ViT's MaskGIT
     loss sooner and draws two-block prompts better, ``docs/swap.md``).
-    ``image_grid`` (in ``kwargs``): see :func:`gats_mm.vit.vit_gats`."""
+    ``image_grid`` (in ``kwargs``): see :func:`gats_mm.models.vit.vit_gats`."""
     return vit_gats(text_width, image_width, depth=depth, width=width, heads=heads, steer_text=True, **kwargs)
 
 

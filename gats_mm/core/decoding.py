@@ -10,7 +10,7 @@ prepares, once, what stays the same from token to token:
 - the stream's rotary phases and attention masks at all its coming positions;
 - per GATS layer, the windows of the other streams (built as :meth:`Memory.whole` builds them)
   at the head of one buffer whose tail is the stream's own window, rewritten at each token
-  (:func:`gats_mm.gats.newest_slots`), so that one attention call reads both without a copy;
+  (:func:`gats_mm.core.gats.newest_slots`), so that one attention call reads both without a copy;
 - each layer's parameter-only terms (:meth:`GATSLayer.factor_terms`, the value bias).
 
 A token then runs the component's blocks and the GATS layers as a session step does, and its
@@ -23,10 +23,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from gats_mm.compose import Session
-from gats_mm.gats import GATSLayer, Memory, attention, newest_slots
-from gats_mm.streams import StreamLayout
-from gats_mm.transformer import AttentionContext, rotary
+from gats_mm.core.compose import Session
+from gats_mm.core.gats import GATSLayer, Memory, attention, newest_slots
+from gats_mm.core.streams import StreamLayout
+from gats_mm.core.transformer import AttentionContext, rotary
 
 
 class _Layer:

@@ -33,13 +33,13 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from gats_mm.streams import StreamLayout
-from gats_mm.transformer import KV, block_causal, run_alone
+from gats_mm.core.streams import StreamLayout
+from gats_mm.core.transformer import KV, block_causal, run_alone
 
 try:
     import transformers
 except ImportError as error:  # pragma: no cover - the message is the point
-    raise ImportError('gats_mm.hf needs HuggingFace transformers: pip install "gats-mm[hf]"') from error
+    raise ImportError('gats_mm.models.hf needs HuggingFace transformers: pip install "gats-mm[hf]"') from error
 
 
 @dataclass(frozen=True)
@@ -102,17 +102,17 @@ class HFComponent(nn.Module):
         if isinstance(model, transformers.GPT2LMHeadModel):
             model = model.transformer
         if not isinstance(model, transformers.BertModel | transformers.GPT2Model):
-            raise TypeError(f"gats_mm.hf wraps BertModel and GPT2Model, got {type(model).__name__}")
+            raise TypeError(f"gats_mm.models.hf wraps BertModel and GPT2Model, got {type(model).__name__}")
         config = model.config
         if isinstance(model, transformers.BertModel):
             if getattr(config, "position_embedding_type", "absolute") != "absolute" or config.is_decoder:
-                raise ValueError("gats_mm.hf wraps BERT encoders with absolute positions only")
+                raise ValueError("gats_mm.models.hf wraps BERT encoders with absolute positions only")
             self.kind, layers = "bert", model.encoder.layer
             self.blocks: Sequence = tuple(_BertLayer(layer) for layer in layers)
             self.max_positions = config.max_position_embeddings
         else:
             if config.scale_attn_by_inverse_layer_idx or not config.scale_attn_weights or config.add_cross_attention:
-                raise ValueError("gats_mm.hf wraps GPT-2 models with the standard 1/sqrt(d) attention only")
+                raise ValueError("gats_mm.models.hf wraps GPT-2 models with the standard 1/sqrt(d) attention only")
             self.kind, layers = "gpt2", model.h
             self.blocks = tuple(_GPT2Layer(layer) for layer in layers)
             self.max_positions = config.n_positions

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gats_mm.bimodal import Bimodal
-from gats_mm.language_model import tied_logits
-from gats_mm.text import BOS_ID, EOS_ID, decode, encode, load_tokenizer
-from gats_mm.vq import VQTokenizer
+from gats_mm.models.bimodal import Bimodal
+from gats_mm.models.language_model import tied_logits
+from gats_mm.models.text import BOS_ID, EOS_ID, decode, encode, load_tokenizer
+from gats_mm.models.vq import VQTokenizer
 
 PROMPT = "An image of"
 MAX_CAPTION_TOKENS = 1024  # the most new tokens `gats-mm caption --max-tokens` asks for

@@ -1,12 +1,15 @@
-"""The language model's head and loss: a causal :class:`Transformer` over text tokens with
+"""The language model's head, loss and perplexity: a causal :class:`Transformer` over text tokens with
 shared input and output embeddings (paper, Supplementary: "shared encoder-decoder embeddings")."""
 
 from __future__ import annotations
 
+import math
+
+import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from gats_mm.transformer import Transformer
+from gats_mm.core.transformer import Transformer
 
 
 def tied_logits(model: Transformer, hidden: Tensor) -> Tensor:
@@ -28,3 +31,17 @@ def next_token_loss(logits: Tensor, ids: Tensor, mask: Tensor, reduction: str = 
     :func:`token_pairs`, :func:`gats_mm.train.distributed.share`)."""
     pairs = token_pairs(mask)
     return F.cross_entropy(logits[:, :-1][pairs], ids[:, 1:][pairs], reduction=reduction)
+
+
+@torch.no_grad()
+def perplexity(model: Transformer, ids: torch.Tensor, mask: torch.Tensor, batch_size: int = 256) -> float:
+    """exp of the mean next-token cross-entropy over every real token pair of ``ids``."""
+    model.eval()
+    total, count = 0.0, 0
+    for start in range(0, len(ids), batch_size):
+        x, m = ids[start : start + batch_size], mask[start : start + batch_size]
+        pairs = int(token_pairs(m).sum())
+        total += next_token_loss(tied_logits(model, model(x, mask=m)), x, m).item() * pairs
+        count += pairs
+    model.train()
+    return math.exp(total / count)

@@ -1,8 +1,8 @@
 """The frozen language model that reads a caption or an instruction: ours or MiniLM.
 
-``"lm"``: our causal LM (:mod:`gats_mm.text`'s BPE), one step per token, so each token sees only
+``"lm"``: our causal LM (:mod:`gats_mm.models.text`'s BPE), one step per token, so each token sees only
 the ones before it, as the LM was trained. ``"minilm"``: all-MiniLM-L6-v2 (bidirectional, from
-its wheel, wrapped by :func:`gats_mm.hf.wrap`), the whole text at one step, so every token sees
+its wheel, wrapped by :func:`gats_mm.models.hf.wrap`), the whole text at one step, so every token sees
 the whole sentence, as MiniLM was trained. A model that reads text (the ViT, the agent) records
 which in its checkpoint as ``"language"``.
 """
@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from gats_mm.text import load_tokenizer, tokenize
+from gats_mm.models.text import load_tokenizer, tokenize
 
 LANGUAGES = ("lm", "minilm")
 
@@ -28,7 +28,7 @@ def check(language: str) -> str:
 
 def minilm_component() -> nn.Module:
     """MiniLM (all-MiniLM-L6-v2, from its wheel) as a frozen GATS component."""
-    from gats_mm.hf import minilm, wrap
+    from gats_mm.models.hf import minilm, wrap
 
     return wrap(minilm()[0])
 
@@ -38,7 +38,7 @@ def tokenizer(language: str) -> Callable[[Sequence[str]], tuple[Tensor, Tensor]]
     if check(language) == "lm":
         bpe = load_tokenizer()
         return lambda texts: tokenize(texts, bpe)
-    from gats_mm.hf import MiniLMTokenizer, minilm_path
+    from gats_mm.models.hf import MiniLMTokenizer, minilm_path
 
     return MiniLMTokenizer(minilm_path() / "tokenizer.json")
 
