@@ -2,6 +2,23 @@
 
 The core's names are imported on first use (PEP 562), so ``import gats_mm`` and the command line's
 ``--help`` never load torch.
+
+Layers, lowest first. A module imports only modules of its own layer and of the layers on the
+lines before its own; the layers named on one line are independent (neither imports the other).
+Each name is a subpackage or a top-level module; this file counts as ``core``, whose names it
+re-exports. ``tests/test_layers.py`` reads this list and checks every import against it, those
+inside functions included:
+
+    paths, images     where the shipped models are; an image file read (both import nothing of ours)
+    core, world       the paper's method (GATS, interleaving, streams, the transformer, the dense
+                      reference, decoding, MaskGIT, checkpoints); the tabletop world
+    models            the LM's head, the text tokenizer, the ViT, the bimodal model, the VQ tokenizer
+    inference, data   captioning, text to image and the loop; the datasets recipes and evaluations read
+    evaluate          the evaluations
+    train             the training recipes (an LM run reports the evaluations' probes)
+    agent, demo       the agent (with its recipe and its closed-loop evaluation); the web demo
+    cli               the command line (it imports the heavy layers inside its commands, so that
+                      ``--help`` loads no heavy library)
 """
 
 from __future__ import annotations
