@@ -157,7 +157,7 @@ def caption(scene: Scene, rng: np.random.Generator, template: str | None = None,
 
     def located(b: Block) -> str:
         shape = _pick(rng, SHAPE_WORDS[b.shape])
-        traited = ((SHAPE_TRAITS, b.shape), (COLOUR_TRAITS, b.color))  # drawn in this order, as before
+        traited = ((SHAPE_TRAITS, b.shape), (COLOUR_TRAITS, b.color))  # shape first, then colour
         shape_trait, colour_trait = ([table[key]] if traits and rng.random() < traits else [] for table, key in traited)
         words = [b.color, *colour_trait, shape, *shape_trait]
         return f"{article(b.color)} {' '.join(words)}{_region(b.cell, style, rng)}"
