@@ -1,4 +1,11 @@
-"""The ``gats-mm`` command line. Every error is one line on stderr and exit code 2."""
+"""The ``gats-mm`` command line.
+
+Exit codes: 0 when the command did its work (an output the model is unsure of is still produced,
+with a one-line warning on stderr); 2 when it refused to start: a bad flag or value, or a path that
+is not what its flag needs (nothing was read or written); 1 when it started and failed, or, for a
+batch (``caption a.png b.png``), when some of its inputs failed (each named on stderr, the others
+done); 130 when interrupted. Every error is one line on stderr, never a traceback.
+"""
 
 from __future__ import annotations
 
@@ -13,13 +20,44 @@ from pathlib import Path
 from gats_mm import __version__
 from gats_mm.agent import commands as agent_commands
 from gats_mm.models.presets import sized
-from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_TEXT_TOKENIZER, DEFAULT_VIT, DEFAULT_VQ
+from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_VIT, DEFAULT_VQ
 
 # The parsers import neither torch, gradio nor mujoco, so `--help` is fast; these copies of
 # choice lists defined beside torch code are kept equal to them by tests.
 DEFAULT_GUIDANCE = 1.0  # gats_mm.inference.text_to_image.DEFAULT_GUIDANCE, picked by the sweep in docs/text_to_image.md
 SCHEDULE_CHOICES = ("cosine", "constant")  # gats_mm.train.optim.SCHEDULES
 DEFAULT_TRAITS = 0.5  # gats_mm.train.lm.DEFAULT_TRAITS
+MAX_ITERATIONS = 32  # gats_mm.inference.text_to_image.MAX_ITERATIONS
+MAX_GUIDANCE = 20.0  # gats_mm.inference.text_to_image.MAX_GUIDANCE
+MAX_CAPTION_TOKENS = 1024  # gats_mm.inference.captioning.MAX_CAPTION_TOKENS
+EXIT_FAILED, EXIT_REFUSED, EXIT_INTERRUPTED = 1, 2, 130
+RUNS = Path("runs")  # training's default outputs, never the shipped checkpoints
+
+
+class Refused(ValueError):
+    """The command line asks for what cannot be done; nothing was read or written (exit 2)."""
+
+
+def _ranged(kind: type, low: float | None = None, high: float | None = None):
+    """An argparse ``type``: ``kind`` (int or float) in low..high; argparse names the flag."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{'a whole number' if kind is int else 'a number'} expected, got {text!r}"
+            ) from None
+        if value != value or (low is not None and value < low) or (high is not None and value > high):
+            bounds = f"lie in {low:g}..{high:g}" if high is not None else f"be >= {low:g}"
+            raise argparse.ArgumentTypeError(f"must {bounds}, got {text}")
+        return value
+
+    return parse
+
+
+POSITIVE, COUNT = _ranged(int, 1), _ranged(int, 0)
+FRACTION = _ranged(float, 0.0, 1.0)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -35,53 +73,77 @@ def _parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     example = commands.add_parser("example", help="compose three components through GATS and print what it did")
-    example.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    example.add_argument("--train-steps", type=int, default=30, help="training steps of the toy task (default 30)")
+    example.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
+    example.add_argument("--train-steps", type=COUNT, default=30, help="training steps of the toy task (default 30)")
 
     data = commands.add_parser("data", help="build the tabletop world's datasets")
     data = data.add_subparsers(dest="action", metavar="ACTION", required=True)
     build = data.add_parser("build", help="render scenes into a sharded, resumable dataset folder")
     build.add_argument("--out", type=Path, required=True, help="dataset folder (created; rerun to resume)")
-    build.add_argument("--images", type=int, required=True, help="number of images")
-    build.add_argument("--seed", type=int, default=0, help="seed of the split's scene stream (default 0)")
+    build.add_argument("--images", type=POSITIVE, required=True, help="number of images")
+    build.add_argument("--seed", type=COUNT, default=0, help="seed of the split's scene stream (default 0)")
     build.add_argument("--split", choices=("train", "val", "test"), default="train", help="default train")
-    build.add_argument("--size", type=int, default=64, help="image size in pixels (default 64, at most 256)")
-    build.add_argument("--max-blocks", type=int, default=4, help="blocks per scene, 1 to this (default 4, at most 8)")
-    build.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
-    build.add_argument("--shard-size", type=int, default=1000, help="images per shard file (default 1000)")
+    build.add_argument(
+        "--size", type=_ranged(int, 1, 256), default=64, help="image size in pixels (default 64, at most 256)"
+    )
+    build.add_argument(
+        "--max-blocks", type=_ranged(int, 1, 8), default=4, help="blocks per scene, 1 to this (default 4, at most 8)"
+    )
+    build.add_argument("--workers", type=POSITIVE, default=None, help="processes (default: one per core)")
+    build.add_argument("--shard-size", type=POSITIVE, default=1000, help="images per shard file (default 1000)")
 
     imported = data.add_parser("import", help="your own images and captions as a dataset folder for every stage")
     imported.add_argument("--images", type=Path, required=True, help="folder the captions' files are relative to")
-    imported.add_argument("--captions", type=Path, required=True, help='JSON lines of {"file": ..., "caption": ...}')
+    imported.add_argument(
+        "--captions",
+        type=Path,
+        required=True,
+        help='JSON lines of {"file": ..., "caption": ...}, or a HuggingFace imagefolder metadata.jsonl '
+        '({"file_name": ..., and the --caption-column})',
+    )
+    imported.add_argument(
+        "--caption-column", default=None, help="the caption's key in each row (default: caption, else text)"
+    )
     imported.add_argument("--out", type=Path, required=True, help="dataset folder (created)")
-    imported.add_argument("--size", type=int, default=64, help="image size in pixels (default 64)")
-    imported.add_argument("--heldout", type=float, default=0.1, help="fraction held out (default 0.1)")
-    imported.add_argument("--seed", type=int, default=0, help="seed of the shuffle (default 0)")
+    imported.add_argument("--size", type=_ranged(int, 16, 256), default=64, help="image size in pixels (default 64)")
+    imported.add_argument(
+        "--heldout", type=_ranged(float, 0.0, 0.9), default=0.1, help="fraction held out (default 0.1)"
+    )
+    imported.add_argument("--seed", type=COUNT, default=0, help="seed of the shuffle (default 0)")
 
     corpus = data.add_parser("corpus", help="write the language model's text corpus (grammar only, no images)")
     corpus.add_argument("--out", type=Path, required=True, help="text file, one caption or instruction per line")
-    corpus.add_argument("--n", type=int, default=50_000, help="number of texts (default 50000)")
-    corpus.add_argument("--seed", type=int, default=0, help="seed of the text split's scenes (default 0)")
-    corpus.add_argument("--max-blocks", type=int, default=4, help="blocks per scene, 1 to this (default 4)")
+    corpus.add_argument("--n", type=POSITIVE, default=50_000, help="number of texts (default 50000)")
+    corpus.add_argument("--seed", type=COUNT, default=0, help="seed of the text split's scenes (default 0)")
     corpus.add_argument(
-        "--traits", type=float, default=DEFAULT_TRAITS, help=f"as `train lm --traits` (default {DEFAULT_TRAITS})"
+        "--max-blocks", type=_ranged(int, 1, 8), default=4, help="blocks per scene, 1 to this (default 4)"
+    )
+    corpus.add_argument(
+        "--traits", type=FRACTION, default=DEFAULT_TRAITS, help=f"as `train lm --traits` (default {DEFAULT_TRAITS})"
     )
 
     train = commands.add_parser("train", help="train a stage")
     train = train.add_subparsers(dest="action", metavar="STAGE", required=True)
     text = train.add_parser("tokenizer", help="the text tokenizer (HuggingFace tokenizers, BPE)")
-    text.add_argument("--out", type=Path, default=None, help="tokenizer.json path (default: the shipped one)")
-    text.add_argument("--n", type=int, default=None, help="corpus texts to train on (default: the shipped recipe's)")
-    text.add_argument("--seed", type=int, default=0, help="seed of the corpus (default 0)")
+    text.add_argument(
+        "--out",
+        type=Path,
+        default=RUNS / "tokenizer" / "tokenizer.json",
+        help="tokenizer.json path (default %(default)s)",
+    )
+    text.add_argument(
+        "--n", type=POSITIVE, default=None, help="corpus texts to train on (default: the shipped recipe's)"
+    )
+    text.add_argument("--seed", type=COUNT, default=0, help="seed of the corpus (default 0)")
     lm = train.add_parser("lm", help="the language model, on the world's text alone")
-    lm.add_argument("--out", type=Path, default=DEFAULT_LM, help=f"checkpoint folder (default {DEFAULT_LM})")
-    lm.add_argument("--steps", type=int, default=2000, help="optimiser steps (default 2000)")
-    lm.add_argument("--seed", type=int, default=0, help="random seed of the corpus and training (default 0)")
-    lm.add_argument("--texts", type=int, default=50_000, help="training texts (default 50000)")
+    lm.add_argument("--out", type=Path, default=RUNS / "lm" / "model", help="checkpoint folder (default %(default)s)")
+    lm.add_argument("--steps", type=POSITIVE, default=2000, help="optimiser steps (default 2000)")
+    lm.add_argument("--seed", type=COUNT, default=0, help="random seed of the corpus and training (default 0)")
+    lm.add_argument("--texts", type=POSITIVE, default=50_000, help="training texts (default 50000)")
     lm.add_argument("--data", type=Path, default=None, help="train on an import's captions (`gats-mm data import`)")
     lm.add_argument(
         "--traits",
-        type=float,
+        type=FRACTION,
         default=DEFAULT_TRAITS,
         help="probability that a corpus caption says a block's shape trait, and apart its colour trait "
         f"(gats_mm.world.language; default {DEFAULT_TRAITS})",
@@ -91,17 +153,17 @@ def _parser() -> argparse.ArgumentParser:
     _run_arguments(lm)
     vq = train.add_parser("vq", help="the VQ image tokenizer")
     vq.add_argument("--data", type=Path, required=True, help="a dataset folder (`gats-mm data build` or `data import`)")
-    vq.add_argument("--out", type=Path, default=DEFAULT_VQ, help=f"checkpoint folder (default {DEFAULT_VQ})")
-    vq.add_argument("--steps", type=int, default=2400, help="optimiser steps (default 2400, the shipped run)")
-    vq.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    vq.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
+    vq.add_argument("--out", type=Path, default=RUNS / "vq" / "model", help="checkpoint folder (default %(default)s)")
+    vq.add_argument("--steps", type=POSITIVE, default=2400, help="optimiser steps (default 2400, the shipped run)")
+    vq.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
+    vq.add_argument("--batch-size", type=POSITIVE, default=32, help="images per step (default 32)")
     vq.add_argument("--grid", type=int, choices=(8, 16), default=16, help="codes per side of a 64px image (default 16)")
     vq.add_argument(
         "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
     )
     _run_arguments(vq)
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
-    _text_image_training_arguments(vit, "vit", DEFAULT_VIT, None)
+    _text_image_training_arguments(vit, "vit", None)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
     vit.add_argument(
         "--language",
@@ -115,17 +177,23 @@ def _parser() -> argparse.ArgumentParser:
     vit.add_argument(
         "--init", type=Path, default=None, help="start the vision model and GATS from this ViT (default: from scratch)"
     )
-    vit.add_argument("--width", type=int, default=None, help="vision model width (default: the preset's)")
-    vit.add_argument("--depth", type=int, default=None, help="vision model blocks (default: the preset's)")
+    vit.add_argument("--width", type=POSITIVE, default=None, help="vision model width (default: the preset's)")
+    vit.add_argument("--depth", type=POSITIVE, default=None, help="vision model blocks (default: the preset's)")
     bimodal = train.add_parser(
         "bimodal", help="the GATS swap: a new GATS over the frozen LM and vision model, two passes"
     )
-    _text_image_training_arguments(bimodal, "bimodal", DEFAULT_BIMODAL, 400)
+    _text_image_training_arguments(bimodal, "bimodal", 400)
     bimodal.add_argument("--vision", type=Path, default=None, help=f"the pretrained ViT (default {DEFAULT_VIT})")
     bimodal.add_argument("--lm", type=Path, default=None, help="the frozen LM (default: the one the ViT names)")
-    bimodal.add_argument("--maskgit-weight", type=float, default=1.0, help="weight of the text->image loss (default 1)")
-    bimodal.add_argument("--caption-weight", type=float, default=1.0, help="weight of the image->text loss (default 1)")
-    bimodal.add_argument("--gats-heads", type=int, default=None, help="GATS attention heads (default: the preset's)")
+    bimodal.add_argument(
+        "--maskgit-weight", type=_ranged(float, 0.0), default=1.0, help="weight of the text->image loss (default 1)"
+    )
+    bimodal.add_argument(
+        "--caption-weight", type=_ranged(float, 0.0), default=1.0, help="weight of the image->text loss (default 1)"
+    )
+    bimodal.add_argument(
+        "--gats-heads", type=POSITIVE, default=None, help="GATS attention heads (default: the preset's)"
+    )
     bimodal.add_argument(
         "--init",
         type=Path,
@@ -139,19 +207,26 @@ def _parser() -> argparse.ArgumentParser:
     generate.add_argument("prompt", help='e.g. "An image of a red star in the top left corner."')
     generate.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
     _generation_arguments(generate)
-    generate.add_argument("--seed", type=int, default=0, help="random seed (default 0): same seed, same image")
+    generate.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0): same seed, same image")
     generate.add_argument(
-        "--grid", type=int, default=1, help="N samples of the prompt tiled in one picture (default 1)"
+        "--grid", type=_ranged(int, 1, 64), default=1, help="N samples of the prompt tiled in one picture (default 1)"
     )
-    generate.add_argument("--scale", type=int, default=4, help="enlarge each 64px image this many times (default 4)")
+    generate.add_argument(
+        "--scale", type=_ranged(int, 1, 16), default=4, help="enlarge each 64px image this many times (default 4)"
+    )
 
     describe = commands.add_parser("caption", help="image to text: caption image files with the bimodal model")
     describe.add_argument("images", type=Path, nargs="+", help="PNG or JPEG files, any size and mode")
     _caption_arguments(describe)
-    describe.add_argument("--max-tokens", type=int, default=64, help="most caption tokens, at most 1024 (default 64)")
-    describe.add_argument("--temperature", type=float, default=0.0, help="0 is greedy (default 0)")
-    describe.add_argument("--top-k", type=int, default=None, help="sample from the k likeliest tokens only")
-    describe.add_argument("--seed", type=int, default=0, help="random seed of sampling (default 0)")
+    describe.add_argument(
+        "--max-tokens",
+        type=_ranged(int, 1, MAX_CAPTION_TOKENS),
+        default=64,
+        help=f"most caption tokens, at most {MAX_CAPTION_TOKENS} (default 64)",
+    )
+    describe.add_argument("--temperature", type=_ranged(float, 0.0), default=0.0, help="0 is greedy (default 0)")
+    describe.add_argument("--top-k", type=POSITIVE, default=None, help="sample from the k likeliest tokens only")
+    describe.add_argument("--seed", type=COUNT, default=0, help="random seed of sampling (default 0)")
     describe.add_argument("--json", action="store_true", help="print JSON with each token's log-probability")
 
     demo = commands.add_parser("demo", help="the web demo: text -> image -> caption, and caption an upload")
@@ -159,11 +234,11 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     demo.add_argument(
         "--port",
-        type=int,
+        type=_ranged(int, 1, 65535),
         default=os.environ.get("GRADIO_SERVER_PORT", "7860"),
         help="port (default 7860, or $GRADIO_SERVER_PORT, Gradio's variable, where set)",
     )
-    demo.add_argument("--concurrency", type=int, default=1, help="requests on the model at once (default 1)")
+    demo.add_argument("--concurrency", type=POSITIVE, default=1, help="requests on the model at once (default 1)")
 
     curves = commands.add_parser("plot", help="plot learning curves from training logs (JSON lines)")
     curves.add_argument(
@@ -204,15 +279,15 @@ def _parser() -> argparse.ArgumentParser:
         what = {lm_eval: "texts of each held-out split"}.get(sub, "held-out scenes")
         if sub in (t2i, caption_eval, cycle):
             what = "scenes of each evaluation set, test and compositional"
-        sub.add_argument("--n", type=int, default=n, help=f"{what} (default {n})")
+        sub.add_argument("--n", type=POSITIVE, default=n, help=f"{what} (default {n})")
         sub.add_argument(
-            "--seed", type=int, default=0, help="seed of the held-out scenes (default 0; choose settings on another)"
+            "--seed", type=COUNT, default=0, help="seed of the held-out scenes (default 0; choose settings on another)"
         )
         sub.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
     return parser
 
 
-def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, out: Path, steps: int | None) -> None:
+def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, steps: int | None) -> None:
     """The flags ``train vit`` and ``train bimodal`` share."""
     parser.add_argument(
         "--data", type=Path, required=True, help="training dataset folder (`gats-mm data build` or `data import`)"
@@ -220,43 +295,56 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     parser.add_argument(
         "--val-data", type=Path, required=True, help="validation: a `--split val` build, or an import (held-out part)"
     )
+    out = RUNS / stage / "model"
     parser.add_argument("--out", type=Path, default=out, help=f"checkpoint folder (default {out})")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the VQ tokenizer (default {DEFAULT_VQ})")
     if steps is None:  # train vit: the whole schedule unless one stage is asked for
         parser.add_argument(
             "--steps",
-            type=int,
+            type=POSITIVE,
             default=None,
             help="train one stage of this many optimiser steps, with the flags below (default: the shipped "
             "five-stage schedule, gats_mm.train.vit.SCHEDULE, in one run that --resume continues anywhere)",
         )
     else:
-        parser.add_argument("--steps", type=int, default=steps, help=f"optimiser steps (default {steps})")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--batch-size", type=int, default=32, help="images per step (default 32)")
-    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
-    parser.add_argument("--warmup", type=int, default=None, help="warm-up steps (default: the stage's)")
-    parser.add_argument("--caption-drop", type=float, default=0.1, help="caption drop probability (default 0.1)")
+        parser.add_argument("--steps", type=POSITIVE, default=steps, help=f"optimiser steps (default {steps})")
+    parser.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
+    parser.add_argument("--batch-size", type=POSITIVE, default=32, help="images per step (default 32)")
+    parser.add_argument("--lr", type=_ranged(float, 1e-12), default=1e-3, help="peak learning rate (default 1e-3)")
+    parser.add_argument("--warmup", type=COUNT, default=None, help="warm-up steps (default: the stage's)")
+    parser.add_argument("--caption-drop", type=FRACTION, default=0.1, help="caption drop probability (default 0.1)")
     parser.add_argument(
         "--schedule",
         choices=SCHEDULE_CHOICES,
         default="cosine",
         help="learning rate after warm-up (default cosine decay)",
     )
-    parser.add_argument("--gats-width", type=int, default=None, help="GATS width (default: the preset's)")
-    parser.add_argument("--gats-depth", type=int, default=None, help="GATS layers (default: the preset's)")
+    parser.add_argument("--gats-width", type=POSITIVE, default=None, help="GATS width (default: the preset's)")
+    parser.add_argument("--gats-depth", type=POSITIVE, default=None, help="GATS layers (default: the preset's)")
     log = Path("runs") / stage / "log.jsonl"
     parser.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
     _run_arguments(parser)
 
 
 def _run_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--preset`` and ``--resume``, the flags every stage takes."""
+    """``--preset``, ``--resume`` and ``--device``, the flags every stage takes."""
     parser.add_argument(
         "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.models.presets; default tiny)"
     )
     parser.add_argument(
         "--resume", action="store_true", help="continue the run logged at --log from its last saved state (LOG.states/)"
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="start afresh even where --out or --log holds another run (lost)"
+    )
+    _device_argument(parser, "a single-process run (under torchrun, each rank's own GPU or the CPU)")
+
+
+def _device_argument(parser: argparse.ArgumentParser, what: str = "the models") -> None:
+    parser.add_argument(
+        "--device",
+        default=None,
+        help=f"where {what} run, e.g. cpu, cuda, cuda:1 (default: CUDA when present, else cpu)",
     )
 
 
@@ -265,42 +353,151 @@ def _caption_arguments(parser: argparse.ArgumentParser) -> None:
         "--checkpoint", type=Path, default=DEFAULT_BIMODAL, help=f"bimodal model folder (default {DEFAULT_BIMODAL})"
     )
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    _device_argument(parser)
 
 
 def _generation_arguments(parser: argparse.ArgumentParser, default: Path = DEFAULT_VIT) -> None:
     parser.add_argument("--checkpoint", type=Path, default=default, help=f"model folder (default {default})")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
-    parser.add_argument("--steps", type=int, default=8, help="MaskGIT iterations (default 8)")
+    parser.add_argument(
+        "--iterations",
+        type=_ranged(int, 1, MAX_ITERATIONS),
+        default=8,
+        help=f"MaskGIT iterations, at most {MAX_ITERATIONS} (default 8)",
+    )
+    # The flag's first name, kept working; "steps" means optimiser steps everywhere else.
+    parser.add_argument("--steps", type=_ranged(int, 1, MAX_ITERATIONS), default=None, help=argparse.SUPPRESS)
     parser.add_argument(
         "--guidance",
-        type=float,
+        type=_ranged(float, 0.0, MAX_GUIDANCE),
         default=DEFAULT_GUIDANCE,
-        help=f"classifier-free guidance λ (default {DEFAULT_GUIDANCE})",
+        help=f"classifier-free guidance λ, 0 to {MAX_GUIDANCE:g} (default {DEFAULT_GUIDANCE})",
     )
+    _device_argument(parser)
+
+
+def _device(args: argparse.Namespace):
+    """The ``torch.device`` ``--device`` names (default: CUDA when present, else the CPU)."""
+    from gats_mm.inference.pipelines import resolve_device
+
+    try:
+        return resolve_device(args.device)
+    except ValueError as error:
+        raise Refused(f"--device: {error}") from None
 
 
 def _load(args: argparse.Namespace, captions: bool = False):
-    """(model, VQ tokenizer) named by ``--checkpoint`` and ``--vq``; ``captions``: it must caption."""
+    """(model, VQ tokenizer) named by ``--checkpoint`` and ``--vq``, on ``--device``; ``captions``:
+    it must caption."""
+    from gats_mm.core.checkpoint import CheckpointError
     from gats_mm.models.bimodal import Bimodal, load_model
     from gats_mm.models.vq import VQTokenizer
 
-    if getattr(args, "steps", 1) < 1:
-        raise ValueError("--steps must be >= 1")
-    model = load_model(args.checkpoint)
-    if (captions or getattr(args, "action", None) == "cycle") and not isinstance(model, Bimodal):
-        raise ValueError(f"{args.checkpoint} is a {model.kind} checkpoint; captioning needs a bimodal one")
-    return model, VQTokenizer.from_pretrained(args.vq)
+    device = _device(args)
+    try:
+        model = load_model(args.checkpoint)
+        if (captions or getattr(args, "action", None) == "cycle") and not isinstance(model, Bimodal):
+            raise Refused(f"{args.checkpoint} is a {model.kind} checkpoint; captioning needs a bimodal one")
+        vq = VQTokenizer.from_pretrained(args.vq)
+    except CheckpointError as error:
+        raise Refused(str(error)) from None
+    return model.to(device).eval(), vq.to(device).eval()
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
-    """A run's log must not lie inside its checkpoint folder, which each save replaces whole."""
+    """Before any work: a run's log must not lie inside its checkpoint folder, which each save
+    replaces whole; an output image must be a file Pillow writes, in a folder that can exist; a
+    ``--json`` path must not be a folder."""
     out, log = getattr(args, "out", None), getattr(args, "log", None)
     if isinstance(out, Path) and isinstance(log, Path) and log.resolve().is_relative_to(out.resolve()):
-        raise ValueError(f"--log {log} lies inside --out {out}, a checkpoint folder each save replaces; log elsewhere")
+        raise Refused(f"--log {log} lies inside --out {out}, a checkpoint folder each save replaces; log elsewhere")
+    if args.command in ("generate", "plot", "swap"):
+        if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".webp"):
+            raise Refused(f"-o {out}: give an image file name ending in .png (or .jpg, .webp)")
+        _writable(out, "-o")
+    if isinstance(getattr(args, "json", None), Path):
+        _writable(args.json, "--json")
+    if args.command == "train" and hasattr(args, "overwrite") and not (args.resume or args.overwrite):
+        _check_fresh(out, log)
 
 
-def _run(args: argparse.Namespace) -> dict | None:
+def _check_fresh(out: Path, log: Path | None) -> None:
+    """A fresh run must not replace another run's checkpoint, log or resumable states."""
+    taken = [out] if (out / "model.safetensors").is_file() else []
+    if log is not None:
+        states = log.with_name(log.name + ".states")
+        stages = sorted(log.parent.glob(f"{log.stem}.stage*.jsonl")) if log.parent.is_dir() else []
+        taken += [p for p in (log, *stages) if p.is_file() and p.stat().st_size] + [states] * states.is_dir()
+    if taken:
+        held = ", ".join(str(p) for p in taken)
+        raise Refused(f"{held} hold{'s' if len(taken) == 1 else ''} another run: --resume it, give another --out "
+                      "and --log, or --overwrite it")  # fmt: skip
+
+
+def _writable(path: Path, flag: str) -> None:
+    """Refuse, before any work, an output path that is a folder or whose folder cannot be made."""
+    if path.is_dir():
+        raise Refused(f"{flag} {path} is a folder; give a file name")
+    parent = next((p for p in (path.parent, *path.parent.parents) if p.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise Refused(f"{flag} {path}: {parent} is not a folder this user can write in")
+
+
+def _caption(args: argparse.Namespace) -> int:
+    """``gats-mm caption``: each file captioned or named with its problem; the others go on."""
+    from dataclasses import asdict
+
+    import numpy as np
+
+    from gats_mm.images import ImageError
+    from gats_mm.inference.pipelines import Captioner
+
+    captioner = Captioner(*_load(args, captions=True))
+    read, failed = [], 0
+    for path in args.images:
+        try:
+            read.append((path, captioner.read(path)))
+        except ImageError as error:
+            print(f"gats-mm caption: error: {error}", file=sys.stderr)
+            failed += 1
+    options = dict(max_tokens=args.max_tokens, temperature=args.temperature, top_k=args.top_k, seed=args.seed)
+    results = captioner(np.stack([pixels for _, pixels in read]), details=True, **options) if read else []
+    for (path, _), result in zip(read, results, strict=True):
+        if args.json:
+            print(json.dumps({"image": str(path), **asdict(result)}))
+        else:
+            print(f"{path}: {result.text}" if len(args.images) > 1 else result.text)
+        if not result.parses:
+            _warn("caption", f"{path}: the caption does not parse in the world's grammar: the model is unsure of it")
+    return EXIT_FAILED if failed else 0
+
+
+def _warn(command: str, message: str) -> None:
+    print(f"gats-mm {command}: warning: {message}", file=sys.stderr)
+
+
+def _run(args: argparse.Namespace) -> dict | int | None:
+    """Check the command line, then run the command (:func:`_dispatch`)."""
     _check_outputs(args)
+    if getattr(args, "steps", None) is not None and hasattr(args, "iterations"):
+        _warn(args.command, "--steps is the old name of --iterations (MaskGIT iterations); use --iterations")
+        args.iterations = args.steps
+    if args.command == "train" and hasattr(args, "device"):
+        from gats_mm.train import distributed
+
+        if args.device is not None or "WORLD_SIZE" not in os.environ:
+            distributed.use_device(_device(args))
+        from gats_mm.train.run import RunFinished
+
+        try:
+            return _dispatch(args)
+        except RunFinished as done:
+            print(f"gats-mm train {args.action}: {done}; nothing left to do")
+            return 0
+    return _dispatch(args)
+
+
+def _dispatch(args: argparse.Namespace) -> dict | int | None:
     if args.command == "agent" or (args.command == "train" and args.action in ("agent", "goal")):
         return agent_commands.run(args)
     if args.command == "example":
@@ -323,9 +520,9 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "data" and args.action == "import":
         from gats_mm.data import import_captions
 
-        if not 16 <= args.size <= 256:
-            raise ValueError("--size must lie in 16..256")
-        report = import_captions(args.images, args.captions, args.out, args.size, args.heldout, args.seed)
+        report = import_captions(
+            args.images, args.captions, args.out, args.size, args.heldout, args.seed, caption_column=args.caption_column
+        )
         skipped = sum(report["skipped"].values())
         reasons = ", ".join(f"{count} {reason}" for reason, count in report["skipped"].items())
         print(f"imported {report['imported']} of {report['rows']} rows into {args.out} ({report['heldout']} held out)")
@@ -341,9 +538,7 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "train" and args.action == "tokenizer":
         from gats_mm.models import text
 
-        out = text.build_default_tokenizer(
-            args.out or DEFAULT_TEXT_TOKENIZER, args.n or text.DEFAULT_CORPUS_SIZE, args.seed
-        )
+        out = text.build_default_tokenizer(args.out, args.n or text.DEFAULT_CORPUS_SIZE, args.seed)
         print(f"tokenizer saved at {out}")
     elif args.command == "train" and args.action == "lm":
         from gats_mm.train.lm import train_lm
@@ -423,20 +618,26 @@ def _run(args: argparse.Namespace) -> dict | None:
     elif args.command == "generate":
         from PIL import Image
 
-        from gats_mm.inference.text_to_image import generate_images, tile
+        from gats_mm.inference.text_to_image import encode_prompts, generate_images, tile
+        from gats_mm.world.language import read
 
-        if not 1 <= args.grid <= 64 or not 1 <= args.scale <= 16:
-            raise ValueError("--grid must lie in 1..64 and --scale in 1..16")
         model, vq = _load(args)
-        images = generate_images(model, vq, [args.prompt] * args.grid, args.steps, args.guidance, args.seed)
+        try:
+            encode_prompts(model, [args.prompt])
+        except ValueError as error:
+            raise Refused(str(error)) from None
+        if read(args.prompt) is None:
+            _warn("generate", "the prompt is outside the world's grammar (e.g. 'An image of a red cube in the "
+                  "center.'); the image may show nothing it says")  # fmt: skip
+        progress = "drawing" if args.grid > 1 else None
+        images = generate_images(model, vq, [args.prompt] * args.grid, args.iterations, args.guidance, args.seed,
+                                 progress=progress)  # fmt: skip
         args.out.parent.mkdir(parents=True, exist_ok=True)
         partial = args.out.with_name(f".{args.out.stem}.partial{args.out.suffix}")  # never a half-written image
         Image.fromarray(tile(images, args.scale)).save(partial)
         partial.replace(args.out)
         print(f"{args.grid} image{'s' if args.grid > 1 else ''} of {args.prompt!r} saved to {args.out}")
     elif args.command == "demo":
-        if not 1 <= args.port <= 65535 or args.concurrency < 1:
-            raise ValueError("--port must lie in 1..65535 and --concurrency be >= 1")
         try:
             from gats_mm.demo import serve
         except ModuleNotFoundError as error:
@@ -445,7 +646,8 @@ def _run(args: argparse.Namespace) -> dict | None:
             raise ImportError('the demo needs Gradio: pip install "gats-mm[demo]"') from None
         from gats_mm.inference.loop import Loop
 
-        serve(Loop.from_pretrained(args.checkpoint, args.vq), args.host, args.port, args.concurrency)
+        model, vq = _load(args, captions=True)
+        serve(Loop(model, vq), args.host, args.port, args.concurrency)
     elif args.command == "plot":
         from gats_mm.train.curves import plot, read_log
 
@@ -461,24 +663,7 @@ def _run(args: argparse.Namespace) -> dict | None:
         swap_figure(vit, bimodal, args.out)
         return {**swap_ratio(vit, bimodal), "figure": str(args.out)}
     elif args.command == "caption":
-        from dataclasses import asdict
-
-        import numpy as np
-
-        from gats_mm.images import load_image
-        from gats_mm.inference.captioning import MAX_CAPTION_TOKENS, caption_images
-
-        if not 1 <= args.max_tokens <= MAX_CAPTION_TOKENS:
-            raise ValueError(f"--max-tokens must be between 1 and {MAX_CAPTION_TOKENS}")
-        model, vq = _load(args, captions=True)
-        images = np.stack([load_image(path, vq.config.image_size) for path in args.images])
-        options = dict(max_tokens=args.max_tokens, temperature=args.temperature, top_k=args.top_k, seed=args.seed)
-        results = caption_images(model, vq, images, **options)
-        for path, result in zip(args.images, results, strict=True):
-            if args.json:
-                print(json.dumps({"image": str(path), **asdict(result)}))
-            else:
-                print(f"{path}: {result.text}" if len(args.images) > 1 else result.text)
+        return _caption(args)
     elif args.command == "eval" and args.action == "caption":
         from gats_mm.evaluate.caption import evaluate_caption, evaluate_imported_captions
 
@@ -490,7 +675,7 @@ def _run(args: argparse.Namespace) -> dict | None:
         from gats_mm.evaluate.caption import evaluate_cycle
 
         model, vq = _load(args)
-        return evaluate_cycle(model, vq, args.n, args.seed, args.guidance, args.steps, progress=True)
+        return evaluate_cycle(model, vq, args.n, args.seed, args.guidance, args.iterations, progress=True)
     elif args.command == "train" and args.action == "bimodal":
         from gats_mm.train.bimodal import train_bimodal
 
@@ -526,17 +711,17 @@ def _run(args: argparse.Namespace) -> dict | None:
         from gats_mm.evaluate.t2i import evaluate_t2i
 
         model, vq = _load(args)
-        return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.steps, progress=True)
+        return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.iterations, progress=True)
     elif args.command == "eval" and args.action == "lm":
         from gats_mm.core.transformer import Transformer
         from gats_mm.evaluate.lm import evaluate_lm
 
-        return evaluate_lm(Transformer.from_pretrained(args.checkpoint), args.n, args.seed)
+        return evaluate_lm(Transformer.from_pretrained(args.checkpoint).to(_device(args)), args.n, args.seed)
     elif args.command == "eval" and args.action == "vq":
         from gats_mm.evaluate.vq import evaluate_vq
         from gats_mm.models.vq import VQTokenizer
 
-        return evaluate_vq(VQTokenizer.from_pretrained(args.checkpoint), args.n, args.seed)
+        return evaluate_vq(VQTokenizer.from_pretrained(args.checkpoint).to(_device(args)), args.n, args.seed)
     elif args.command == "eval":
         from gats_mm.world.detector import evaluate_detector
 
@@ -556,6 +741,8 @@ def main(argv: list[str] | None = None) -> int:
         quiet = os.environ.get("RANK", "0") != "0"  # under torchrun only rank 0 prints and writes the result
         with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
             result = _run(args)
+        if isinstance(result, int):
+            return result
         if result is not None and not quiet:
             text = json.dumps(result, indent=2)
             print(text)
@@ -564,10 +751,15 @@ def main(argv: list[str] | None = None) -> int:
                 args.json.write_text(text + "\n")
     except KeyboardInterrupt:
         print(f"gats-mm {args.command}: interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, OSError, RuntimeError, ArithmeticError, ImportError) as error:  # ImportError: an extra missing
+        return EXIT_INTERRUPTED
+    # Refused: asked for what cannot be done. A ValueError from deeper down is a value or a file
+    # of the user's the work found wrong before writing anything; ImportError: an extra missing.
+    except (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, ImportError) as error:
         print(f"gats-mm {args.command}: error: {error}", file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
+    except (OSError, RuntimeError, ArithmeticError) as error:
+        print(f"gats-mm {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_FAILED
     return 0
 
 

@@ -1,8 +1,10 @@
 """Bring your own data: image-caption folders for every training stage (``gats-mm data import``).
 
 ``import_captions`` reads JSON lines of ``{"file": ..., "caption": ...}`` (files relative to an
-image folder), converts and resizes each image as ``gats-mm caption`` does
-(:func:`gats_mm.images.load_image`: any PNG or JPEG, centre-cropped, Lanczos-resized), and writes
+image folder), or a HuggingFace ``imagefolder`` layout's ``metadata.jsonl`` (``{"file_name": ...,
+"text": ...}``, the caption under any key ``caption_column`` names), converts and resizes each
+image as ``gats-mm caption`` does (:func:`gats_mm.images.load_image`: any PNG or JPEG,
+centre-cropped, Lanczos-resized), and writes
 a dataset folder with the world's layout: ``dataset.json``, then per shard k ``images-k.npy``
 (uint8 [n, size, size, 3]) and ``captions-k.json`` (the n captions), each written atomically.
 Broken rows (not JSON, no file or caption, a missing or unreadable image, an empty caption or
@@ -45,10 +47,12 @@ def import_captions(
     seed: int = 0,
     shard_size: int = 1000,
     progress: bool = True,
+    caption_column: str | None = None,
 ) -> dict:
     """Import the rows of ``captions`` (JSON lines) whose ``file`` lies under ``images`` into the
     dataset folder ``out`` (see the module docstring). Returns the report: rows read, imported,
-    held out, and skipped per reason."""
+    held out, and skipped per reason. ``caption_column``: the caption's key in each row (default
+    ``caption``, else ``text``); the file's key is ``file`` or ``file_name``."""
     images, captions, out = Path(images), Path(captions), Path(out)
     if not images.is_dir():
         raise ValueError(f"{images}: no such image folder")
@@ -64,7 +68,7 @@ def import_captions(
     for number, line in enumerate(tqdm(lines, desc="import", unit="row", disable=not progress), start=1):
         if not line.strip():
             continue
-        row, reason = _read_row(line, images, size, tokenizer)
+        row, reason = _read_row(line, images, size, tokenizer, caption_column)
         if reason is None:
             kept.append(row)
         else:
@@ -92,20 +96,26 @@ def import_captions(
     return {"rows": len(kept) + len(skipped), "imported": len(kept), "heldout": n_heldout, "skipped": _counts(skipped)}
 
 
-def _read_row(line: str, images: Path, size: int, tokenizer) -> tuple[tuple[np.ndarray, str] | None, str | None]:
+def _read_row(
+    line: str, images: Path, size: int, tokenizer, caption_column: str | None = None
+) -> tuple[tuple[np.ndarray, str] | None, str | None]:
     """(image, caption) of one JSON line, or the reason it is skipped."""
     try:
         row = json.loads(line)
     except json.JSONDecodeError:
         return None, "not a JSON object"
-    if not isinstance(row, dict) or not isinstance(row.get("file"), str) or "caption" not in row:
-        return None, 'no "file" or "caption"'
-    text = row["caption"]
+    if not isinstance(row, dict):
+        return None, "not a JSON object"
+    file = row.get("file", row.get("file_name"))
+    column = caption_column or ("caption" if "caption" in row else "text")
+    if not isinstance(file, str) or column not in row:
+        return None, f'no "file" (or "file_name") or "{column}"'
+    text = row[column]
     if not isinstance(text, str) or not normalise(text):
         return None, "empty caption"
     if tokenize([text], tokenizer)[0].shape[1] > MAX_CAPTION_TOKENS:
         return None, f"caption longer than {MAX_CAPTION_TOKENS} tokens"
-    path = images / row["file"]
+    path = images / file
     if not path.is_file():
         return None, "missing file"
     try:

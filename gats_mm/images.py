@@ -1,7 +1,8 @@
 """Reading a user's image file into the models' input: uint8 [size, size, 3].
 
-Any PNG or JPEG Pillow reads, of any size and mode, is accepted: 16-bit and float greyscale are
-rescaled to 8 bits, palette, greyscale and CMYK are converted to RGB, transparency is composited
+Any PNG or JPEG Pillow reads, of any size and mode, is accepted: an EXIF orientation tag is
+applied (a phone's portrait photo is read upright, as viewers show it), 16-bit and float
+greyscale are rescaled to 8 bits, palette, greyscale and CMYK are converted to RGB, transparency is composited
 over white, a non-square image is centre-cropped to a square, and the square is resized (Lanczos)
 to ``size``. What cannot be an image gets an ``ImageError`` naming the file and the problem: a
 missing path, a folder, an empty, truncated or non-image file, or one of more than
@@ -14,7 +15,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image, ImageOps, UnidentifiedImageError
 
 MAX_PIXELS = 40_000_000  # e.g. 6300 x 6300; a 20000 x 20000 "decompression bomb" is refused
 
@@ -40,7 +41,7 @@ def load_image(path: str | Path, size: int = 64) -> np.ndarray:
                 if width * height > MAX_PIXELS:
                     raise ImageError(f"{path}: {width}x{height} is more than {MAX_PIXELS} pixels; refused")
                 image.load()
-                rgb = _to_rgb(image)
+                rgb = _to_rgb(ImageOps.exif_transpose(image))
     except ImageError:
         raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning):
@@ -50,6 +51,26 @@ def load_image(path: str | Path, size: int = 64) -> np.ndarray:
     except (OSError, SyntaxError, ValueError) as error:
         raise ImageError(f"{path}: broken image file ({error})") from None
     return _square(rgb, size)
+
+
+def as_model_input(image: Image.Image | np.ndarray, size: int = 64) -> np.ndarray:
+    """An image already in memory as uint8 [size, size, 3], converted as a file is (see the module
+    docstring): a PIL image of any mode, or an array [H, W] or [H, W, 1 | 3 | 4] of uint8, or of
+    floats in [0, 1]."""
+    if isinstance(image, Image.Image):
+        return _square(_to_rgb(ImageOps.exif_transpose(image)), size)
+    array = np.asarray(image)
+    if array.ndim == 3 and array.shape[-1] == 1:
+        array = array[..., 0]
+    if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[-1] not in (3, 4)) or 0 in array.shape:
+        raise ImageError(f"an image array must be [H, W] or [H, W, 1, 3 or 4]; got shape {list(array.shape)}")
+    if array.dtype.kind == "f":
+        if not np.isfinite(array).all() or array.min() < 0 or array.max() > 1:
+            raise ImageError("a float image array must hold values in [0, 1]")
+        array = np.round(array * 255.0)
+    elif array.dtype != np.uint8:
+        raise ImageError(f"an image array must be uint8 or float in [0, 1]; got {array.dtype}")
+    return _square(_to_rgb(Image.fromarray(array.astype(np.uint8))), size)
 
 
 def _to_rgb(image: Image.Image) -> Image.Image:

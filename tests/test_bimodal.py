@@ -215,7 +215,9 @@ def test_cli_captions_files_and_refuses_a_vit(tmp_path, capsys):
     assert [r["image"] for r in rows] == [str(tmp_path / "red.jpg"), str(tmp_path / "blue.png")]
     assert all(len(r["tokens"]) == len(r["log_probs"]) for r in rows)
     assert main(["caption", str(tmp_path / "red.jpg"), "--checkpoint", str(tmp_path / "vit")]) == 2
-    assert main(["caption", str(tmp_path / "missing.png"), "--checkpoint", str(tmp_path / "bimodal")]) == 2
+    assert (
+        main(["caption", str(tmp_path / "missing.png"), "--checkpoint", str(tmp_path / "bimodal")]) == 1
+    )  # that file failed
     errors = capsys.readouterr().err.splitlines()
     assert "captioning needs a bimodal" in errors[0] and "no such file" in errors[1]
 

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -55,10 +56,11 @@ def test_caption_captions_a_file_or_names_its_problem(case, bimodal_folder, tmp_
     path = make(tmp_path)
     code = main(["caption", str(path), "--checkpoint", str(bimodal_folder), "--max-tokens", "3"])
     out, err = capsys.readouterr()
-    if message is None:
-        assert code == 0 and out.startswith("An image of") and not err
+    if message is None:  # three tokens make no sentence of the grammar: flagged, still exit 0
+        assert code == 0 and out.startswith("An image of") and err.count("\n") == 1
+        assert "warning" in err and "does not parse" in err
     else:
-        assert code == 2 and not out
+        assert code == 1 and not out  # the work ran and this input failed
         assert err.count("\n") == 1 and message in err and str(path) in err and "Traceback" not in err
 
 
@@ -71,11 +73,11 @@ def test_caption_captions_a_file_or_names_its_problem(case, bimodal_folder, tmp_
         (["train", "vit", "--data", "no/such/folder", "--val-data", "no/such/folder"], "not a dataset folder"),
         (["train", "bimodal", "--data", "no/such/folder", "--val-data", "no/such/folder"], "not a dataset folder"),
         (["generate", "a red cube", "-o", "x.png", "--checkpoint", "no/such/folder"], "not a checkpoint folder"),
-        (["eval", "detector", "--n", "0"], "--n"),
+        (["eval", "detector", "--n", "0"], "argument --n: must be >= 1"),
         (["demo", "--checkpoint", "no/such/folder"], "not a checkpoint folder"),
-        (["demo", "--checkpoint", str(DEFAULT_VIT)], "needs a bimodal checkpoint"),
+        (["demo", "--checkpoint", str(DEFAULT_VIT)], "captioning needs a bimodal one"),
         (["data", "corpus", "--out", "x.txt", "--n", "0"], "--n"),
-        (["caption", EXAMPLE, "--max-tokens", "100000"], "--max-tokens must be between 1 and 1024"),
+        (["caption", EXAMPLE, "--max-tokens", "100000"], "argument --max-tokens: must lie in 1..1024"),
         (["caption", EXAMPLE, "--vq", str(DEFAULT_LM)], "not a vq checkpoint (kind 'transformer')"),
         (["caption", EXAMPLE, "--checkpoint", str(DEFAULT_LM)], "not a text-image model checkpoint"),
     ],
@@ -88,11 +90,35 @@ def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path):
 
 
 @pytest.mark.parametrize(
-    "args", [["train"], ["generate"], ["generate", "a", "-o", "x.png", "--steps", "many"], ["no-such-command"]]
+    "args",
+    [
+        ["train"],
+        ["generate"],
+        ["generate", "a", "-o", "x.png", "--iterations", "many"],
+        ["generate", "a", "-o", "x.png", "--guidance", "-5"],
+        ["caption", "x.png", "--temperature", "-1"],
+        ["train", "lm", "--steps", "0"],
+        ["no-such-command"],
+    ],
 )
 def test_usage_errors_are_one_line_and_exit_2(args):
     result = gats_mm(*args)
     assert result.returncode == 2 and result.stderr.count("\n") == 1 and "--help" in result.stderr, result.stderr
+
+
+def test_a_flag_out_of_range_is_named():
+    result = gats_mm("generate", "a", "-o", "x.png", "--guidance", "-5")
+    assert "argument --guidance: must lie in 0..20, got -5" in result.stderr
+
+
+def test_a_batch_captions_every_good_file_and_names_each_bad_one(bimodal_folder, tmp_path, capsys):
+    code = main(["caption", EXAMPLE, str(tmp_path / "missing.png"), EXAMPLE, "--checkpoint", str(bimodal_folder),
+                 "--max-tokens", "3", "--json"])  # fmt: skip
+    out, err = capsys.readouterr()
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert code == 1 and [row["image"] for row in rows] == [EXAMPLE, EXAMPLE]
+    assert all(row["parses"] is False for row in rows)
+    assert "missing.png: no such file" in err and err.count("warning") == 2
 
 
 def test_missing_subcommand_exits_2():
@@ -104,12 +130,15 @@ def test_the_parsers_choice_lists_are_the_code_s():
     """The CLI keeps copies of choice lists defined beside torch code, so that --help needs no torch."""
     from gats_mm import cli
     from gats_mm.agent import commands
+    from gats_mm.inference import captioning, text_to_image
     from gats_mm.models.languages import LANGUAGES
     from gats_mm.train.lm import DEFAULT_TRAITS
     from gats_mm.train.optim import SCHEDULES
 
     assert cli.SCHEDULE_CHOICES == SCHEDULES and commands.LANGUAGE_CHOICES == LANGUAGES
     assert cli.DEFAULT_TRAITS == DEFAULT_TRAITS
+    assert (cli.MAX_ITERATIONS, cli.MAX_GUIDANCE) == (text_to_image.MAX_ITERATIONS, text_to_image.MAX_GUIDANCE)
+    assert cli.MAX_CAPTION_TOKENS == captioning.MAX_CAPTION_TOKENS
 
 
 def test_a_checkpoint_folder_holding_a_run_s_log_is_never_emptied(tmp_path, capsys):

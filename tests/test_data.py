@@ -105,3 +105,19 @@ def test_the_whole_pipeline_runs_on_a_users_own_data(captions, tmp_path, capsys)
     result = json.loads(capsys.readouterr().out)
     assert result["n"] == 5 and 0 <= result["exact"] <= 1 and 0 <= result["lm_alone_exact"] <= 1
     assert len(result["examples"]) == 5
+
+
+def test_import_reads_the_huggingface_imagefolder_layout(tmp_path):
+    rows = user_images(tmp_path / "pictures", n=6)
+    metadata = [{"file_name": r["file"], "description": r["caption"]} for r in rows]
+    write_lines(tmp_path / "pictures" / "metadata.jsonl", metadata)
+    report = import_captions(tmp_path / "pictures", tmp_path / "pictures" / "metadata.jsonl", tmp_path / "data",
+                             heldout=0.0, progress=False, caption_column="description")  # fmt: skip
+    assert report["imported"] == 6 and not report["skipped"]
+    assert sorted(load(tmp_path / "data", "all")[1]) == sorted(r["caption"] for r in rows)
+    write_lines(tmp_path / "text.jsonl", [{"file_name": r["file"], "text": r["caption"]} for r in rows])
+    assert (
+        import_captions(tmp_path / "pictures", tmp_path / "text.jsonl", tmp_path / "t", progress=False)["imported"] == 6
+    )
+    with pytest.raises(ValueError, match=r'no usable row.*no "file" \(or "file_name"\) or "text"'):
+        import_captions(tmp_path / "pictures", tmp_path / "pictures" / "metadata.jsonl", tmp_path / "w", progress=False)

@@ -61,5 +61,9 @@ def test_cli_trains_the_lm_with_a_preset_and_resumes(tmp_path, capsys):
     args += ["--log", str(tmp_path / "log.jsonl"), "--preset", "tiny"]
     assert main(args) == 0
     assert Transformer.from_pretrained(tmp_path / "lm").width == 128
-    assert main([*args, "--resume"]) == 2  # the run already reached its last step
-    assert "already reached step 3 of 3" in capsys.readouterr().err
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 0  # the run already reached its last step: nothing to do
+    assert "already reached step 3 of 3; nothing left to do" in capsys.readouterr().out
+    assert main(args) == 2  # a fresh run over it is refused
+    assert "hold another run: --resume it" in capsys.readouterr().err
+    assert main([*args, "--overwrite"]) == 0

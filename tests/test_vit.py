@@ -188,7 +188,8 @@ def test_a_schedule_runs_its_stages_in_one_call_and_resumes_after_the_finished_o
     logged = second_log.read_text()
     run("a", resume=True)  # a finished schedule: nothing is trained again
     assert second_log.read_text() == logged
-    assert main(["train", "vit", "--data", "x", "--val-data", "x", "--lr", "0.1"]) == 2
+    elsewhere = ["--out", str(tmp_path / "b"), "--log", str(tmp_path / "b.jsonl")]
+    assert main(["train", "vit", "--data", "x", "--val-data", "x", "--lr", "0.1", *elsewhere]) == 2
     assert "--lr shape one stage: give --steps too" in capsys.readouterr().err
 
 
@@ -316,14 +317,22 @@ def test_cli_generates_a_png_and_refuses_bad_prompts(tmp_path, capsys):
 
     tiny_vit().save_pretrained(tmp_path / "vit")
     out = tmp_path / "out" / "grid.png"
-    args = ["--checkpoint", str(tmp_path / "vit"), "--steps", "2", "--scale", "1"]
+    args = ["--checkpoint", str(tmp_path / "vit"), "--iterations", "2", "--scale", "1"]
     assert main(["generate", PROMPTS[0], "-o", str(out), "--grid", "4", *args]) == 0
     assert Image.open(out).size == (2 * 64 + 2, 2 * 64 + 2)
+    assert "warning" not in capsys.readouterr().err
     assert main(["generate", "", "-o", str(tmp_path / "empty.png"), *args]) == 2
     assert main(["generate", "x" * 100_000, "-o", str(tmp_path / "huge.png"), *args]) == 2
     errors = capsys.readouterr().err.splitlines()
-    assert "empty" in errors[0] and "characters" in errors[1]
+    assert len(errors) == 2 and "empty" in errors[0] and "characters" in errors[1]
     assert not (tmp_path / "empty.png").exists() and not (tmp_path / "huge.png").exists()
+    # A prompt outside the grammar is drawn, with a warning; the old flag name still works, and says so.
+    assert main(["generate", "hello", "-o", str(tmp_path / "hello.png"), *args[:2], "--steps", "2"]) == 0
+    warnings = capsys.readouterr().err.splitlines()
+    assert len(warnings) == 2 and "use --iterations" in warnings[0] and "outside the world's grammar" in warnings[1]
+    assert (tmp_path / "hello.png").is_file()
+    assert main(["generate", PROMPTS[0], "-o", str(tmp_path / "no_suffix"), *args]) == 2
+    assert "give an image file name" in capsys.readouterr().err
     assert CLI_GUIDANCE == DEFAULT_GUIDANCE
 
 
@@ -331,7 +340,9 @@ def test_cli_eval_t2i_writes_every_key(tmp_path, capsys):
     tiny_vit().save_pretrained(tmp_path / "vit")
     out = tmp_path / "t2i.json"
     assert (
-        main(["eval", "t2i", "--checkpoint", str(tmp_path / "vit"), "--n", "6", "--steps", "2", "--json", str(out)])
+        main(
+            ["eval", "t2i", "--checkpoint", str(tmp_path / "vit"), "--n", "6", "--iterations", "2", "--json", str(out)]
+        )
         == 0
     )
     result = json.loads(out.read_text())

@@ -25,6 +25,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 CONFIG, WEIGHTS = "config.json", "model.safetensors"
+CARD = "README.md"  # a model card: it describes the weights it sits beside, so a new save drops it
 
 
 class CheckpointError(ValueError):
@@ -33,11 +34,12 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(model: nn.Module, config: dict, directory: str | Path) -> Path:
     """Write ``config`` and ``model.state_dict()`` to ``directory`` atomically. The folder is
-    replaced whole, so one that holds anything else (a run's log, another model) is refused with
-    a ``CheckpointError`` instead of emptied."""
+    replaced whole (a model card of the weights replaced goes with them), so one that holds
+    anything else (a run's log, another model) is refused with a ``CheckpointError`` instead of
+    emptied."""
     directory = Path(directory)
     held = directory.iterdir() if directory.is_dir() else ()
-    others = sorted(p.name for p in held if p.name not in (CONFIG, WEIGHTS))
+    others = sorted(p.name for p in held if p.name not in (CONFIG, WEIGHTS, CARD))
     if others:
         listed = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
         raise CheckpointError(f"{directory}: holds {listed} besides a checkpoint; not replacing it (save elsewhere)")

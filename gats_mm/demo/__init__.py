@@ -20,8 +20,8 @@ os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")  # the demo never cal
 import gradio as gr
 import numpy as np
 
-from gats_mm.inference.loop import MAX_ITERATIONS, MAX_SAMPLES, Loop, compare
-from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, MAX_PROMPT_CHARACTERS, tile
+from gats_mm.inference.loop import MAX_SAMPLES, Loop, compare
+from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, MAX_ITERATIONS, MAX_PROMPT_CHARACTERS, tile
 
 EXAMPLES = [
     "An image of a red star in the top left corner.",
@@ -33,6 +33,7 @@ EXAMPLES = [
 EXAMPLE_IMAGES = sorted(str(path) for path in (Path(__file__).parent / "examples").glob("*.png"))
 SCALE = 4  # each 64px image shown 4x, nearest neighbour
 MAX_UPLOAD = "10mb"
+UNSURE = "(the grammar cannot parse this caption: the model is unsure, do not trust it)"
 
 
 class Handlers:
@@ -73,7 +74,8 @@ class Handlers:
             image = self.loop.read_image(path)
         except ValueError as error:
             raise _refused(str(error).replace(str(path), "the upload")) from None
-        return tile(image[None], SCALE), self.loop.caption(image[None])[0].text
+        caption = self.loop.caption(image[None])[0]
+        return tile(image[None], SCALE), caption.text if caption.parses else f"{caption.text} {UNSURE}"
 
     @staticmethod
     def next_prompt(caption: str) -> str:

@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from gats_mm.data import load
 from gats_mm.evaluate.t2i import prompts
@@ -129,11 +128,11 @@ def evaluate_caption(
         raise ValueError("--n must be >= 1")
     alone = lm_alone(model)
     results = {}
-    for which in tqdm(sets, desc="evaluation sets", unit="set", disable=not progress):
+    for which in sets:
         scenes = [scene for _, scene in evaluation_scenes(which, n, seed, max_blocks=2)]
         images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
         codes = encode_images(vq, images, next(model.parameters()).device)
-        stated = [read(c.text) for c in caption_codes(model, codes)]
+        stated = [read(c.text) for c in caption_codes(model, codes, progress=_label(which, "captioning", progress))]
         f1 = attribute_f1(scenes, stated)
 
         def subset(blocks: int, scenes=scenes, stated=stated) -> float | None:
@@ -190,10 +189,11 @@ def evaluate_cycle(
     if n < 1:
         raise ValueError("--n must be >= 1")
     results = {}
-    for which in tqdm(sets, desc="evaluation sets", unit="set", disable=not progress):
+    for which in sets:
         cases = prompts(n, seed, which)
-        images = generate_images(model, vq, [text for _, text in cases], iterations, guidance, seed)
-        stated = [read(c.text) for c in caption_images(model, vq, images)]
+        drawing, captioning = (_label(which, what, progress) for what in ("drawing", "captioning"))
+        images = generate_images(model, vq, [text for _, text in cases], iterations, guidance, seed, progress=drawing)
+        stated = [read(c.text) for c in caption_images(model, vq, images, progress=captioning)]
         scenes = [scene for scene, _ in cases]
         by_size = {k: [i for i, scene in enumerate(scenes) if len(scene.blocks) == k] for k in (1, 2)}
         results[which] = {
@@ -205,3 +205,8 @@ def evaluate_cycle(
             "n": n,
         }
     return results | {"guidance": guidance, "steps": iterations, "seed": seed}
+
+
+def _label(which: str, what: str, progress: bool) -> str | None:
+    """A progress bar's label (``"test: drawing"``), or None for no bar."""
+    return f"{which}: {what}" if progress else None

@@ -34,7 +34,6 @@ from dataclasses import replace
 import numpy as np
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
 from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images
 from gats_mm.models.vit import MASK_CODE, ViT
@@ -205,11 +204,12 @@ def evaluate_t2i(
     if n < 1:
         raise ValueError("--n must be >= 1")
     results = {}
-    for which in tqdm(sets, desc="evaluation sets", unit="set", disable=not progress):
+    for which in sets:
         cases = prompts(n, seed, which)
         texts = [text for _, text in cases]
-        conditional = generate_images(model, vq, texts, iterations, guidance, seed)
-        unconditional = generate_images(model, vq, texts, iterations, 0.0, seed, unconditional=True)
+        bars = [f"{which}: {what}" if progress else None for what in ("drawing", "drawing, caption dropped")]
+        conditional = generate_images(model, vq, texts, iterations, guidance, seed, progress=bars[0])
+        unconditional = generate_images(model, vq, texts, iterations, 0.0, seed, unconditional=True, progress=bars[1])
         found = [detect(image) for image in conditional]
         figures = score([(scene, f) for (scene, _), f in zip(cases, found, strict=True)])
         chance = score([(scene, detect(image)) for (scene, _), image in zip(cases, unconditional, strict=True)])

@@ -11,11 +11,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from gats_mm.models.bimodal import Bimodal
 from gats_mm.models.language_model import tied_logits
 from gats_mm.models.text import BOS_ID, EOS_ID, decode, encode, load_tokenizer
 from gats_mm.models.vq import VQTokenizer
+from gats_mm.world.language import read
 
 PROMPT = "An image of"
 MAX_CAPTION_TOKENS = 1024  # the most new tokens `gats-mm caption --max-tokens` asks for
@@ -23,11 +25,14 @@ MAX_CAPTION_TOKENS = 1024  # the most new tokens `gats-mm caption --max-tokens` 
 
 @dataclass(frozen=True)
 class CaptionResult:
-    """A caption: its text (prompt included), its tokens and their log-probabilities."""
+    """A caption: its text (prompt included), its tokens and their log-probabilities, and
+    whether the world's grammar parses the text (``world.language.read``): a caption that does
+    not parse is one the model was unsure of, not a description to trust."""
 
     text: str
     tokens: list[str]
     log_probs: list[float]
+    parses: bool
 
 
 def prompt_ids(prompt: str = PROMPT) -> list[int]:
@@ -56,16 +61,19 @@ def caption_codes(
     top_k: int | None = None,
     seed: int = 0,
     batch_size: int = 100,
+    progress: str | None = None,
 ) -> list[CaptionResult]:
-    """Captions of images given as VQ codes [B, N] (on the model's device); greedy by default."""
+    """Captions of images given as VQ codes [B, N] (on the model's device); greedy by default.
+    ``progress``: a progress bar over the images, labelled so (on stderr)."""
     generator = torch.Generator(device=codes.device).manual_seed(seed)
     tokenizer = load_tokenizer()
     results = []
-    for start in range(0, len(codes), batch_size):
+    for start in tqdm(range(0, len(codes), batch_size), desc=progress, unit="batch", disable=progress is None):
         batch = codes[start : start + batch_size]
         for c in model.caption(batch, prompt_ids(prompt), max_tokens, temperature, top_k, generator):
             words = [tokenizer.id_to_token(i) for i in c.ids]
-            results.append(CaptionResult(f"{prompt} {decode(tokenizer, c.ids)}".strip(), words, c.log_probs))
+            text = f"{prompt} {decode(tokenizer, c.ids)}".strip()
+            results.append(CaptionResult(text, words, c.log_probs, read(text) is not None))
     return results
 
 

@@ -16,17 +16,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from gats_mm.images import load_image
-from gats_mm.inference.captioning import CaptionResult, caption_images
-from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, generate_images
+from gats_mm.inference.captioning import CaptionResult
+from gats_mm.inference.pipelines import Captioner, resolve_device
+from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, check_generation, generate_images
 from gats_mm.models.bimodal import Bimodal, load_model
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.world.language import read
 
 MAX_SAMPLES = 16
-MAX_ITERATIONS = 32
-MAX_GUIDANCE = 20.0
 
 
 @dataclass(frozen=True)
@@ -69,12 +68,15 @@ class Loop:
     def __init__(self, model: Bimodal, vq: VQTokenizer):
         if not isinstance(model, Bimodal):
             raise ValueError(f"the demo needs a bimodal checkpoint (it captions); got a {model.kind} one")
-        self.model, self.vq = model.eval(), vq
-        self.image_size = vq.config.image_size
+        self.captioner = Captioner(model, vq)
+        self.model, self.vq = self.captioner.model, self.captioner.vq
 
     @classmethod
-    def from_pretrained(cls, checkpoint: str | Path, vq: str | Path) -> Loop:
-        return cls(load_model(checkpoint), VQTokenizer.from_pretrained(vq))
+    def from_pretrained(cls, checkpoint: str | Path, vq: str | Path, device: str | torch.device | None = None) -> Loop:
+        """The bimodal model and VQ tokenizer in these folders, on ``device`` (default: CUDA when
+        present, else the CPU)."""
+        device = resolve_device(device)
+        return cls(load_model(checkpoint).to(device), VQTokenizer.from_pretrained(vq).to(device))
 
     def generate(
         self,
@@ -87,10 +89,9 @@ class Loop:
         """Yield (iteration, images uint8 [samples, H, W, 3]) after each MaskGIT iteration, then
         (iterations, the finished images) once more: the last item is the result. Masked codes
         are drawn as code 0 decodes. The same arguments give the same images."""
-        _check_int("iterations", iterations, 1, MAX_ITERATIONS)
-        _check_int("samples", samples, 1, MAX_SAMPLES)
-        if not 0.0 <= guidance <= MAX_GUIDANCE:
-            raise ValueError(f"guidance must lie in 0..{MAX_GUIDANCE:g}")
+        check_generation(iterations, guidance)
+        if int(samples) != samples or not 1 <= samples <= MAX_SAMPLES:
+            raise ValueError(f"samples must be a whole number in 1..{MAX_SAMPLES}")
         # Generation runs in a worker thread; its per-iteration callback feeds this generator.
         events: queue.Queue = queue.Queue()
 
@@ -126,14 +127,9 @@ class Loop:
 
     def caption(self, images: np.ndarray, max_tokens: int = 64) -> list[CaptionResult]:
         """Greedy captions of uint8 images [B, H, W, 3] at the tokenizer's size."""
-        return caption_images(self.model, self.vq, images, max_tokens=max_tokens)
+        return self.captioner(list(images), max_tokens=max_tokens, details=True)
 
     def read_image(self, path: str | Path) -> np.ndarray:
         """A user's image file as the model's input uint8 [H, W, 3]; ``images.ImageError``
         (a ``ValueError``) names what is wrong with a file that is not one."""
-        return load_image(path, self.image_size)
-
-
-def _check_int(name: str, value: int, low: int, high: int) -> None:
-    if int(value) != value or not low <= value <= high:
-        raise ValueError(f"{name} must be a whole number in {low}..{high}")
+        return self.captioner.read(path)

@@ -11,12 +11,24 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from gats_mm.models.vit import MASK_CODE, TEXT, ViT
 from gats_mm.models.vq import VQTokenizer
 
 DEFAULT_GUIDANCE = 1.0  # picked by the sweep in docs/text_to_image.md
 MAX_PROMPT_CHARACTERS = 1000
+MAX_ITERATIONS = 32
+MAX_GUIDANCE = 20.0
+
+
+def check_generation(iterations: int, guidance: float) -> None:
+    """A ``ValueError`` naming the setting unless ``iterations`` is a whole number in
+    1..``MAX_ITERATIONS`` and ``guidance`` lies in 0..``MAX_GUIDANCE``."""
+    if int(iterations) != iterations or not 1 <= iterations <= MAX_ITERATIONS:
+        raise ValueError(f"iterations must be a whole number in 1..{MAX_ITERATIONS}")
+    if not 0.0 <= guidance <= MAX_GUIDANCE:
+        raise ValueError(f"guidance must lie in 0..{MAX_GUIDANCE:g}")
 
 
 def encode_prompts(model: ViT, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -45,15 +57,18 @@ def generate_images(
     unconditional: bool = False,
     batch_size: int = 50,
     on_iteration: Callable[[np.ndarray], None] | None = None,
+    progress: str | None = None,
 ) -> np.ndarray:
     """One image per prompt: uint8 [B, H, W, 3]. The same seed and prompts give the same images.
     ``on_iteration`` (single batch only) gets the partly decoded images after each iteration,
-    masked codes drawn as the decoder renders code 0."""
+    masked codes drawn as the decoder renders code 0. ``progress``: a progress bar over the
+    prompts, labelled so (on stderr)."""
     device = next(model.parameters()).device
     generator = torch.Generator(device=device).manual_seed(seed)
     if on_iteration is not None and len(prompts) > batch_size:
         raise ValueError("on_iteration needs all prompts in one batch")
     images = []
+    bar = tqdm(total=len(prompts), desc=progress, unit="image", disable=progress is None)
     for start in range(0, len(prompts), batch_size):
         ids, mask = encode_prompts(model, prompts[start : start + batch_size])
 
@@ -70,6 +85,8 @@ def generate_images(
             on_iteration=show if on_iteration is not None else None,
         )
         images.append(decode_codes(vq, codes))
+        bar.update(len(codes))
+    bar.close()
     return np.concatenate(images)
 
 

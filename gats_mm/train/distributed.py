@@ -3,7 +3,7 @@
 ``torchrun --nproc_per_node=N`` starts N copies of a recipe and tells each, in the environment
 variables ``WORLD_SIZE``, ``RANK`` and ``LOCAL_RANK``, who it is. :func:`init` joins them into one
 process group (NCCL on CUDA, each rank on GPU ``LOCAL_RANK``; gloo on CPU). Without those
-variables it does nothing: one process on the CPU, exactly as before, and every function here then
+variables it does nothing: one process, on the CPU unless :func:`use_device` chose a GPU, and every function here then
 computes what one process computed (no copy, no collective), so single-process results do not
 change, bit for bit.
 
@@ -69,11 +69,24 @@ def is_main() -> bool:
     return rank() == 0
 
 
+_single_device = torch.device("cpu")
+
+
+def use_device(chosen: torch.device) -> None:
+    """Train a single-process run (no torchrun) on ``chosen``; under torchrun each rank's device
+    is set by :func:`init` and this is refused."""
+    global _single_device
+    if "WORLD_SIZE" in os.environ:
+        raise ValueError("under torchrun each rank trains on its own GPU (or the CPU); give no --device")
+    _single_device = chosen
+
+
 def device() -> torch.device:
-    """This rank's device: GPU ``LOCAL_RANK`` under torchrun with NCCL, else the CPU."""
-    if is_distributed() and dist.get_backend() == "nccl":
-        return torch.device("cuda", torch.cuda.current_device())
-    return torch.device("cpu")
+    """This rank's device: GPU ``LOCAL_RANK`` under torchrun with NCCL, the CPU under torchrun with
+    gloo, and the device :func:`use_device` chose (the CPU by default) in a single process."""
+    if not is_distributed():
+        return _single_device
+    return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
 
 
 def barrier() -> None:

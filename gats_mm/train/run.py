@@ -34,7 +34,14 @@ from tqdm import tqdm
 from gats_mm.train import distributed
 from gats_mm.train.state import clear_states, load_latest, save_state
 
-_PLANNED = "run_steps"  # saved beside the recipe's counters: the steps the run was started for
+_PLANNED = "run_steps"
+
+
+class RunFinished(ValueError):
+    """A resume of a run that already reached its last step: nothing to do."""
+
+
+# saved beside the recipe's counters: the steps the run was started for
 
 
 class Run:
@@ -76,7 +83,7 @@ class Run:
             self.done, self.extra = restored[0], dict(restored[1])
             planned = self.extra.pop(_PLANNED, steps)
             if self.done >= steps:
-                raise ValueError(f"{self.states}: the run already reached step {self.done} of {steps}")
+                raise RunFinished(f"{self.states}: the run already reached step {self.done} of {steps}")
             if planned != steps and distributed.is_main():
                 print(
                     f"resume: this run was planned for {planned} steps and now runs to {steps}; its learning-rate "
