@@ -148,7 +148,12 @@ def _parser() -> argparse.ArgumentParser:
         help="probability that a corpus caption says a block's shape trait, and apart its colour trait "
         f"(gats_mm.world.language; default {DEFAULT_TRAITS})",
     )
-    lm.add_argument("--log", type=Path, default=Path("runs/lm/log.jsonl"), help="JSON-lines log (default %(default)s)")
+    lm.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        help="JSON-lines log; its resumable states go in LOG.states/ (default: log.jsonl beside --out)",
+    )
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
     _run_arguments(lm)
     vq = train.add_parser("vq", help="the VQ image tokenizer")
@@ -159,7 +164,10 @@ def _parser() -> argparse.ArgumentParser:
     vq.add_argument("--batch-size", type=POSITIVE, default=32, help="images per step (default 32)")
     vq.add_argument("--grid", type=int, choices=(8, 16), default=16, help="codes per side of a 64px image (default 16)")
     vq.add_argument(
-        "--log", type=Path, default=Path("runs/vq/log.jsonl"), help="JSON-lines log (default runs/vq/log.jsonl)"
+        "--log",
+        type=Path,
+        default=None,
+        help="JSON-lines log; its resumable states go in LOG.states/ (default: log.jsonl beside --out)",
     )
     _run_arguments(vq)
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
@@ -274,6 +282,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     cycle = evaluate.add_parser("cycle", help="text -> image -> caption: does the caption give back the prompt?")
     _generation_arguments(cycle, DEFAULT_BIMODAL)
+    _device_argument(vq_eval)
+    _device_argument(lm_eval)
     for sub in (vq_eval, detector, lm_eval, t2i, caption_eval, cycle):
         n = {t2i: 500, caption_eval: 500, cycle: 200, lm_eval: 2000}.get(sub, 1000)
         what = {lm_eval: "texts of each held-out split"}.get(sub, "held-out scenes")
@@ -321,8 +331,12 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     )
     parser.add_argument("--gats-width", type=POSITIVE, default=None, help="GATS width (default: the preset's)")
     parser.add_argument("--gats-depth", type=POSITIVE, default=None, help="GATS layers (default: the preset's)")
-    log = Path("runs") / stage / "log.jsonl"
-    parser.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
+    parser.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        help="JSON-lines log; its resumable states go in LOG.states/ (default: log.jsonl beside --out)",
+    )
     _run_arguments(parser)
 
 
@@ -408,6 +422,8 @@ def _check_outputs(args: argparse.Namespace) -> None:
     """Before any work: a run's log must not lie inside its checkpoint folder, which each save
     replaces whole; an output image must be a file Pillow writes, in a folder that can exist; a
     ``--json`` path must not be a folder."""
+    if args.command == "train" and hasattr(args, "overwrite") and args.log is None:
+        args.log = args.out.parent / "log.jsonl"  # the run's folder holds its model, log and states
     out, log = getattr(args, "out", None), getattr(args, "log", None)
     if isinstance(out, Path) and isinstance(log, Path) and log.resolve().is_relative_to(out.resolve()):
         raise Refused(f"--log {log} lies inside --out {out}, a checkpoint folder each save replaces; log elsewhere")
