@@ -57,6 +57,13 @@ def _ranged(kind: type, low: float | None = None, high: float | None = None):
 
 
 POSITIVE, COUNT = _ranged(int, 1), _ranged(int, 0)
+
+
+def _json_path(text: str) -> Path | str:
+    """``-`` (standard output) or a file path."""
+    return text if text == "-" else Path(text)
+
+
 FRACTION = _ranged(float, 0.0, 1.0)
 
 
@@ -235,7 +242,16 @@ def _parser() -> argparse.ArgumentParser:
     describe.add_argument("--temperature", type=_ranged(float, 0.0), default=0.0, help="0 is greedy (default 0)")
     describe.add_argument("--top-k", type=POSITIVE, default=None, help="sample from the k likeliest tokens only")
     describe.add_argument("--seed", type=COUNT, default=0, help="random seed of sampling (default 0)")
-    describe.add_argument("--json", action="store_true", help="print JSON with each token's log-probability")
+    describe.add_argument(
+        "--json",
+        type=_json_path,
+        nargs="?",
+        const="-",
+        default=None,
+        metavar="PATH",
+        help="also write JSON lines (each caption's tokens, their log-probabilities, whether it parses) to PATH; "
+        "--json alone or --json - prints them instead of the captions",
+    )
 
     demo = commands.add_parser("demo", help="the web demo: text -> image -> caption, and caption an upload")
     _caption_arguments(demo)
@@ -478,13 +494,18 @@ def _caption(args: argparse.Namespace) -> int:
             failed += 1
     options = dict(max_tokens=args.max_tokens, temperature=args.temperature, top_k=args.top_k, seed=args.seed)
     results = captioner(np.stack([pixels for _, pixels in read]), details=True, **options) if read else []
+    rows = []
     for (path, _), result in zip(read, results, strict=True):
-        if args.json:
-            print(json.dumps({"image": str(path), **asdict(result)}))
+        rows.append(json.dumps({"image": str(path), **asdict(result)}))
+        if args.json == "-":
+            print(rows[-1])
         else:
             print(f"{path}: {result.text}" if len(args.images) > 1 else result.text)
         if not result.parses:
             _warn("caption", f"{path}: the caption does not parse in the world's grammar: the model is unsure of it")
+    if isinstance(args.json, Path):
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text("".join(row + "\n" for row in rows))
     return EXIT_FAILED if failed else 0
 
 

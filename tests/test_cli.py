@@ -119,6 +119,13 @@ def test_a_batch_captions_every_good_file_and_names_each_bad_one(bimodal_folder,
     assert code == 1 and [row["image"] for row in rows] == [EXAMPLE, EXAMPLE]
     assert all(row["parses"] is False for row in rows)
     assert "missing.png: no such file" in err and err.count("warning") == 2
+    written = tmp_path / "out" / "captions.jsonl"
+    assert (
+        main(["caption", EXAMPLE, "--checkpoint", str(bimodal_folder), "--max-tokens", "3", "--json", str(written)])
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert text.startswith("An image of") and json.loads(written.read_text())["text"] == text.strip()
 
 
 def test_missing_subcommand_exits_2():
