@@ -300,6 +300,9 @@ def _parser() -> argparse.ArgumentParser:
     _generation_arguments(cycle, DEFAULT_BIMODAL)
     _device_argument(vq_eval)
     _device_argument(lm_eval)
+    agent_commands.add_eval_arguments(
+        evaluate.add_parser("agent", help="the agent: success per task family on held-out episodes, with the expert's")
+    )
     for sub in (vq_eval, detector, lm_eval, t2i, caption_eval, cycle):
         n = {t2i: 500, caption_eval: 500, cycle: 200, lm_eval: 2000}.get(sub, 1000)
         what = {lm_eval: "texts of each held-out split"}.get(sub, "held-out scenes")
@@ -537,6 +540,8 @@ def _run(args: argparse.Namespace) -> dict | int | None:
 def _dispatch(args: argparse.Namespace) -> dict | int | None:
     if args.command == "agent" or (args.command == "train" and args.action in ("agent", "goal")):
         return agent_commands.run(args)
+    if args.command == "eval" and args.action == "agent":
+        return agent_commands.run(argparse.Namespace(**{**vars(args), "command": "agent", "action": "eval"}))
     if args.command == "example":
         from gats_mm.core.example import run
 

@@ -292,7 +292,7 @@ def test_a_rollout_samples_its_actions_from_its_seed(trained):
 def test_cli_evaluates_and_rolls_out_a_trained_agent(trained, tmp_path):
     _, out, _ = trained
     report = tmp_path / "eval.json"
-    code = main(["agent", "eval", "--checkpoint", str(out), "--episodes-per-family", "1", "--batch-size", "1",
+    code = main(["eval", "agent", "--checkpoint", str(out), "--episodes-per-family", "1", "--batch-size", "1",
                  "--json", str(report)])  # fmt: skip
     assert code == 0
     result = json.loads(report.read_text())

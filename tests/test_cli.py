@@ -128,6 +128,12 @@ def test_a_batch_captions_every_good_file_and_names_each_bad_one(bimodal_folder,
     assert text.startswith("An image of") and json.loads(written.read_text())["text"] == text.strip()
 
 
+def test_eval_agent_is_agent_eval_by_its_new_name():
+    spelled = {path: sub for path, sub in _commands(_parser())}
+    flags = [sorted(a.dest for a in spelled[path]._actions) for path in (("eval", "agent"), ("agent", "eval"))]
+    assert flags[0] == flags[1]
+
+
 def test_missing_subcommand_exits_2():
     assert gats_mm("train").returncode == 2
     assert gats_mm().returncode == 2

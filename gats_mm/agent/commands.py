@@ -6,6 +6,7 @@ The parsers need only argparse and the choice lists; each command imports what i
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from gats_mm.paths import DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
@@ -28,8 +29,18 @@ def add_train_parser(train) -> None:
         required=True,
         help="demonstrations folders (`gats-mm agent demos`, `gats-mm agent relabel`); the first's are held out",
     )
-    stage.add_argument("--out", type=Path, default=DEFAULT_AGENT, help=f"checkpoint folder (default {DEFAULT_AGENT})")
-    stage.add_argument("--vit", type=Path, default=DEFAULT_VIT, help=f"the pretrained ViT (default {DEFAULT_VIT})")
+    out = Path("runs/agent/model")  # never the shipped checkpoint unless named
+    stage.add_argument("--out", type=Path, default=out, help=f"checkpoint folder (default {out})")
+    stage.add_argument(
+        "--vision",
+        dest="vit",
+        metavar="VISION",
+        type=Path,
+        default=DEFAULT_VIT,
+        help=f"the pretrained ViT (default {DEFAULT_VIT})",
+    )
+    # The flag's first name, kept working; --vision is the vision checkpoint's name in every command.
+    stage.add_argument("--vit", dest="vit_deprecated", type=Path, default=None, help=argparse.SUPPRESS)
     stage.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
     stage.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     stage.add_argument("--batch-size", type=int, default=16, help="windows per step (default 16)")
@@ -151,14 +162,24 @@ def add_train_parser(train) -> None:
     )
     stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
     stage.add_argument("--val-every", type=int, default=100, help="steps between validations on them (default 100)")
-    log = Path("runs/agent/log.jsonl")
-    stage.add_argument("--log", type=Path, default=log, help=f"JSON-lines log (default {log})")
+    stage.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        help="JSON-lines log; its resumable states go in LOG.states/ (default: log.jsonl beside --out)",
+    )
     stage.add_argument(
         "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.models.presets; default tiny)"
     )
     stage.add_argument("--gats-heads", type=int, default=None, help="GATS attention heads (default: the preset's)")
     stage.add_argument(
         "--resume", action="store_true", help="continue the run logged at --log from its last saved state (LOG.states/)"
+    )
+    stage.add_argument(
+        "--overwrite", action="store_true", help="start afresh even where --out or --log holds another run (lost)"
+    )
+    stage.add_argument(
+        "--device", default=None, help="where a single-process run trains, e.g. cpu, cuda (default: CUDA when present)"
     )
 
 
@@ -244,23 +265,9 @@ def add_agent_parser(commands) -> None:
     relabel.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     relabel.add_argument("--argmax", action="store_true", help="act on the likeliest bins (default: sample the policy)")
 
-    evaluate = actions.add_parser("eval", help="success per task family on held-out episodes, with the expert's")
-    evaluate.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
-    evaluate.add_argument("--episodes-per-family", type=int, default=100, help="episodes per family (default 100)")
-    evaluate.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5; 0: none)")
-    evaluate.add_argument("--seed", type=int, default=0, help="seed of the held-out episodes (default 0)")
-    evaluate.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
-    evaluate.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
-    evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
-    evaluate.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
-    evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
-    evaluate.add_argument(
-        "--mask-effector",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="the finder's marks skip the patches the effector covers (default: as the checkpoint says)",
+    add_eval_arguments(
+        actions.add_parser("eval", help="success per task family on held-out episodes (also `gats-mm eval agent`)")
     )
-    evaluate.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
 
     finder = actions.add_parser(
         "find", help="how often the finder marks the named and reference blocks in a folder's recorded frames"
@@ -281,6 +288,26 @@ def add_agent_parser(commands) -> None:
     rollout.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
 
 
+def add_eval_arguments(evaluate) -> None:
+    """The flags of ``gats-mm eval agent`` (and its first spelling, ``gats-mm agent eval``)."""
+    evaluate.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
+    evaluate.add_argument("--episodes-per-family", type=int, default=100, help="episodes per family (default 100)")
+    evaluate.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5; 0: none)")
+    evaluate.add_argument("--seed", type=int, default=0, help="seed of the held-out episodes (default 0)")
+    evaluate.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
+    evaluate.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
+    evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
+    evaluate.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
+    evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    evaluate.add_argument(
+        "--mask-effector",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the finder's marks skip the patches the effector covers (default: as the checkpoint says)",
+    )
+    evaluate.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
+
+
 def run(args: argparse.Namespace) -> dict | None:
     """Run a parsed agent command; returns what the CLI prints as JSON (eval), else None."""
     if args.command == "train" and args.action == "goal":
@@ -291,6 +318,10 @@ def run(args: argparse.Namespace) -> dict | None:
         )
     if args.command == "train":
         from gats_mm.agent.train import train_agent
+
+        if args.vit_deprecated is not None:
+            print("gats-mm train agent: warning: --vit is the old name of --vision; use --vision", file=sys.stderr)
+            args.vit = args.vit_deprecated
         from gats_mm.models.presets import preset, sized
 
         train_agent(
