@@ -63,6 +63,8 @@ def test_generation_streams_each_iteration_then_captions(app, loop):
 
 def test_the_example_prompts_are_in_the_grammar(app):
     assert all(read(prompt) is not None for prompt in app.EXAMPLES)
+    held = [label for label in app.EXAMPLE_LABELS if "held out" in label]
+    assert held == ["An image of a red star in the top left corner. (held out: no training image shows a red star)"]
 
 
 def test_caption_and_prompt_are_compared_as_parsed_scenes():

@@ -22,6 +22,8 @@ import numpy as np
 
 from gats_mm.inference.loop import MAX_SAMPLES, Loop, compare
 from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, MAX_ITERATIONS, MAX_PROMPT_CHARACTERS, tile
+from gats_mm.world.language import read
+from gats_mm.world.splits import HELDOUT_COMBOS
 
 EXAMPLES = [
     "An image of a red star in the top left corner.",
@@ -29,6 +31,15 @@ EXAMPLES = [
     "An image of a green moon at the bottom right.",
     "An image of a yellow star in the top right corner and a purple triangle in the bottom left corner.",
 ]
+
+
+def example_label(prompt: str) -> str:
+    """The prompt, and which of its colour x shape combinations no training image holds."""
+    held = [f"{color} {shape}" for color, shape, _ in read(prompt) or () if (color, shape) in HELDOUT_COMBOS]
+    return f"{prompt} (held out: no training image shows a {' or a '.join(held)})" if held else prompt
+
+
+EXAMPLE_LABELS = [example_label(prompt) for prompt in EXAMPLES]
 # Renders of held-out test scenes, shipped inside the package (and so inside its wheel).
 EXAMPLE_IMAGES = sorted(str(path) for path in (Path(__file__).parent / "examples").glob("*.png"))
 SCALE = 4  # each 64px image shown 4x, nearest neighbour
@@ -110,7 +121,7 @@ def build(loop: Loop) -> gr.Blocks:
             with gr.Row():
                 with gr.Column():
                     prompt = gr.Textbox(label="Prompt", value=EXAMPLES[0], max_length=MAX_PROMPT_CHARACTERS, lines=2)
-                    gr.Examples(EXAMPLES, inputs=prompt, label="Examples")
+                    gr.Examples(EXAMPLES, inputs=prompt, label="Examples", example_labels=EXAMPLE_LABELS)
                     with gr.Accordion("Controls", open=True):
                         iterations = gr.Slider(1, MAX_ITERATIONS, value=8, step=1, label="MaskGIT iterations")
                         guidance = gr.Slider(0, 10, value=DEFAULT_GUIDANCE, step=0.5, label="Guidance λ")
