@@ -40,14 +40,7 @@ from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS
 from gats_mm.agent.find import Finder, Found, covered_by_effector, keypoint
 from gats_mm.agent.goal import GoalEstimator, pooled
-from gats_mm.core.checkpoint import (
-    described_by,
-    find_referenced,
-    load_weights,
-    read_config,
-    reference,
-    save_checkpoint,
-)
+from gats_mm.core.checkpoint import Pretrained, find_referenced, reference
 from gats_mm.core.compose import GATHERED, Below, Composite, Feed
 from gats_mm.core.gats import GATS, Modality
 from gats_mm.core.maskgit import guided_logits
@@ -110,7 +103,7 @@ def with_context(vision: Transformer, context: int) -> Transformer:
     return copy
 
 
-class Agent(ReadsText, nn.Module):
+class Agent(Pretrained, ReadsText, nn.Module):
     """Language + vision (+ more cameras) + action, joined by GATS (section 4.2).
 
     Args:
@@ -438,13 +431,11 @@ class Agent(ReadsText, nn.Module):
 
     # -- checkpoints ------------------------------------------------------------------------------
 
-    def save_pretrained(self, directory: str | Path) -> Path:
+    def checkpoint_config(self, directory: Path) -> dict:
         """The trained parts (action model, inputs, head, GATS); the vision model by reference."""
         if self.vit_path is None:
             raise ValueError("save_pretrained needs the ViT's folder (pass vit_path when building the agent)")
-        directory = Path(directory)
-        config = {
-            "kind": self.kind,
+        return {
             "actor": self.actor.config,
             "gats": {**self.gats.config, "modalities": [asdict(m) for m in self.gats.modalities.values()]},
             "tokens_per_step": self.tokens_per_step,
@@ -467,45 +458,43 @@ class Agent(ReadsText, nn.Module):
             "state_head": self.state_head.hidden if self.state_head is not None else None,
             "state_head_only": self.state_head_only,
         }
-        return save_checkpoint(_Trained(self), config, directory)
+
+    def trained(self) -> nn.Module:
+        return _Trained(self)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> Agent:
-        """Load an agent checkpoint with the ViT (and LM) it was trained with, checked by hash."""
-        directory = Path(directory)
-        config = read_config(directory, cls.kind)
-        with described_by(directory):
-            vit_path = find_referenced(directory, config["vit"], DEFAULT_VIT, "vision model")
-            vit = ViT.from_pretrained(vit_path)
-            gats_config = dict(config["gats"])
-            modalities = [Modality(**m) for m in gats_config.pop("modalities")]
-            language = config.get("language", "lm")
-            agent = cls(
-                vit.lm if language == "lm" else minilm_component(),
-                with_context(vit.vision, config["vision_context"]),
-                Transformer(**config["actor"]),
-                GATS(modalities, **gats_config),
-                config["tokens_per_step"],
-                config["bins"],
-                config["head_width"],
-                vit_path,
-                language,
-                config.get("proprioception", False),
-                config.get("find", False),
-                config.get("find_goal", False),
-                config.get("find_reference", False),
-                config.get("find_bins"),
-                config.get("keypoint", False),
-                config.get("privileged", ()),
-                config.get("goal_width"),
-                config.get("find_final", False),
-                config.get("mask_effector", False),
-                config.get("untold_effector", False),
-                config.get("state_head"),
-                config.get("state_head_only", False),
-            )
-        load_weights(_Trained(agent), directory)
-        return agent.eval()
+    def from_config(cls, config: dict, directory: Path) -> Agent:
+        """The agent with the ViT (and LM) it was trained with, checked by hash."""
+        vit_path = find_referenced(directory, config["vit"], DEFAULT_VIT, "vision model")
+        vit = ViT.from_pretrained(vit_path)
+        gats_config = dict(config["gats"])
+        modalities = [Modality(**m) for m in gats_config.pop("modalities")]
+        language = config.get("language", "lm")
+        agent = cls(
+            vit.lm if language == "lm" else minilm_component(),
+            with_context(vit.vision, config["vision_context"]),
+            Transformer(**config["actor"]),
+            GATS(modalities, **gats_config),
+            config["tokens_per_step"],
+            config["bins"],
+            config["head_width"],
+            vit_path,
+            language,
+            config.get("proprioception", False),
+            config.get("find", False),
+            config.get("find_goal", False),
+            config.get("find_reference", False),
+            config.get("find_bins"),
+            config.get("keypoint", False),
+            config.get("privileged", ()),
+            config.get("goal_width"),
+            config.get("find_final", False),
+            config.get("mask_effector", False),
+            config.get("untold_effector", False),
+            config.get("state_head"),
+            config.get("state_head_only", False),
+        )
+        return agent
 
 
 class Perception:

@@ -5,6 +5,8 @@ never leaves a half-written checkpoint under the real name. Loading is strict: a
 broken JSON, a checkpoint of another kind, a config field missing, unknown or of the wrong type,
 a tensor missing, unexpected or of the wrong shape is a ``CheckpointError`` naming the file or
 tensor, never a partial load. No pickle is ever read.
+
+Every model of the package gets ``save_pretrained`` / ``from_pretrained`` from :class:`Pretrained`.
 """
 
 from __future__ import annotations
@@ -30,6 +32,49 @@ CARD = "README.md"  # a model card: it describes the weights it sits beside, so 
 
 class CheckpointError(ValueError):
     """A checkpoint folder that cannot be loaded as asked."""
+
+
+class Pretrained:
+    """``save_pretrained`` / ``from_pretrained`` for a model whose checkpoint is one config and the
+    tensors of one module. A model says what its checkpoint holds:
+
+    - ``kind``: the config's ``"kind"``, checked on load;
+    - ``checkpoint_config(directory)``: the config's other fields (``directory`` is where it is
+      saved, so that a frozen model it stands on can be named by a path relative to it);
+    - ``from_config(config, directory, **options)``, a classmethod: the model the config
+      describes, weights not loaded yet (a missing or mistyped field is a ``CheckpointError``);
+    - ``trained()``: the module whose tensors the weights file holds (default: the whole model;
+      a model on frozen components stores only its own parts).
+    """
+
+    kind: str
+
+    def checkpoint_config(self, directory: Path) -> dict:
+        raise NotImplementedError
+
+    @classmethod
+    def from_config(cls, config: dict, directory: Path, **options):
+        raise NotImplementedError
+
+    def trained(self) -> nn.Module:
+        return self
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` + ``model.safetensors`` (atomically) to ``directory``."""
+        directory = Path(directory)
+        return save_checkpoint(self.trained(), {"kind": self.kind, **self.checkpoint_config(directory)}, directory)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, **options):
+        """A model saved by :meth:`save_pretrained`, loaded strictly (its config's fields and its
+        tensors exactly the model's; no pickle), in eval mode."""
+        directory = Path(directory)
+        config = read_config(directory, cls.kind)
+        config.pop("kind")
+        with described_by(directory):
+            model = cls.from_config(config, directory, **options)
+        load_weights(model.trained(), directory)
+        return model.eval()
 
 
 def save_checkpoint(model: nn.Module, config: dict, directory: str | Path) -> Path:

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gats_mm.core.checkpoint import described_by, load_weights, read_config, save_checkpoint
+from gats_mm.core.checkpoint import Pretrained
 from gats_mm.core.streams import StreamLayout, as_batch
 
 KV = tuple[Tensor, Tensor]
@@ -111,7 +111,7 @@ class Block(nn.Module):
         return x + self.mlp(self.ln2(x)), kv
 
 
-class Transformer(nn.Module):
+class Transformer(Pretrained, nn.Module):
     """A component model: token ids [B, T] (``vocab_size`` set) or embeddings [B, T, width] in.
 
     Args:
@@ -125,6 +125,8 @@ class Transformer(nn.Module):
             Rotary attention alone cannot place a token in a frame whose inputs are all alike
             (a fully masked MaskGIT image), and a row-major 1-D index hides the column.
     """
+
+    kind = "transformer"
 
     def __init__(
         self,
@@ -162,18 +164,12 @@ class Transformer(nn.Module):
         self.norm = nn.LayerNorm(width)
         self.apply(_init)
 
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """Write ``config.json`` + ``model.safetensors`` (atomically) to ``directory``."""
-        return save_checkpoint(self, {"kind": "transformer", **self.config}, directory)
+    def checkpoint_config(self, directory: Path) -> dict:
+        return dict(self.config)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> Transformer:
-        """A model saved by :meth:`save_pretrained`, loaded strictly (no pickle)."""
-        config = read_config(directory, "transformer")
-        config.pop("kind")
-        with described_by(directory):
-            model = cls(**config)
-        return load_weights(model, directory)
+    def from_config(cls, config: dict, directory: Path) -> Transformer:
+        return cls(**config)
 
     def embed(self, inputs: Tensor, layout: StreamLayout | None = None) -> Tensor:
         """Token ids [B, T] or embeddings [B, T, D] -> embeddings [B, T, D], plus the patch

@@ -26,16 +26,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from gats_mm.core.checkpoint import (
-    CheckpointError,
-    described_by,
-    find_referenced,
-    load_weights,
-    read_config,
-    reference,
-    save_checkpoint,
-    weights_sha256,
-)
+from gats_mm.core.checkpoint import CheckpointError, Pretrained, find_referenced, reference, weights_sha256
 from gats_mm.core.compose import Composite
 from gats_mm.core.gats import GATS, Modality
 from gats_mm.core.maskgit import decode, guided_logits
@@ -87,7 +78,7 @@ def vit_gats(
     )
 
 
-class ViT(ReadsText, nn.Module):
+class ViT(Pretrained, ReadsText, nn.Module):
     """Frozen LM + vision model + GATS (section 5.2). ``self.model`` is the :class:`Composite`.
 
     Args:
@@ -209,51 +200,47 @@ class ViT(ReadsText, nn.Module):
 
     # -- checkpoints ------------------------------------------------------------------------------
 
-    def save_pretrained(self, directory: str | Path) -> Path:
+    def checkpoint_config(self, directory: Path) -> dict:
         """The vision model and its GATS (not the frozen LM: ours is referenced by path and SHA-256
         of its weights, relative to ``directory`` when it can be; MiniLM by name)."""
         if self.language == "lm" and self.lm_path is None:
             raise ValueError("save_pretrained needs the LM's folder (pass lm_path when building the ViT)")
-        directory = Path(directory)
         config = {
-            "kind": self.kind,
             "vision": self.vision.config,
             "gats": {**self.gats.config, "modalities": [asdict(m) for m in self.gats.modalities.values()]},
             "language": self.language,
         }
         if self.language == "lm":
             config["lm"] = reference(self.lm_path, directory)
-        return save_checkpoint(_Trained(self), config, directory)
+        return config
+
+    def trained(self) -> nn.Module:
+        return _Trained(self)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, lm: str | Path | None = None) -> ViT:
-        """Load a ViT checkpoint; our LM from ``lm`` or the folder its config names, which must
-        hold the same weights it was trained with (checked by hash); MiniLM from its wheel."""
-        directory = Path(directory)
-        config = read_config(directory, cls.kind)
-        with described_by(directory):
-            language = config.get("language", "lm")
-            if language not in LANGUAGES:
-                raise CheckpointError(f"{directory}: unknown language model {language!r} (expected one of {LANGUAGES})")
-            if language == "minilm":
-                if lm is not None:
-                    raise CheckpointError(f"{directory} reads text with MiniLM; it takes no language model folder")
-                lm_path, text_model = None, minilm_component()
+    def from_config(cls, config: dict, directory: Path, lm: str | Path | None = None) -> ViT:
+        """Our LM from ``lm`` or the folder the config names, which must hold the same weights it
+        was trained with (checked by hash); MiniLM from its wheel."""
+        language = config.get("language", "lm")
+        if language not in LANGUAGES:
+            raise CheckpointError(f"{directory}: unknown language model {language!r} (expected one of {LANGUAGES})")
+        if language == "minilm":
+            if lm is not None:
+                raise CheckpointError(f"{directory} reads text with MiniLM; it takes no language model folder")
+            lm_path, text_model = None, minilm_component()
+        else:
+            if lm is not None:
+                lm_path = Path(lm)
+                if weights_sha256(lm_path) != config["lm"]["sha256"]:
+                    raise CheckpointError(
+                        f"{lm_path}: not the language model {directory} was trained with (hash differs)"
+                    )
             else:
-                if lm is not None:
-                    lm_path = Path(lm)
-                    if weights_sha256(lm_path) != config["lm"]["sha256"]:
-                        raise CheckpointError(
-                            f"{lm_path}: not the language model {directory} was trained with (hash differs)"
-                        )
-                else:
-                    lm_path = find_referenced(directory, config["lm"], DEFAULT_LM, "language model")
-                text_model = Transformer.from_pretrained(lm_path)
-            gats_config = dict(config["gats"])
-            modalities = [Modality(**m) for m in gats_config.pop("modalities")]
-            vit = cls(text_model, Transformer(**config["vision"]), GATS(modalities, **gats_config), lm_path, language)
-        load_weights(_Trained(vit), directory)
-        return vit.eval()
+                lm_path = find_referenced(directory, config["lm"], DEFAULT_LM, "language model")
+            text_model = Transformer.from_pretrained(lm_path)
+        gats_config = dict(config["gats"])
+        modalities = [Modality(**m) for m in gats_config.pop("modalities")]
+        return cls(text_model, Transformer(**config["vision"]), GATS(modalities, **gats_config), lm_path, language)
 
 
 class _Trained(nn.Module):

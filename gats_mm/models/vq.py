@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from vector_quantize_pytorch import VectorQuantize
 
-from gats_mm.core.checkpoint import described_by, load_weights, read_config, save_checkpoint
+from gats_mm.core.checkpoint import Pretrained
 from gats_mm.paths import DEFAULT_VQ
 
 
@@ -81,8 +81,10 @@ class ResBlock(nn.Module):
         return x + self.body(x)
 
 
-class VQTokenizer(nn.Module):
+class VQTokenizer(Pretrained, nn.Module):
     """Encoder (stride-2 convolutions + residual blocks) -> VectorQuantize -> mirrored decoder."""
+
+    kind = "vq"
 
     def __init__(self, config: VQConfig | None = None):
         super().__init__()
@@ -169,16 +171,17 @@ class VQTokenizer(nn.Module):
                 f"images must be [B, {size}, {size}, 3] uint8 or [B, 3, {size}, {size}] float, got {tuple(x.shape)}"
             )
 
-    def save_pretrained(self, directory: str | Path) -> Path:
-        return save_checkpoint(self, {"kind": "vq", **asdict(self.config)}, directory)
+    def checkpoint_config(self, directory: Path) -> dict:
+        return asdict(self.config)
+
+    @classmethod
+    def from_config(cls, config: dict, directory: Path) -> VQTokenizer:
+        return cls(VQConfig(**{**config, "channels": tuple(config["channels"])}))
 
     @classmethod
     def from_pretrained(cls, directory: str | Path = DEFAULT_VQ) -> VQTokenizer:
-        config = read_config(directory, "vq")
-        config.pop("kind")
-        with described_by(directory):
-            model = cls(VQConfig(**{**config, "channels": tuple(config["channels"])}))
-        return load_weights(model, directory).eval()
+        """The tokenizer in ``directory`` (default: the shipped one)."""
+        return super().from_pretrained(directory)
 
 
 def reconstruction_loss(
