@@ -27,7 +27,7 @@ def lookup(data, key: str):
     return data
 
 
-@pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: p.name)
+@pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: "/".join(p.parts[-2:]))
 def test_every_shipped_checkpoint_has_a_card_with_every_section(folder):
     card = (folder / "README.md").read_text()
     missing = [s for s in SECTIONS if f"\n{s}\n" not in card]
@@ -35,7 +35,7 @@ def test_every_shipped_checkpoint_has_a_card_with_every_section(folder):
     assert figures(card), f"{folder / 'README.md'}: no figure row"
 
 
-@pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: p.name)
+@pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: "/".join(p.parts[-2:]))
 def test_each_card_s_figures_are_the_result_files_own(folder):
     for row in figures((folder / "README.md").read_text()):
         value = lookup(json.loads((ROOT / row["file"]).read_text()), row["key"])

@@ -1,8 +1,9 @@
 """The shipped models load and score as they did when these figures were taken.
 
 Each model of ``checkpoints/tiny`` and each tokenizer of ``tokenizers/`` runs once on a fixed,
-seeded input; the sums and first values of its outputs are compared with figures recorded
-before the package was laid out in subpackages (``core``, ``models``, ``inference``). A change of
+seeded input; the sums and first values of its outputs are compared with figures recorded when
+it was shipped (for the agent, the bimodal model and the LM and ViT of ``previous/`` they stand
+on, before the package was laid out in subpackages). A change of
 a checkpoint, of how one loads (a renamed or missing parameter, a config read differently) or of
 a forward pass shows here. Greedy captions and seeded MaskGIT codes are compared exactly.
 """
@@ -21,10 +22,12 @@ from gats_mm.models.language_model import tied_logits
 from gats_mm.models.text import encode, load_tokenizer
 from gats_mm.models.vit import MASK_CODE, ViT
 from gats_mm.models.vq import VQTokenizer
-from gats_mm.paths import DEFAULT_AGENT, DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_VIT, DEFAULT_VQ, PACKAGE
+from gats_mm.paths import CHECKPOINTS, DEFAULT_AGENT, DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_VIT, DEFAULT_VQ, PACKAGE
 
 EXAMPLE_IMAGES = sorted((PACKAGE / "demo" / "examples").glob("*.png"))
 PROMPT = "An image of a red star in the top left corner."
+# The LM and ViT the shipped agent and bimodal model were trained with, kept beside the newer ones.
+PREVIOUS = CHECKPOINTS / "tiny" / "previous"
 
 
 def figures(t: torch.Tensor) -> list[float]:
@@ -79,25 +82,41 @@ def bimodal():
     return Bimodal.from_pretrained(DEFAULT_BIMODAL).eval()
 
 
-@pytest.fixture(scope="module")
-def vit():
-    return ViT.from_pretrained(DEFAULT_VIT).eval()
+def lm_figures(folder, inputs) -> list[float]:
+    lm = Transformer.from_pretrained(folder).eval()
+    return figures(tied_logits(lm, lm(inputs["ids"])))
+
+
+def vit_figures(folder, inputs) -> tuple[list[float], int, list[int]]:
+    vit = ViT.from_pretrained(folder).eval()
+    logits = vit(inputs["text"], inputs["mask"], inputs["masked"])
+    ids, mask = encode_prompts(vit, [PROMPT])
+    codes = vit.generate(ids, mask, iterations=4, guidance=1.0, generator=torch.Generator().manual_seed(0))
+    return figures(logits), int(codes.sum()), codes[0, :8].tolist()
 
 
 @torch.inference_mode()
 def test_the_shipped_lm_scores_as_recorded(inputs):
-    lm = Transformer.from_pretrained(DEFAULT_LM).eval()
-    logits = tied_logits(lm, lm(inputs["ids"]))
-    assert close(figures(logits), [-9153.781546, 11267.243293, -1.479829, -0.200394, 0.461562])
+    assert close(lm_figures(DEFAULT_LM, inputs), [-7168.414685, 9814.318403, -1.47306, -0.395998, 2.533124])
 
 
 @torch.inference_mode()
-def test_the_shipped_vit_scores_as_recorded(inputs, vit):
-    logits = vit(inputs["text"], inputs["mask"], inputs["masked"])
-    assert close(figures(logits), [-192093.171043, 528907.014962, 2.605245, 2.528072, 2.550972])
-    ids, mask = encode_prompts(vit, [PROMPT])
-    codes = vit.generate(ids, mask, iterations=4, guidance=1.0, generator=torch.Generator().manual_seed(0))
-    assert int(codes.sum()) == 26555 and codes[0, :8].tolist() == [333, 88, 88, 88, 88, 88, 88, 88]
+def test_the_previous_lm_scores_as_recorded(inputs):
+    assert close(lm_figures(PREVIOUS / "lm", inputs), [-9153.781546, 11267.243293, -1.479829, -0.200394, 0.461562])
+
+
+@torch.inference_mode()
+def test_the_shipped_vit_scores_as_recorded(inputs):
+    logits, total, first = vit_figures(DEFAULT_VIT, inputs)
+    assert close(logits, [-220372.529407, 549830.299389, 4.697161, 2.634579, 2.046409])
+    assert total == 25848 and first == [333, 88, 88, 99, 176, 88, 88, 88]
+
+
+@torch.inference_mode()
+def test_the_previous_vit_scores_as_recorded(inputs):
+    logits, total, first = vit_figures(PREVIOUS / "vit", inputs)
+    assert close(logits, [-192093.171043, 528907.014962, 2.605245, 2.528072, 2.550972])
+    assert total == 26555 and first == [333, 88, 88, 88, 88, 88, 88, 88]
 
 
 @torch.inference_mode()
