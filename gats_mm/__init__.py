@@ -9,7 +9,8 @@ Each name is a subpackage or a top-level module; this file counts as ``core``, w
 re-exports. ``tests/test_layers.py`` reads this list and checks every import against it, those
 inside functions included:
 
-    paths, images     where the shipped models are; an image file read (both import nothing of ours)
+    paths, images, flags  where the shipped models are; an image file read; range-checked command-line
+                      flags (the three import nothing of ours)
     core, world       the paper's method (GATS, interleaving, streams, the transformer, the dense
                       reference, decoding, MaskGIT, checkpoints); the tabletop world
     models            the LM's head, the text tokenizer, the ViT, the bimodal model, the VQ tokenizer

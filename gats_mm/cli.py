@@ -19,6 +19,7 @@ from pathlib import Path
 
 from gats_mm import __version__
 from gats_mm.agent import commands as agent_commands
+from gats_mm.flags import COUNT, FRACTION, POSITIVE, ranged
 from gats_mm.models.presets import sized
 from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_VIT, DEFAULT_VQ
 
@@ -38,33 +39,9 @@ class Refused(ValueError):
     """The command line asks for what cannot be done; nothing was read or written (exit 2)."""
 
 
-def _ranged(kind: type, low: float | None = None, high: float | None = None):
-    """An argparse ``type``: ``kind`` (int or float) in low..high; argparse names the flag."""
-
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{'a whole number' if kind is int else 'a number'} expected, got {text!r}"
-            ) from None
-        if value != value or (low is not None and value < low) or (high is not None and value > high):
-            bounds = f"lie in {low:g}..{high:g}" if high is not None else f"be >= {low:g}"
-            raise argparse.ArgumentTypeError(f"must {bounds}, got {text}")
-        return value
-
-    return parse
-
-
-POSITIVE, COUNT = _ranged(int, 1), _ranged(int, 0)
-
-
 def _json_path(text: str) -> Path | str:
     """``-`` (standard output) or a file path."""
     return text if text == "-" else Path(text)
-
-
-FRACTION = _ranged(float, 0.0, 1.0)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -91,10 +68,10 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--seed", type=COUNT, default=0, help="seed of the split's scene stream (default 0)")
     build.add_argument("--split", choices=("train", "val", "test"), default="train", help="default train")
     build.add_argument(
-        "--size", type=_ranged(int, 1, 256), default=64, help="image size in pixels (default 64, at most 256)"
+        "--size", type=ranged(int, 1, 256), default=64, help="image size in pixels (default 64, at most 256)"
     )
     build.add_argument(
-        "--max-blocks", type=_ranged(int, 1, 8), default=4, help="blocks per scene, 1 to this (default 4, at most 8)"
+        "--max-blocks", type=ranged(int, 1, 8), default=4, help="blocks per scene, 1 to this (default 4, at most 8)"
     )
     build.add_argument("--workers", type=POSITIVE, default=None, help="processes (default: one per core)")
     build.add_argument("--shard-size", type=POSITIVE, default=1000, help="images per shard file (default 1000)")
@@ -112,9 +89,9 @@ def _parser() -> argparse.ArgumentParser:
         "--caption-column", default=None, help="the caption's key in each row (default: caption, else text)"
     )
     imported.add_argument("--out", type=Path, required=True, help="dataset folder (created)")
-    imported.add_argument("--size", type=_ranged(int, 16, 256), default=64, help="image size in pixels (default 64)")
+    imported.add_argument("--size", type=ranged(int, 16, 256), default=64, help="image size in pixels (default 64)")
     imported.add_argument(
-        "--heldout", type=_ranged(float, 0.0, 0.9), default=0.1, help="fraction held out (default 0.1)"
+        "--heldout", type=ranged(float, 0.0, 0.9), default=0.1, help="fraction held out (default 0.1)"
     )
     imported.add_argument("--seed", type=COUNT, default=0, help="seed of the shuffle (default 0)")
 
@@ -123,7 +100,7 @@ def _parser() -> argparse.ArgumentParser:
     corpus.add_argument("--n", type=POSITIVE, default=50_000, help="number of texts (default 50000)")
     corpus.add_argument("--seed", type=COUNT, default=0, help="seed of the text split's scenes (default 0)")
     corpus.add_argument(
-        "--max-blocks", type=_ranged(int, 1, 8), default=4, help="blocks per scene, 1 to this (default 4)"
+        "--max-blocks", type=ranged(int, 1, 8), default=4, help="blocks per scene, 1 to this (default 4)"
     )
     corpus.add_argument(
         "--traits", type=FRACTION, default=DEFAULT_TRAITS, help=f"as `train lm --traits` (default {DEFAULT_TRAITS})"
@@ -201,10 +178,10 @@ def _parser() -> argparse.ArgumentParser:
     bimodal.add_argument("--vision", type=Path, default=None, help=f"the pretrained ViT (default {DEFAULT_VIT})")
     bimodal.add_argument("--lm", type=Path, default=None, help="the frozen LM (default: the one the ViT names)")
     bimodal.add_argument(
-        "--maskgit-weight", type=_ranged(float, 0.0), default=1.0, help="weight of the text->image loss (default 1)"
+        "--maskgit-weight", type=ranged(float, 0.0), default=1.0, help="weight of the text->image loss (default 1)"
     )
     bimodal.add_argument(
-        "--caption-weight", type=_ranged(float, 0.0), default=1.0, help="weight of the image->text loss (default 1)"
+        "--caption-weight", type=ranged(float, 0.0), default=1.0, help="weight of the image->text loss (default 1)"
     )
     bimodal.add_argument(
         "--gats-heads", type=POSITIVE, default=None, help="GATS attention heads (default: the preset's)"
@@ -224,10 +201,10 @@ def _parser() -> argparse.ArgumentParser:
     _generation_arguments(generate)
     generate.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0): same seed, same image")
     generate.add_argument(
-        "--grid", type=_ranged(int, 1, 64), default=1, help="N samples of the prompt tiled in one picture (default 1)"
+        "--grid", type=ranged(int, 1, 64), default=1, help="N samples of the prompt tiled in one picture (default 1)"
     )
     generate.add_argument(
-        "--scale", type=_ranged(int, 1, 16), default=4, help="enlarge each 64px image this many times (default 4)"
+        "--scale", type=ranged(int, 1, 16), default=4, help="enlarge each 64px image this many times (default 4)"
     )
 
     describe = commands.add_parser("caption", help="image to text: caption image files with the bimodal model")
@@ -235,11 +212,11 @@ def _parser() -> argparse.ArgumentParser:
     _caption_arguments(describe)
     describe.add_argument(
         "--max-tokens",
-        type=_ranged(int, 1, MAX_CAPTION_TOKENS),
+        type=ranged(int, 1, MAX_CAPTION_TOKENS),
         default=64,
         help=f"most caption tokens, at most {MAX_CAPTION_TOKENS} (default 64)",
     )
-    describe.add_argument("--temperature", type=_ranged(float, 0.0), default=0.0, help="0 is greedy (default 0)")
+    describe.add_argument("--temperature", type=ranged(float, 0.0), default=0.0, help="0 is greedy (default 0)")
     describe.add_argument("--top-k", type=POSITIVE, default=None, help="sample from the k likeliest tokens only")
     describe.add_argument("--seed", type=COUNT, default=0, help="random seed of sampling (default 0)")
     describe.add_argument(
@@ -258,7 +235,7 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     demo.add_argument(
         "--port",
-        type=_ranged(int, 1, 65535),
+        type=ranged(int, 1, 65535),
         default=os.environ.get("GRADIO_SERVER_PORT", "7860"),
         help="port (default 7860, or $GRADIO_SERVER_PORT, Gradio's variable, where set)",
     )
@@ -339,7 +316,7 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
         parser.add_argument("--steps", type=POSITIVE, default=steps, help=f"optimiser steps (default {steps})")
     parser.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
     parser.add_argument("--batch-size", type=POSITIVE, default=32, help="images per step (default 32)")
-    parser.add_argument("--lr", type=_ranged(float, 1e-12), default=1e-3, help="peak learning rate (default 1e-3)")
+    parser.add_argument("--lr", type=ranged(float, 1e-12), default=1e-3, help="peak learning rate (default 1e-3)")
     parser.add_argument("--warmup", type=COUNT, default=None, help="warm-up steps (default: the stage's)")
     parser.add_argument("--caption-drop", type=FRACTION, default=0.1, help="caption drop probability (default 0.1)")
     parser.add_argument(
@@ -394,15 +371,15 @@ def _generation_arguments(parser: argparse.ArgumentParser, default: Path = DEFAU
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     parser.add_argument(
         "--iterations",
-        type=_ranged(int, 1, MAX_ITERATIONS),
+        type=ranged(int, 1, MAX_ITERATIONS),
         default=8,
         help=f"MaskGIT iterations, at most {MAX_ITERATIONS} (default 8)",
     )
     # The flag's first name, kept working; "steps" means optimiser steps everywhere else.
-    parser.add_argument("--steps", type=_ranged(int, 1, MAX_ITERATIONS), default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--steps", type=ranged(int, 1, MAX_ITERATIONS), default=None, help=argparse.SUPPRESS)
     parser.add_argument(
         "--guidance",
-        type=_ranged(float, 0.0, MAX_GUIDANCE),
+        type=ranged(float, 0.0, MAX_GUIDANCE),
         default=DEFAULT_GUIDANCE,
         help=f"classifier-free guidance λ, 0 to {MAX_GUIDANCE:g} (default {DEFAULT_GUIDANCE})",
     )

@@ -9,6 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from gats_mm.flags import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, ranged
 from gats_mm.paths import DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
 
 DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Table results)
@@ -41,17 +42,17 @@ def add_train_parser(train) -> None:
     )
     # The flag's first name, kept working; --vision is the vision checkpoint's name in every command.
     stage.add_argument("--vit", dest="vit_deprecated", type=Path, default=None, help=argparse.SUPPRESS)
-    stage.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
-    stage.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    stage.add_argument("--batch-size", type=int, default=16, help="windows per step (default 16)")
-    stage.add_argument("--window", type=int, default=4, help="environment steps per training window (default 4)")
+    stage.add_argument("--steps", type=POSITIVE, default=1500, help="optimiser steps (default 1500)")
+    stage.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
+    stage.add_argument("--batch-size", type=POSITIVE, default=16, help="windows per step (default 16)")
+    stage.add_argument("--window", type=POSITIVE, default=4, help="environment steps per training window (default 4)")
     stage.add_argument(
-        "--context", type=int, default=4, help="frames the vision and action models see (default 4, the paper's)"
+        "--context", type=POSITIVE, default=4, help="frames the vision and action models see (default 4, the paper's)"
     )
-    stage.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
-    stage.add_argument("--warmup", type=int, default=100, help="linear warm-up steps (default 100)")
+    stage.add_argument("--lr", type=ranged(float, 1e-12), default=1e-3, help="peak learning rate (default 1e-3)")
+    stage.add_argument("--warmup", type=COUNT, default=100, help="linear warm-up steps (default 100)")
     stage.add_argument(
-        "--instruction-drop", type=float, default=0.02, help="instruction drop probability (default 0.02)"
+        "--instruction-drop", type=FRACTION, default=0.02, help="instruction drop probability (default 0.02)"
     )
     stage.add_argument(
         "--no-vision-steering", action="store_true", help="GATS steers the action model only (Table 1's ablation)"
@@ -75,7 +76,7 @@ def add_train_parser(train) -> None:
     )
     stage.add_argument(
         "--find-weight",
-        type=float,
+        type=NON_NEGATIVE,
         default=0.0,
         help="weight of the loss of finding the named block in the frame (gats_mm.agent.find; default 0: off)",
     )
@@ -96,7 +97,7 @@ def add_train_parser(train) -> None:
     )
     stage.add_argument(
         "--find-bins",
-        type=int,
+        type=POSITIVE,
         default=None,
         help="position bins per axis of the finder's read-outs (needs --find-weight; default: the action's 9)",
     )
@@ -116,7 +117,7 @@ def add_train_parser(train) -> None:
     )
     stage.add_argument(
         "--privileged-drop",
-        type=float,
+        type=FRACTION,
         nargs="+",
         default=0.0,
         help="probability that a training window is told zeros in place of --privileged, so that the finder "
@@ -135,7 +136,7 @@ def add_train_parser(train) -> None:
     )
     stage.add_argument(
         "--state-head",
-        type=int,
+        type=POSITIVE,
         default=None,
         metavar="WIDTH",
         help="sum the action head's logits with those of an MLP of this hidden width on the told state and the "
@@ -149,19 +150,21 @@ def add_train_parser(train) -> None:
     )
     stage.add_argument(
         "--state-head-steps",
-        type=int,
+        type=COUNT,
         default=0,
         help="before the run, fit the state head alone for this many steps of 512 frames (default 0)",
     )
     stage.add_argument(
         "--shares",
-        type=float,
+        type=NON_NEGATIVE,
         nargs="+",
         default=None,
         help="share of the training windows drawn from each --demos folder (default: their share of the episodes)",
     )
-    stage.add_argument("--val-episodes", type=int, default=64, help="demonstrations held out (default 64)")
-    stage.add_argument("--val-every", type=int, default=100, help="steps between validations on them (default 100)")
+    stage.add_argument("--val-episodes", type=POSITIVE, default=64, help="demonstrations held out (default 64)")
+    stage.add_argument(
+        "--val-every", type=POSITIVE, default=100, help="steps between validations on them (default 100)"
+    )
     stage.add_argument(
         "--log",
         type=Path,
@@ -171,7 +174,7 @@ def add_train_parser(train) -> None:
     stage.add_argument(
         "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.models.presets; default tiny)"
     )
-    stage.add_argument("--gats-heads", type=int, default=None, help="GATS attention heads (default: the preset's)")
+    stage.add_argument("--gats-heads", type=POSITIVE, default=None, help="GATS attention heads (default: the preset's)")
     stage.add_argument(
         "--resume", action="store_true", help="continue the run logged at --log from its last saved state (LOG.states/)"
     )
@@ -202,24 +205,24 @@ def add_goal_parser(train) -> None:
     )
     stage.add_argument("--out", type=Path, required=True, help="checkpoint folder: the agent with its estimator")
     stage.add_argument(
-        "--starts", type=int, default=100_000, help="training-split episode starts to fit on (default 100000)"
+        "--starts", type=POSITIVE, default=100_000, help="training-split episode starts to fit on (default 100000)"
     )
-    stage.add_argument("--steps", type=int, default=10000, help="optimiser steps (default 10000)")
-    stage.add_argument("--batch-size", type=int, default=256, help="starts per step (default 256)")
+    stage.add_argument("--steps", type=POSITIVE, default=10000, help="optimiser steps (default 10000)")
+    stage.add_argument("--batch-size", type=POSITIVE, default=256, help="starts per step (default 256)")
     stage.add_argument(
-        "--seed", type=int, default=1, help="seed of the starts and the fit (default 1; demonstrations use 0)"
+        "--seed", type=COUNT, default=1, help="seed of the starts and the fit (default 1; demonstrations use 0)"
     )
     stage.add_argument(
-        "--held-out", type=int, default=500, help="check on the first steps of --demos' last N successful episodes"
+        "--held-out", type=POSITIVE, default=500, help="check on the first steps of --demos' last N successful episodes"
     )
     stage.add_argument("--json", type=Path, default=None, help="also write the held-out distances to this JSON file")
 
 
 def _recording_arguments(parser) -> None:
     """The options ``gats-mm agent demos`` and ``views`` share: the scenes, cameras, processes and tokenizer."""
-    parser.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
+    parser.add_argument("--blocks", type=ranged(int, 1, 8), default=4, help="blocks per scene (default 4)")
     parser.add_argument("--cameras", nargs="+", choices=CAMERA_CHOICES, default=["top"], help="default: top")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    parser.add_argument("--workers", type=POSITIVE, default=None, help="processes (default: one per core)")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
 
 
@@ -228,9 +231,9 @@ def add_agent_parser(commands) -> None:
     agent = commands.add_parser("agent", help="the MuJoCo agent: demonstrations, evaluation, rollouts")
     actions = agent.add_subparsers(dest="action", metavar="ACTION", required=True)
     demos = actions.add_parser("demos", help="record scripted-expert demonstrations (parallel, resumable)")
-    demos.add_argument("--episodes", type=int, required=True, help="episodes to record")
+    demos.add_argument("--episodes", type=POSITIVE, required=True, help="episodes to record")
     demos.add_argument("--out", type=Path, required=True, help="demonstrations folder")
-    demos.add_argument("--seed", type=int, default=0, help="seed of the episode stream (default 0)")
+    demos.add_argument("--seed", type=COUNT, default=0, help="seed of the episode stream (default 0)")
     _recording_arguments(demos)
 
     views = actions.add_parser(
@@ -238,10 +241,10 @@ def add_agent_parser(commands) -> None:
         help="record frames whose effector is placed apart from the named block, for the finder "
         "(gats_mm.agent.views; parallel, resumable)",
     )
-    views.add_argument("--episodes", type=int, required=True, help="expert episodes to take views of")
-    views.add_argument("--per-episode", type=int, default=4, help="views of each episode (default 4)")
+    views.add_argument("--episodes", type=POSITIVE, required=True, help="expert episodes to take views of")
+    views.add_argument("--per-episode", type=POSITIVE, default=4, help="views of each episode (default 4)")
     views.add_argument("--out", type=Path, required=True, help="views folder (the demonstrations' format)")
-    views.add_argument("--seed", type=int, default=2, help="seed of the episode stream (default 2)")
+    views.add_argument("--seed", type=COUNT, default=2, help="seed of the episode stream (default 2)")
     _recording_arguments(views)
 
     positions = actions.add_parser(
@@ -250,18 +253,18 @@ def add_agent_parser(commands) -> None:
         "without them (a replay)",
     )
     positions.add_argument("folder", type=Path, help="demonstrations folder")
-    positions.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    positions.add_argument("--workers", type=POSITIVE, default=None, help="processes (default: one per core)")
 
     relabel = actions.add_parser(
         "relabel", help="record an agent's own states with the expert's actions (DAgger, gats_mm.agent.dagger)"
     )
     relabel.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
-    relabel.add_argument("--episodes", type=int, required=True, help="episodes to run")
+    relabel.add_argument("--episodes", type=POSITIVE, required=True, help="episodes to run")
     relabel.add_argument("--out", type=Path, required=True, help="demonstrations folder")
-    relabel.add_argument("--seed", type=int, default=1, help="seed of the episode stream (default 1)")
-    relabel.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5)")
-    relabel.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
-    relabel.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
+    relabel.add_argument("--seed", type=COUNT, default=1, help="seed of the episode stream (default 1)")
+    relabel.add_argument("--guidance", type=NON_NEGATIVE, default=DEFAULT_GUIDANCE, help="λ (default 0.5)")
+    relabel.add_argument("--batch-size", type=POSITIVE, default=25, help="environments stepped together (default 25)")
+    relabel.add_argument("--blocks", type=ranged(int, 1, 8), default=4, help="blocks per scene (default 4)")
     relabel.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     relabel.add_argument("--argmax", action="store_true", help="act on the likeliest bins (default: sample the policy)")
 
@@ -274,28 +277,28 @@ def add_agent_parser(commands) -> None:
     )
     finder.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
     finder.add_argument("--demos", type=Path, required=True, help="demonstrations or views folder")
-    finder.add_argument("--last", type=int, default=None, help="only its last episodes (default: all)")
+    finder.add_argument("--last", type=POSITIVE, default=None, help="only its last episodes (default: all)")
     finder.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
 
     rollout = actions.add_parser("rollout", help="run the agent on one instruction and save an animated GIF")
     rollout.add_argument("--instruction", required=True, help='e.g. "push the red moon to the top left corner"')
     rollout.add_argument("-o", "--out", type=Path, required=True, help="output GIF")
     rollout.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
-    rollout.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5)")
-    rollout.add_argument("--seed", type=int, default=0, help="seed of the scene and the sampled actions (default 0)")
+    rollout.add_argument("--guidance", type=NON_NEGATIVE, default=DEFAULT_GUIDANCE, help="λ (default 0.5)")
+    rollout.add_argument("--seed", type=COUNT, default=0, help="seed of the scene and the sampled actions (default 0)")
     rollout.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
-    rollout.add_argument("--scale", type=int, default=4, help="upscale each 64 px frame (default 4)")
+    rollout.add_argument("--scale", type=POSITIVE, default=4, help="upscale each 64 px frame (default 4)")
     rollout.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
 
 
 def add_eval_arguments(evaluate) -> None:
     """The flags of ``gats-mm eval agent`` (and its first spelling, ``gats-mm agent eval``)."""
     evaluate.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
-    evaluate.add_argument("--episodes-per-family", type=int, default=100, help="episodes per family (default 100)")
-    evaluate.add_argument("--guidance", type=float, default=DEFAULT_GUIDANCE, help="λ (default 0.5; 0: none)")
-    evaluate.add_argument("--seed", type=int, default=0, help="seed of the held-out episodes (default 0)")
-    evaluate.add_argument("--batch-size", type=int, default=25, help="environments stepped together (default 25)")
-    evaluate.add_argument("--blocks", type=int, default=4, help="blocks per scene (default 4)")
+    evaluate.add_argument("--episodes-per-family", type=POSITIVE, default=100, help="episodes per family (default 100)")
+    evaluate.add_argument("--guidance", type=NON_NEGATIVE, default=DEFAULT_GUIDANCE, help="λ (default 0.5; 0: none)")
+    evaluate.add_argument("--seed", type=COUNT, default=0, help="seed of the held-out episodes (default 0)")
+    evaluate.add_argument("--batch-size", type=POSITIVE, default=25, help="environments stepped together (default 25)")
+    evaluate.add_argument("--blocks", type=ranged(int, 1, 8), default=4, help="blocks per scene (default 4)")
     evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
     evaluate.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
     evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
