@@ -132,12 +132,6 @@ def _parser() -> argparse.ArgumentParser:
         help="probability that a corpus caption says a block's shape trait, and apart its colour trait "
         f"(gats_mm.world.language; default {DEFAULT_TRAITS})",
     )
-    lm.add_argument(
-        "--log",
-        type=Path,
-        default=None,
-        help="JSON-lines log; its resumable states go in LOG.states/ (default: log.jsonl beside --out)",
-    )
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
     _run_arguments(lm)
     vq = train.add_parser("vq", help="the VQ image tokenizer")
@@ -147,12 +141,6 @@ def _parser() -> argparse.ArgumentParser:
     vq.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
     vq.add_argument("--batch-size", type=POSITIVE, default=32, help="images per step (default 32)")
     vq.add_argument("--grid", type=int, choices=(8, 16), default=16, help="codes per side of a 64px image (default 16)")
-    vq.add_argument(
-        "--log",
-        type=Path,
-        default=None,
-        help="JSON-lines log; its resumable states go in LOG.states/ (default: log.jsonl beside --out)",
-    )
     _run_arguments(vq)
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
     _text_image_training_arguments(vit, "vit", None)
@@ -327,17 +315,17 @@ def _text_image_training_arguments(parser: argparse.ArgumentParser, stage: str, 
     )
     parser.add_argument("--gats-width", type=POSITIVE, default=None, help="GATS width (default: the preset's)")
     parser.add_argument("--gats-depth", type=POSITIVE, default=None, help="GATS layers (default: the preset's)")
+    _run_arguments(parser)
+
+
+def _run_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--log``, ``--preset``, ``--resume``, ``--overwrite`` and ``--device``, the flags every stage takes."""
     parser.add_argument(
         "--log",
         type=Path,
         default=None,
         help="JSON-lines log; its resumable states go in LOG.states/ (default: log.jsonl beside --out)",
     )
-    _run_arguments(parser)
-
-
-def _run_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--preset``, ``--resume`` and ``--device``, the flags every stage takes."""
     parser.add_argument(
         "--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (gats_mm.models.presets; default tiny)"
     )

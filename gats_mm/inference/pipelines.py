@@ -51,13 +51,10 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
     return device
 
 
-class TextToImage:
-    """Prompts -> images with a text-to-image model (a ViT or a bimodal checkpoint).
+class _Pipeline:
+    """A model and the VQ tokenizer whose codes it reads or writes, loaded together."""
 
-    Args:
-        model: the :class:`ViT` (or :class:`Bimodal`) that draws.
-        vq: the VQ tokenizer whose codes it writes.
-    """
+    default_checkpoint: Path
 
     def __init__(self, model: ViT, vq: VQTokenizer):
         self.model, self.vq = model.eval(), vq.eval()
@@ -68,16 +65,28 @@ class TextToImage:
         checkpoint: str | Path | None = None,
         vq: str | Path | None = None,
         device: str | torch.device | None = None,
-    ) -> TextToImage:
-        """The model in ``checkpoint`` (default: the shipped ViT) and the VQ tokenizer in ``vq``
+    ):
+        """The model in ``checkpoint`` (default: the shipped one) and the VQ tokenizer in ``vq``
         (default: the shipped one), on ``device`` (default: :func:`default_device`)."""
         device = resolve_device(device)
-        model = load_model(DEFAULT_VIT if checkpoint is None else checkpoint)
+        model = load_model(cls.default_checkpoint if checkpoint is None else checkpoint)
         return cls(model.to(device), VQTokenizer.from_pretrained(DEFAULT_VQ if vq is None else vq).to(device))
 
     @property
     def device(self) -> torch.device:
         return next(self.model.parameters()).device
+
+
+class TextToImage(_Pipeline):
+    """Prompts -> images with a text-to-image model (a ViT or a bimodal checkpoint; by default
+    the shipped ViT).
+
+    Args:
+        model: the :class:`ViT` (or :class:`Bimodal`) that draws.
+        vq: the VQ tokenizer whose codes it writes.
+    """
+
+    default_checkpoint = DEFAULT_VIT
 
     def __call__(
         self,
@@ -97,37 +106,20 @@ class TextToImage:
         return pictures[0] if isinstance(prompt, str) else pictures
 
 
-class Captioner:
-    """Images -> captions with a bimodal model (greedy by default).
+class Captioner(_Pipeline):
+    """Images -> captions with a bimodal model (greedy by default; by default the shipped one).
 
     Args:
         model: the :class:`Bimodal` that captions.
         vq: the VQ tokenizer whose codes it reads.
     """
 
+    default_checkpoint = DEFAULT_BIMODAL
+
     def __init__(self, model: Bimodal, vq: VQTokenizer):
         if not isinstance(model, Bimodal):
             raise ValueError(f"captioning needs a bimodal checkpoint; got a {model.kind} one")
-        self.model, self.vq = model.eval(), vq.eval()
-
-    @classmethod
-    def from_pretrained(
-        cls,
-        checkpoint: str | Path | None = None,
-        vq: str | Path | None = None,
-        device: str | torch.device | None = None,
-    ) -> Captioner:
-        """The bimodal model in ``checkpoint`` (default: the shipped one) and the VQ tokenizer in
-        ``vq`` (default: the shipped one), on ``device`` (default: :func:`default_device`)."""
-        device = resolve_device(device)
-        model = load_model(DEFAULT_BIMODAL if checkpoint is None else checkpoint)
-        if not isinstance(model, Bimodal):
-            raise ValueError(f"{checkpoint}: a {model.kind} checkpoint; captioning needs a bimodal one")
-        return cls(model.to(device), VQTokenizer.from_pretrained(DEFAULT_VQ if vq is None else vq).to(device))
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.model.parameters()).device
+        super().__init__(model, vq)
 
     def read(self, image: ImageInput) -> np.ndarray:
         """One image as the model's input, uint8 [H, W, 3] at the tokenizer's size: a file path
