@@ -19,7 +19,7 @@ from pathlib import Path
 
 from gats_mm import __version__
 from gats_mm.agent import commands as agent_commands
-from gats_mm.flags import COUNT, FRACTION, POSITIVE, ranged
+from gats_mm.flags import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, ranged
 from gats_mm.models.presets import sized
 from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_VIT, DEFAULT_VQ
 
@@ -49,6 +49,12 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+MERGE_HELP = (
+    "codes whose vectors lie this close are one code to the encoder (gats_mm.models.vq.merge_codes; "
+    "0: none; default 0.03, the shipped tokenizer's)"
+)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -141,7 +147,17 @@ def _parser() -> argparse.ArgumentParser:
     vq.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
     vq.add_argument("--batch-size", type=POSITIVE, default=32, help="images per step (default 32)")
     vq.add_argument("--grid", type=int, choices=(8, 16), default=16, help="codes per side of a 64px image (default 16)")
+    vq.add_argument("--merge-radius", type=NON_NEGATIVE, default=0.03, help=MERGE_HELP)
     _run_arguments(vq)
+    merge = train.add_parser(
+        "vq-merge",
+        help="merge a trained tokenizer's near-identical codes (no optimiser step)",
+        description="Example: gats-mm train vq-merge --vq tokenizers/vq --data data/train --out runs/vq-merged/model",
+    )
+    merge.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the tokenizer to merge (default {DEFAULT_VQ})")
+    merge.add_argument("--data", type=Path, required=True, help="the dataset folder it was trained on")
+    merge.add_argument("--out", type=Path, required=True, help="a new folder for the merged tokenizer")
+    merge.add_argument("--merge-radius", type=NON_NEGATIVE, default=0.03, help=MERGE_HELP)
     vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
     _text_image_training_arguments(vit, "vit", None)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
@@ -619,9 +635,17 @@ def _dispatch(args: argparse.Namespace) -> dict | int | None:
                              "sizes lm, vit, bimodal and agent")  # fmt: skip
         config = GRIDS[args.grid]
         train_vq(
-            args.data, args.out, args.steps, args.seed, args.batch_size, config=config, log=args.log, resume=args.resume
-        )
+            args.data, args.out, args.steps, args.seed, args.batch_size, config=config, log=args.log,
+            resume=args.resume, merge_radius=args.merge_radius,
+        )  # fmt: skip
         print(f"tokenizer saved in {args.out}; log in {args.log}")
+    elif args.command == "train" and args.action == "vq-merge":
+        from gats_mm.train.vq import merge_trained
+
+        if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
+            raise Refused(f"--out {args.out} is not empty; give a new folder (the tokenizer in --vq is kept as is)")
+        merge_trained(args.vq, args.data, args.out, args.merge_radius)
+        print(f"merged tokenizer saved in {args.out}")
     elif args.command == "generate":
         from PIL import Image
 

@@ -130,7 +130,7 @@ def test_the_shipped_bimodal_scores_and_captions_as_recorded(inputs, bimodal, vq
         "An image of a blue star at the center.",
         "An image of a green crescent, upper left and a green pentagon, lower right.",
     ]
-    assert close([sum(c.log_probs) for c in captions], [-2.94716, -3.35512, -5.25606])
+    assert close([sum(c.log_probs) for c in captions], [-2.94435, -3.33470, -5.29521])
 
 
 @torch.inference_mode()

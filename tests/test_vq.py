@@ -116,3 +116,50 @@ def test_local_codes_see_only_their_neighbourhood():
     local = moved(GRIDS[16])
     assert local[:3, :3].all() and not local[3:].any() and not local[:, 3:].any()
     assert moved(VQConfig(downsample=2, channels=(48, 96))).all()
+
+
+def test_code_groups_join_chains_of_near_codes():
+    from gats_mm.models.vq import code_groups
+
+    codebook = torch.tensor([[0.0], [0.02], [0.04], [1.0], [1.01]])
+    assert code_groups(codebook, 0.03).tolist() == [0, 0, 0, 3, 3]
+    assert code_groups(codebook, 0.0).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_merged_codes_take_the_most_used_member_and_survive_a_save(tmp_path):
+    from gats_mm.models.vq import merge_codes
+
+    torch.manual_seed(0)
+    model = VQTokenizer(TINY).eval()
+    images = squares(8)
+    model.encode(images)  # k-means initialisation on first use is training-only; encode is not
+    used = torch.bincount(model.encode(images, merged=False).flatten(), minlength=TINY.codebook_size)
+    top, twin = used.argsort(descending=True)[:2].tolist()
+    model.quantizer.codebook[twin] = model.quantizer.codebook[top] + 1e-4  # two codes that decode alike
+    used = torch.bincount(model.encode(images, merged=False).flatten(), minlength=TINY.codebook_size)
+    merged = merge_codes(model, images, radius=1e-3)
+    most = top if used[top] >= used[twin] else twin
+    assert merged.canonical[top] == merged.canonical[twin] == most
+    assert (merged.canonical != torch.arange(TINY.codebook_size)).sum() == 1
+    assert torch.equal(merged.encode(images), merged.canonical[merged.encode(images, merged=False)])
+    merged.save_pretrained(tmp_path / "merged")
+    loaded = VQTokenizer.from_pretrained(tmp_path / "merged")
+    assert loaded.config.merge_radius == 1e-3 and torch.equal(loaded.canonical, merged.canonical)
+    model.save_pretrained(tmp_path / "plain")  # an unmerged checkpoint holds no map
+    assert torch.equal(VQTokenizer.from_pretrained(tmp_path / "plain").canonical, torch.arange(TINY.codebook_size))
+    assert torch.equal(merge_codes(merged, images, 0.0).canonical, torch.arange(TINY.codebook_size))
+
+
+def test_the_shipped_tokenizer_gives_back_the_codes_of_its_own_reconstructions():
+    import numpy as np
+
+    from gats_mm.images import load_image
+    from gats_mm.paths import PACKAGE
+
+    vq = VQTokenizer.from_pretrained()
+    images = torch.from_numpy(np.stack([load_image(p) for p in sorted((PACKAGE / "demo" / "examples").glob("*.png"))]))
+    codes = vq.encode(images)
+    again = vq.encode(VQTokenizer.to_uint8(vq.decode(codes)))
+    unmerged = vq.encode(VQTokenizer.to_uint8(vq.decode(codes)), merged=False)
+    assert (again == codes).float().mean() > 0.9
+    assert (unmerged == vq.encode(images, merged=False)).float().mean() < 0.6  # what the merge is for

@@ -1,6 +1,9 @@
 """How well the VQ tokenizer keeps what matters: PSNR says little about
 blocks covering a few percent of an image, so the scene detector reads each held-out render and
-its reconstruction, and we count the blocks it reads the same way in both."""
+its reconstruction, and we count the blocks it reads the same way in both. And a generated or
+saved image is a reconstruction, not a render: ``round_trip_codes`` asks whether encoding a
+reconstruction gives back the codes it was decoded from, which a captioner that read only
+renders' codes needs (``gats_mm.models.vq``, merged codes)."""
 
 from __future__ import annotations
 
@@ -20,13 +23,14 @@ def evaluate_vq(tokenizer: VQTokenizer, n: int, seed: int = 0, batch_size: int =
     detector_agreement_color_cell and detector_agreement_shape (over the blocks the detector
     finds in the originals: the fraction it finds again in the reconstruction, paired by
     ``detector.match_blocks`` (same colour, centre within BLOCK_RADIUS), in the same cell, and
-    in the same cell with the same shape), n, blocks, seed.
+    in the same cell with the same shape), round_trip_codes (the fraction of codes that encoding
+    the uint8 reconstruction gives back), n, blocks, seed.
     """
     if n < 1:
         raise ValueError("--n must be >= 1")
     size = tokenizer.config.image_size
     used = torch.zeros(tokenizer.config.codebook_size, dtype=torch.bool)
-    psnrs, blocks, same_cell, same_shape = [], 0, 0, 0
+    psnrs, blocks, same_cell, same_shape, kept = [], 0, 0, 0, 0
     for start in range(0, n, batch_size):
         originals = np.stack(
             [render(split_scene("test", seed, i), size) for i in range(start, min(n, start + batch_size))]
@@ -35,7 +39,9 @@ def evaluate_vq(tokenizer: VQTokenizer, n: int, seed: int = 0, batch_size: int =
         used[codes.flatten()] = True
         decoded = tokenizer.decode(codes)
         psnrs.append(psnr(decoded, VQTokenizer.to_float(torch.from_numpy(originals))))
-        for original, reconstruction in zip(originals, VQTokenizer.to_uint8(decoded).numpy(), strict=True):
+        reconstructions = VQTokenizer.to_uint8(decoded)
+        kept += int((tokenizer.encode(reconstructions) == codes).sum())
+        for original, reconstruction in zip(originals, reconstructions.numpy(), strict=True):
             for block, read in match_blocks(detect(original), detect(reconstruction)):
                 blocks += 1
                 if read is not None and read.cell == block.cell:
@@ -46,6 +52,7 @@ def evaluate_vq(tokenizer: VQTokenizer, n: int, seed: int = 0, batch_size: int =
         "codebook_usage": used.float().mean().item(),
         "detector_agreement_color_cell": same_cell / max(blocks, 1),
         "detector_agreement_shape": same_shape / max(blocks, 1),
+        "round_trip_codes": kept / (n * tokenizer.config.grid**2),
         "n": n,
         "blocks": blocks,
         "seed": seed,

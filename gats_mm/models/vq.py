@@ -7,13 +7,20 @@ initialisation and dead-code restart, the three things that keep a codebook aliv
 
 Images go in as uint8 [B, H, W, 3] (what renders and PNGs are) or float [B, 3, H, W] in [0, 1];
 codes are long [B, h, w] with h = H / 2**downsample.
+
+Merged codes (:func:`merge_codes`): the codebook ends up with groups of vectors that lie within a
+hair of each other (the table's grey alone takes a dozen); they decode alike, but an image and
+its own reconstruction, a few grey levels apart, fall on different members of a group, and a
+model that read only renders' codes has never seen the others. A merged tokenizer's ``encode``
+returns, for every code of a group, the one its training renders take most, so that decoding and
+encoding again gives back the codes (``round_trip_codes`` of ``gats-mm eval vq``).
 """
 
 from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -35,7 +42,9 @@ class VQConfig:
     convolutions then 1 x 1 ones in the encoder, no residual blocks, and normalisation over
     channels at each position instead of GroupNorm's statistics over the whole image, in encoder
     and decoder). Without it, GroupNorm makes every code depend on the whole image: identical
-    grey table patches took 420 different codes, which a generator then has to predict."""
+    grey table patches took 420 different codes, which a generator then has to predict.
+    merge_radius: codes whose vectors lie within this distance of one another, directly or through
+    a chain, are one code to ``encode`` (0: none; set by :func:`merge_codes`)."""
 
     image_size: int = 64
     downsample: int = 3
@@ -46,6 +55,7 @@ class VQConfig:
     commitment: float = 0.25
     dead_code_ratio: float = 0.1
     local: bool = False
+    merge_radius: float = 0.0
 
     @property
     def grid(self) -> int:
@@ -122,6 +132,9 @@ class VQTokenizer(Pretrained, nn.Module):
             dead_code_threshold_ratio=config.dead_code_ratio,
             accept_image_fmap=True,
         )
+        # code -> the code ``encode`` returns for it; saved only once codes are merged, so that
+        # an unmerged checkpoint holds just the autoencoder.
+        self.register_buffer("canonical", torch.arange(config.codebook_size), persistent=config.merge_radius > 0)
 
     @staticmethod
     def to_float(images: Tensor) -> Tensor:
@@ -144,15 +157,16 @@ class VQTokenizer(Pretrained, nn.Module):
         return self.decoder(quantized) * 0.5 + 0.5, codes, commit.sum()
 
     @torch.no_grad()
-    def encode(self, images: Tensor) -> Tensor:
-        """images -> codes long [B, h, w] (no codebook update)."""
+    def encode(self, images: Tensor, merged: bool = True) -> Tensor:
+        """images -> codes long [B, h, w] (no codebook update); ``merged=False``: the nearest
+        code itself, not its group's (the same for an unmerged tokenizer)."""
         x = self.to_float(images)
         self._check(x)
         was_training = self.training
         self.eval()
         codes = self.quantizer(self.encoder(x * 2 - 1))[1]
         self.train(was_training)
-        return codes
+        return self.canonical[codes] if merged else codes
 
     @torch.no_grad()
     def decode(self, codes: Tensor) -> Tensor:
@@ -182,6 +196,44 @@ class VQTokenizer(Pretrained, nn.Module):
     def from_pretrained(cls, directory: str | Path = DEFAULT_VQ) -> VQTokenizer:
         """The tokenizer in ``directory`` (default: the shipped one)."""
         return super().from_pretrained(directory)
+
+
+def code_groups(codebook: Tensor, radius: float) -> Tensor:
+    """codebook [K, D] -> long [K]: each code's group, named by its smallest member; two codes
+    are in one group when a chain of codes, each within ``radius`` of the next, joins them."""
+    near = torch.cdist(codebook, codebook) < radius
+    group = torch.arange(len(codebook), device=codebook.device)
+    while True:  # every code takes the smallest group of its neighbours until nothing changes
+        smaller = torch.minimum(group, torch.where(near, group[None, :], len(codebook)).amin(1))
+        if torch.equal(smaller, group):
+            return group
+        group = smaller
+
+
+@torch.no_grad()
+def merge_codes(tokenizer: VQTokenizer, images: Tensor, radius: float, batch_size: int = 500) -> VQTokenizer:
+    """A copy of ``tokenizer`` whose codes are merged at ``radius`` (see the module docstring).
+
+    images: uint8 [N, H, W, 3], the tokenizer's training renders: each group's code is the member
+    they take most often (ties: the smallest). The weights are unchanged; only the map from a
+    nearest code to the code ``encode`` returns is new. Merging at 0 undoes a merge.
+    """
+    if radius < 0:
+        raise ValueError(f"the merge radius must be >= 0, got {radius}")
+    size = tokenizer.config.codebook_size
+    counts = torch.zeros(size, dtype=torch.long)
+    for start in range(0, len(images), batch_size):
+        codes = tokenizer.encode(images[start : start + batch_size], merged=False)
+        counts += torch.bincount(codes.flatten().cpu(), minlength=size)
+    group = code_groups(tokenizer.quantizer.codebook.detach().float().cpu(), radius)
+    canonical = torch.arange(size)
+    for name in group.unique():
+        members = (group == name).nonzero().flatten()
+        canonical[members] = members[counts[members].argmax()]  # argmax: the first of equal counts
+    merged = VQTokenizer(replace(tokenizer.config, merge_radius=float(radius)))
+    state = {name: tensor for name, tensor in tokenizer.state_dict().items() if name != "canonical"}
+    merged.load_state_dict(state | ({"canonical": canonical} if radius > 0 else {}))
+    return merged.to(tokenizer.canonical.device).train(tokenizer.training)
 
 
 def reconstruction_loss(

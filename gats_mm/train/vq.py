@@ -5,7 +5,8 @@ commitment. One JSON line per step (losses, PSNR, gradient norm, learning rate, 
 ``log_every`` steps also the codebook use over the last ``log_every`` batches) goes to ``log``
 (outside the checkpoint folder, which holds only config.json and model.safetensors); the
 checkpoint and the run's state are written atomically every ``save_every`` steps and at the end
-(:class:`gats_mm.train.run.Run`), so an interrupted run resumes exactly.
+(:class:`gats_mm.train.run.Run`), so an interrupted run resumes exactly. Every saved tokenizer
+has its codes merged at ``merge_radius`` over the training renders (:func:`merge_codes`).
 
 Under torchrun each rank encodes its rows of the global batch (:mod:`gats_mm.train.distributed`).
 The codebook's EMA statistics and k-means sums are summed over the ranks
@@ -16,7 +17,6 @@ every rank alike, from the global batch's (:func:`sample_global`), as one proces
 
 from __future__ import annotations
 
-import functools
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from torch import Tensor
 from vector_quantize_pytorch.vector_quantize_pytorch import batched_sample_vectors
 
 from gats_mm.data import load
-from gats_mm.models.vq import VQConfig, VQTokenizer, psnr, reconstruction_loss
+from gats_mm.models.vq import VQConfig, VQTokenizer, merge_codes, psnr, reconstruction_loss
 from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
@@ -37,6 +37,9 @@ def sample_global(samples: Tensor, num: int) -> Tensor:
     from the global batch (the library's own distributed sampling splits the draw by rank). The
     library's one special case, more dead codes than vectors in a batch, is then not taken."""
     return batched_sample_vectors(distributed.gather(samples, dim=1), num)
+
+
+MERGE_RADIUS = 0.03  # chosen on round-trip captions at the selection seed (docs/world.md)
 
 
 def train_vq(
@@ -53,9 +56,11 @@ def train_vq(
     log: str | Path = "runs/vq/log.jsonl",
     resume: bool = False,
     progress: bool = True,
+    merge_radius: float = MERGE_RADIUS,
 ) -> VQTokenizer:
-    """Train a tokenizer of ``config`` on the dataset folder ``data``; save it in ``out``;
-    ``resume`` continues the run logged at ``log`` from its last saved state (:class:`Run`)."""
+    """Train a tokenizer of ``config`` on the dataset folder ``data``; save it in ``out``, its
+    codes merged at ``merge_radius``; ``resume`` continues the run logged at ``log`` from its last
+    saved state (:class:`Run`)."""
     if steps < 1 or batch_size < 1:
         raise ValueError("--steps and --batch-size must be >= 1")
     config = config or VQConfig()
@@ -74,7 +79,11 @@ def train_vq(
         codebook.sample_fn = codebook.replace_sample_fn = sample_global
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = warmup_schedule(optimizer, warmup, steps)
-    save = functools.partial(model.save_pretrained, out)
+    pixels = torch.from_numpy(images)
+
+    def save() -> None:
+        merge_codes(model, pixels.to(device), merge_radius).save_pretrained(out)
+
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
     used = torch.tensor(run.extra.get("used", [False] * config.codebook_size), device=device)
 
@@ -99,4 +108,14 @@ def train_vq(
             used.zero_()
         run.record(step, parts, norm, batch_size)
         run.end_of(step, {"used": used.tolist()})
-    return model.eval()
+    return merge_codes(model.eval(), pixels.to(device), merge_radius)
+
+
+def merge_trained(vq: str | Path, data: str | Path, out: str | Path, radius: float = MERGE_RADIUS) -> VQTokenizer:
+    """The tokenizer in ``vq`` with its codes merged at ``radius`` over the renders of the dataset
+    folder ``data`` (its training data), saved in ``out`` (``gats-mm train vq-merge``)."""
+    tokenizer = VQTokenizer.from_pretrained(vq)
+    images, _ = load(data)
+    merged = merge_codes(tokenizer, torch.from_numpy(images), radius)
+    merged.save_pretrained(out)
+    return merged
