@@ -644,8 +644,10 @@ def _dispatch(args: argparse.Namespace) -> dict | int | None:
 
         if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
             raise Refused(f"--out {args.out} is not empty; give a new folder (the tokenizer in --vq is kept as is)")
-        merge_trained(args.vq, args.data, args.out, args.merge_radius)
-        print(f"merged tokenizer saved in {args.out}")
+        merged, moved = merge_trained(args.vq, args.data, args.out, args.merge_radius)
+        groups = len(merged.canonical.unique())
+        print(f"merged tokenizer saved in {args.out}: {groups} code groups of {merged.config.codebook_size}; "
+              f"{moved:.1%} of the training renders' codes change")  # fmt: skip
     elif args.command == "generate":
         from PIL import Image
 

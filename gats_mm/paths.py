@@ -24,3 +24,6 @@ DEFAULT_LM = CHECKPOINTS / "tiny" / "lm"
 DEFAULT_VIT = CHECKPOINTS / "tiny" / "vit"
 DEFAULT_BIMODAL = CHECKPOINTS / "tiny" / "bimodal"
 DEFAULT_AGENT = CHECKPOINTS / "tiny" / "agent"
+# The tokenizer before its codes were merged (the same weights): the shipped agent's demonstrations
+# were encoded by it, so the agent is evaluated on the codes it learnt from.
+AGENT_VQ = CHECKPOINTS / "tiny" / "previous" / "vq"

@@ -167,3 +167,16 @@ def test_a_checkpoint_folder_holding_a_run_s_log_is_never_emptied(tmp_path, caps
     args = ["train", "lm", "--out", str(tmp_path / "run"), "--log", str(tmp_path / "run" / "log.jsonl")]
     assert main([*args, "--steps", "1"]) == 2
     assert "lies inside --out" in capsys.readouterr().err
+
+
+def test_vq_merge_writes_a_merged_tokenizer_and_refuses_a_used_folder(tmp_path, capsys):
+    from gats_mm.models.vq import VQTokenizer
+    from gats_mm.world.dataset import build
+
+    build(tmp_path / "train", 8, seed=0, workers=1, progress=False)
+    out = tmp_path / "merged"
+    assert main(["train", "vq-merge", "--data", str(tmp_path / "train"), "--out", str(out)]) == 0
+    assert "code groups of 512" in capsys.readouterr().out
+    assert VQTokenizer.from_pretrained(out).config.merge_radius == 0.03
+    assert main(["train", "vq-merge", "--data", str(tmp_path / "train"), "--out", str(out)]) == 2
+    assert "is not empty" in capsys.readouterr().err

@@ -163,3 +163,13 @@ def test_the_shipped_tokenizer_gives_back_the_codes_of_its_own_reconstructions()
     unmerged = vq.encode(VQTokenizer.to_uint8(vq.decode(codes)), merged=False)
     assert (again == codes).float().mean() > 0.9
     assert (unmerged == vq.encode(images, merged=False)).float().mean() < 0.6  # what the merge is for
+
+
+def test_the_agent_s_tokenizer_is_the_shipped_one_unmerged():
+    from gats_mm.paths import AGENT_VQ
+
+    shipped, agents = VQTokenizer.from_pretrained(), VQTokenizer.from_pretrained(AGENT_VQ)
+    weights = shipped.state_dict()
+    assert agents.config.merge_radius == 0 and shipped.config.merge_radius > 0
+    assert all(torch.equal(weights[name], tensor) for name, tensor in agents.state_dict().items())
+    assert torch.equal(agents.canonical, torch.arange(agents.config.codebook_size))

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from gats_mm.flags import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, ranged
-from gats_mm.paths import DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
+from gats_mm.paths import AGENT_VQ, DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
 
 DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Table results)
 CAMERA_CHOICES = ("top", "side")  # gats_mm.world.scene.CAMERAS
@@ -288,7 +288,10 @@ def add_agent_parser(commands) -> None:
     rollout.add_argument("--seed", type=COUNT, default=0, help="seed of the scene and the sampled actions (default 0)")
     rollout.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
     rollout.add_argument("--scale", type=POSITIVE, default=4, help="upscale each 64 px frame (default 4)")
-    rollout.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    rollout.add_argument("--vq", type=Path, default=AGENT_VQ, help=AGENT_VQ_HELP)
+
+
+AGENT_VQ_HELP = f"VQ tokenizer folder (default {AGENT_VQ}, unmerged codes, the ones the shipped agent learnt from)"
 
 
 def add_eval_arguments(evaluate) -> None:
@@ -301,7 +304,7 @@ def add_eval_arguments(evaluate) -> None:
     evaluate.add_argument("--blocks", type=ranged(int, 1, 8), default=4, help="blocks per scene (default 4)")
     evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
     evaluate.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
-    evaluate.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
+    evaluate.add_argument("--vq", type=Path, default=AGENT_VQ, help=AGENT_VQ_HELP)
     evaluate.add_argument(
         "--mask-effector",
         action=argparse.BooleanOptionalAction,

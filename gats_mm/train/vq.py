@@ -111,11 +111,18 @@ def train_vq(
     return merge_codes(model.eval(), pixels.to(device), merge_radius)
 
 
-def merge_trained(vq: str | Path, data: str | Path, out: str | Path, radius: float = MERGE_RADIUS) -> VQTokenizer:
+def merge_trained(
+    vq: str | Path, data: str | Path, out: str | Path, radius: float = MERGE_RADIUS
+) -> tuple[VQTokenizer, float]:
     """The tokenizer in ``vq`` with its codes merged at ``radius`` over the renders of the dataset
-    folder ``data`` (its training data), saved in ``out`` (``gats-mm train vq-merge``)."""
+    folder ``data`` (its training data), saved in ``out`` (``gats-mm train vq-merge``), and the
+    fraction of those renders' codes the merge changes."""
     tokenizer = VQTokenizer.from_pretrained(vq)
-    images, _ = load(data)
-    merged = merge_codes(tokenizer, torch.from_numpy(images), radius)
+    images = torch.from_numpy(load(data)[0])
+    merged = merge_codes(tokenizer, images, radius)
     merged.save_pretrained(out)
-    return merged
+    moved = sum(
+        int((merged.canonical[codes] != codes).sum())
+        for codes in (merged.encode(images[i : i + 500], merged=False) for i in range(0, len(images), 500))
+    )
+    return merged, moved / (len(images) * merged.config.grid**2)
