@@ -1,14 +1,15 @@
 """Which merge radius for the VQ tokenizer's codes? (docs/world.md, "Merged codes")
 
-    python experiments/merge_radius.py --data data/train [--radii 0 0.003 0.01 0.03 0.06] [--json PATH]
+    python experiments/merge_radius.py --data data/train [--captioner FOLDER] [--radii 0 0.03] [--json PATH]
 
 For each radius, merges the shipped tokenizer's codes over the training renders
 (:func:`gats_mm.models.vq.merge_codes`; the tokenizer's own merge undone first) and scores, on the
 first 120 prompts of the ``test`` set at the selection seed (1): how many codes of the prompts'
 renders a decode and encode gives back, how many codes of the shipped ViT's drawings encoding
-their pixels gives back, and the scenes the shipped bimodal model captions exactly from the
-renders, from their reconstructions, from the drawings' own codes and from the drawings' pixels
-(the loop the demo runs). The radius is chosen here; ``gats-mm eval`` reports at seed 0.
+their pixels gives back, and the scenes a bimodal model (``--captioner``, default the shipped one)
+captions exactly from the renders, from their reconstructions, from the drawings' own codes and
+from the drawings' pixels (the loop the demo runs). Default radii: 0, 0.003, 0.01, 0.03, 0.06.
+The radius is chosen here; ``gats-mm eval`` reports at seed 0.
 """
 
 from __future__ import annotations
@@ -42,12 +43,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, required=True, help="the tokenizer's training renders")
     parser.add_argument("--radii", type=float, nargs="+", default=[0, 0.003, 0.01, 0.03, 0.06])
+    parser.add_argument("--captioner", type=Path, default=DEFAULT_BIMODAL, help="the bimodal model that captions")
     parser.add_argument("--n", type=int, default=120)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     images = torch.from_numpy(load(args.data)[0])
     shipped = VQTokenizer.from_pretrained(DEFAULT_VQ)
-    vit, captioner = load_model(DEFAULT_VIT), load_model(DEFAULT_BIMODAL)
+    vit, captioner = load_model(DEFAULT_VIT), load_model(args.captioner)
     cases = prompts(args.n, SELECTION_SEED, "test")
     truth = [sorted((b.color, b.shape, b.cell) for b in scene.blocks) for scene, _ in cases]
     renders = torch.from_numpy(np.stack([render(scene) for scene, _ in cases]))

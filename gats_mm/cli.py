@@ -19,7 +19,7 @@ from pathlib import Path
 
 from gats_mm import __version__
 from gats_mm.agent import commands as agent_commands
-from gats_mm.flags import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, ranged
+from gats_mm.flags import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, ranged, with_example
 from gats_mm.models.presets import sized
 from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_LM, DEFAULT_VIT, DEFAULT_VQ
 
@@ -62,13 +62,21 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"gats-mm {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    example = commands.add_parser("example", help="compose three components through GATS and print what it did")
+    example = commands.add_parser(
+        "example",
+        help="compose three components through GATS and print what it did",
+        **with_example("gats-mm example"),
+    )
     example.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
     example.add_argument("--train-steps", type=COUNT, default=30, help="training steps of the toy task (default 30)")
 
     data = commands.add_parser("data", help="build the tabletop world's datasets")
     data = data.add_subparsers(dest="action", metavar="ACTION", required=True)
-    build = data.add_parser("build", help="render scenes into a sharded, resumable dataset folder")
+    build = data.add_parser(
+        "build",
+        help="render scenes into a sharded, resumable dataset folder",
+        **with_example("gats-mm data build --out data/train --images 20000 --seed 0"),
+    )
     build.add_argument("--out", type=Path, required=True, help="dataset folder (created; rerun to resume)")
     build.add_argument("--images", type=POSITIVE, required=True, help="number of images")
     build.add_argument("--seed", type=COUNT, default=0, help="seed of the split's scene stream (default 0)")
@@ -82,7 +90,11 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--workers", type=POSITIVE, default=None, help="processes (default: one per core)")
     build.add_argument("--shard-size", type=POSITIVE, default=1000, help="images per shard file (default 1000)")
 
-    imported = data.add_parser("import", help="your own images and captions as a dataset folder for every stage")
+    imported = data.add_parser(
+        "import",
+        help="your own images and captions as a dataset folder for every stage",
+        **with_example("gats-mm data import --images photos/ --captions captions.jsonl --out data/mine"),
+    )
     imported.add_argument("--images", type=Path, required=True, help="folder the captions' files are relative to")
     imported.add_argument(
         "--captions",
@@ -101,7 +113,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     imported.add_argument("--seed", type=COUNT, default=0, help="seed of the shuffle (default 0)")
 
-    corpus = data.add_parser("corpus", help="write the language model's text corpus (grammar only, no images)")
+    corpus = data.add_parser(
+        "corpus",
+        help="write the language model's text corpus (grammar only, no images)",
+        **with_example("gats-mm data corpus --out data/corpus.txt --n 50000 --seed 0"),
+    )
     corpus.add_argument("--out", type=Path, required=True, help="text file, one caption or instruction per line")
     corpus.add_argument("--n", type=POSITIVE, default=50_000, help="number of texts (default 50000)")
     corpus.add_argument("--seed", type=COUNT, default=0, help="seed of the text split's scenes (default 0)")
@@ -114,7 +130,11 @@ def _parser() -> argparse.ArgumentParser:
 
     train = commands.add_parser("train", help="train a stage")
     train = train.add_subparsers(dest="action", metavar="STAGE", required=True)
-    text = train.add_parser("tokenizer", help="the text tokenizer (HuggingFace tokenizers, BPE)")
+    text = train.add_parser(
+        "tokenizer",
+        help="the text tokenizer (HuggingFace tokenizers, BPE)",
+        **with_example("gats-mm train tokenizer --out runs/tokenizer/tokenizer.json"),
+    )
     text.add_argument(
         "--out",
         type=Path,
@@ -125,7 +145,11 @@ def _parser() -> argparse.ArgumentParser:
         "--n", type=POSITIVE, default=None, help="corpus texts to train on (default: the shipped recipe's)"
     )
     text.add_argument("--seed", type=COUNT, default=0, help="seed of the corpus (default 0)")
-    lm = train.add_parser("lm", help="the language model, on the world's text alone")
+    lm = train.add_parser(
+        "lm",
+        help="the language model, on the world's text alone",
+        **with_example("gats-mm train lm --steps 600 --out runs/lm/model"),
+    )
     lm.add_argument("--out", type=Path, default=RUNS / "lm" / "model", help="checkpoint folder (default %(default)s)")
     lm.add_argument("--steps", type=POSITIVE, default=2000, help="optimiser steps (default 2000)")
     lm.add_argument("--seed", type=COUNT, default=0, help="random seed of the corpus and training (default 0)")
@@ -140,7 +164,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     lm.add_argument("--json", type=Path, default=None, help="also write the held-out perplexities to this file")
     _run_arguments(lm)
-    vq = train.add_parser("vq", help="the VQ image tokenizer")
+    vq = train.add_parser(
+        "vq",
+        help="the VQ image tokenizer",
+        **with_example("gats-mm train vq --data data/train --steps 2400 --grid 16 --out runs/vq/model"),
+    )
     vq.add_argument("--data", type=Path, required=True, help="a dataset folder (`gats-mm data build` or `data import`)")
     vq.add_argument("--out", type=Path, default=RUNS / "vq" / "model", help="checkpoint folder (default %(default)s)")
     vq.add_argument("--steps", type=POSITIVE, default=2400, help="optimiser steps (default 2400, the shipped run)")
@@ -152,13 +180,17 @@ def _parser() -> argparse.ArgumentParser:
     merge = train.add_parser(
         "vq-merge",
         help="merge a trained tokenizer's near-identical codes (no optimiser step)",
-        description="Example: gats-mm train vq-merge --vq tokenizers/vq --data data/train --out runs/vq-merged/model",
+        **with_example("gats-mm train vq-merge --vq tokenizers/vq --data data/train --out runs/vq-merged/model"),
     )
     merge.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the tokenizer to merge (default {DEFAULT_VQ})")
     merge.add_argument("--data", type=Path, required=True, help="the dataset folder it was trained on")
     merge.add_argument("--out", type=Path, required=True, help="a new folder for the merged tokenizer")
     merge.add_argument("--merge-radius", type=NON_NEGATIVE, default=0.03, help=MERGE_HELP)
-    vit = train.add_parser("vit", help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)")
+    vit = train.add_parser(
+        "vit",
+        help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)",
+        **with_example("gats-mm train vit --data data/train --val-data data/val --lm runs/lm/model"),
+    )
     _text_image_training_arguments(vit, "vit", None)
     vit.add_argument("--lm", type=Path, default=DEFAULT_LM, help=f"the frozen language model (default {DEFAULT_LM})")
     vit.add_argument(
@@ -176,7 +208,12 @@ def _parser() -> argparse.ArgumentParser:
     vit.add_argument("--width", type=POSITIVE, default=None, help="vision model width (default: the preset's)")
     vit.add_argument("--depth", type=POSITIVE, default=None, help="vision model blocks (default: the preset's)")
     bimodal = train.add_parser(
-        "bimodal", help="the GATS swap: a new GATS over the frozen LM and vision model, two passes"
+        "bimodal",
+        help="the GATS swap: a new GATS over the frozen LM and vision model, two passes",
+        **with_example(
+            "gats-mm train bimodal --data data/train --val-data data/val --vision checkpoints/tiny/vit "
+            "--steps 1200 --caption-weight 3 --gats-width 256 --gats-heads 16"
+        ),
     )
     _text_image_training_arguments(bimodal, "bimodal", 400)
     bimodal.add_argument("--vision", type=Path, default=None, help=f"the pretrained ViT (default {DEFAULT_VIT})")
@@ -199,7 +236,11 @@ def _parser() -> argparse.ArgumentParser:
     agent_commands.add_train_parser(train)
     agent_commands.add_goal_parser(train)
 
-    generate = commands.add_parser("generate", help="text to image: MaskGIT decoding through GATS, saved as a PNG")
+    generate = commands.add_parser(
+        "generate",
+        help="text to image: MaskGIT decoding through GATS, saved as a PNG",
+        **with_example('gats-mm generate "An image of a red star in the top left corner." -o star.png'),
+    )
     generate.add_argument("prompt", help='e.g. "An image of a red star in the top left corner."')
     generate.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
     _generation_arguments(generate)
@@ -211,7 +252,11 @@ def _parser() -> argparse.ArgumentParser:
         "--scale", type=ranged(int, 1, 16), default=4, help="enlarge each 64px image this many times (default 4)"
     )
 
-    describe = commands.add_parser("caption", help="image to text: caption image files with the bimodal model")
+    describe = commands.add_parser(
+        "caption",
+        help="image to text: caption image files with the bimodal model",
+        **with_example("gats-mm caption img.png"),
+    )
     describe.add_argument("images", type=Path, nargs="+", help="PNG or JPEG files, any size and mode")
     _caption_arguments(describe)
     describe.add_argument(
@@ -234,7 +279,11 @@ def _parser() -> argparse.ArgumentParser:
         "--json alone or --json - prints them instead of the captions",
     )
 
-    demo = commands.add_parser("demo", help="the web demo: text -> image -> caption, and caption an upload")
+    demo = commands.add_parser(
+        "demo",
+        help="the web demo: text -> image -> caption, and caption an upload",
+        **with_example("gats-mm demo --host 127.0.0.1 --port 7860"),
+    )
     _caption_arguments(demo)
     demo.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     demo.add_argument(
@@ -245,7 +294,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--concurrency", type=POSITIVE, default=1, help="requests on the model at once (default 1)")
 
-    curves = commands.add_parser("plot", help="plot learning curves from training logs (JSON lines)")
+    curves = commands.add_parser(
+        "plot",
+        help="plot learning curves from training logs (JSON lines)",
+        **with_example("gats-mm plot --log ViT=docs/results/vit_curve.jsonl --key val_loss -o curve.png"),
+    )
     curves.add_argument(
         "--log", action="append", required=True, metavar="LABEL=PATH", help="a run's log; repeat for several runs"
     )
@@ -253,7 +306,14 @@ def _parser() -> argparse.ArgumentParser:
     curves.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
     curves.add_argument("--title", default="", help="plot title")
 
-    swap = commands.add_parser("swap", help="the GATS swap, measured: bimodal vs ViT MaskGIT validation loss")
+    swap = commands.add_parser(
+        "swap",
+        help="the GATS swap, measured: bimodal vs ViT MaskGIT validation loss",
+        **with_example(
+            "gats-mm swap --vit-log docs/results/vit_five_stages_curve.jsonl "
+            "--bimodal-log docs/results/bimodal_w256_2800_curve.jsonl -o swap.png"
+        ),
+    )
     swap.add_argument("--vit-log", type=Path, required=True, help="the ViT pretraining run's log (JSON lines)")
     swap.add_argument("--bimodal-log", type=Path, required=True, help="the bimodal run's log (JSON lines)")
     swap.add_argument("-o", "--out", type=Path, required=True, help="output image file (PNG)")
@@ -263,26 +323,52 @@ def _parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser("eval", help="evaluate on held-out data")
     evaluate = evaluate.add_subparsers(dest="action", metavar="WHAT", required=True)
-    vq_eval = evaluate.add_parser("vq", help="VQ reconstructions: PSNR, codebook use, detector agreement")
+    vq_eval = evaluate.add_parser(
+        "vq",
+        help="VQ reconstructions: PSNR, codebook use, detector agreement",
+        **with_example("gats-mm eval vq --n 2000 --json vq.json"),
+    )
     vq_eval.add_argument("--checkpoint", type=Path, default=DEFAULT_VQ, help=f"tokenizer folder (default {DEFAULT_VQ})")
-    detector = evaluate.add_parser("detector", help="the scene detector on ground-truth renders")
+    detector = evaluate.add_parser(
+        "detector",
+        help="the scene detector on ground-truth renders",
+        **with_example("gats-mm eval detector --n 1000 --json detector.json"),
+    )
     lm_eval = evaluate.add_parser(
-        "lm", help="the language model: held-out perplexity, and how its states carry a caption's shape and colour"
+        "lm",
+        help="the language model: held-out perplexity, and how its states carry a caption's shape and colour",
+        **with_example("gats-mm eval lm --seed 0"),
     )
     lm_eval.add_argument("--checkpoint", type=Path, default=DEFAULT_LM, help=f"LM folder (default {DEFAULT_LM})")
-    t2i = evaluate.add_parser("t2i", help="text to image: held-out prompts, images read back by the scene detector")
+    t2i = evaluate.add_parser(
+        "t2i",
+        help="text to image: held-out prompts, images read back by the scene detector",
+        **with_example("gats-mm eval t2i --n 500 --seed 0 --json t2i.json"),
+    )
     _generation_arguments(t2i)
-    caption_eval = evaluate.add_parser("caption", help="captions of held-out renders, parsed and compared")
+    caption_eval = evaluate.add_parser(
+        "caption",
+        help="captions of held-out renders, parsed and compared",
+        **with_example("gats-mm eval caption --n 500 --seed 0 --json caption.json"),
+    )
     _caption_arguments(caption_eval)
     caption_eval.add_argument(
         "--data", type=Path, default=None, help="score exact captions of an import's held-out part instead"
     )
-    cycle = evaluate.add_parser("cycle", help="text -> image -> caption: does the caption give back the prompt?")
+    cycle = evaluate.add_parser(
+        "cycle",
+        help="text -> image -> caption: does the caption give back the prompt?",
+        **with_example("gats-mm eval cycle --n 200 --seed 0 --json cycle.json"),
+    )
     _generation_arguments(cycle, DEFAULT_BIMODAL)
     _device_argument(vq_eval)
     _device_argument(lm_eval)
     agent_commands.add_eval_arguments(
-        evaluate.add_parser("agent", help="the agent: success per task family on held-out episodes, with the expert's")
+        evaluate.add_parser(
+            "agent",
+            help="the agent: success per task family on held-out episodes, with the expert's",
+            **with_example("gats-mm eval agent --episodes-per-family 100 --json agent.json"),
+        )
     )
     for sub in (vq_eval, detector, lm_eval, t2i, caption_eval, cycle):
         n = {t2i: 500, caption_eval: 500, cycle: 200, lm_eval: 2000}.get(sub, 1000)

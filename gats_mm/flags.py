@@ -28,3 +28,12 @@ def ranged(kind: type, low: float | None = None, high: float | None = None):
 POSITIVE, COUNT = ranged(int, 1), ranged(int, 0)  # counts of steps, items, ...; seeds and offsets
 FRACTION = ranged(float, 0.0, 1.0)
 NON_NEGATIVE = ranged(float, 0.0)
+
+
+def with_example(command: str) -> dict:
+    """``add_parser`` keywords that end a command's ``--help`` with ``command`` as its example.
+
+    The raw formatter keeps the example on one line, as typed, so that it can be pasted whatever
+    the terminal's width; the arguments' help is wrapped as before.
+    """
+    return {"epilog": f"Example: {command}", "formatter_class": argparse.RawDescriptionHelpFormatter}

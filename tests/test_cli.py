@@ -1,4 +1,5 @@
 import json
+import shlex
 import subprocess
 import sys
 
@@ -41,6 +42,22 @@ def test_every_command_has_help(path, capsys):
     with pytest.raises(SystemExit) as done:
         main([*path, "--help"])
     assert done.value.code == 0 and f"usage: gats-mm {' '.join(path)}" in capsys.readouterr().out
+
+
+def test_every_leaf_command_s_help_ends_with_an_example_that_parses():
+    """Each command a user runs shows one invocation of itself, and argparse accepts it as written."""
+    leaves = [(path, sub) for path, sub in _commands(_parser()) if not sub._subparsers]
+    assert len(leaves) > 30
+    for path, sub in leaves:
+        words = " ".join(path)
+        text = sub.format_help()
+        assert f"Example: gats-mm {words}" in text, words
+        example = shlex.split(text.split("Example: gats-mm ", 1)[1].splitlines()[0])
+        assert example[: len(path)] == list(path), words  # its own command, not one it is a prefix of
+        try:
+            _parser().parse_args(example)
+        except SystemExit:
+            pytest.fail(f"the example of {words} does not parse: gats-mm {shlex.join(example)}")
 
 
 @pytest.fixture(scope="module")

@@ -2,8 +2,8 @@
 
 Each model of ``checkpoints/tiny`` and each tokenizer of ``tokenizers/`` runs once on a fixed,
 seeded input; the sums and first values of its outputs are compared with figures recorded when
-it was shipped (for the agent, the bimodal model and the LM and ViT of ``previous/`` they stand
-on, before the package was laid out in subpackages). A change of
+it was shipped (for the agent and the LM and ViT of ``previous/`` it stands on, before the
+package was laid out in subpackages). A change of
 a checkpoint, of how one loads (a renamed or missing parameter, a config read differently) or of
 a forward pass shows here. Greedy captions and seeded MaskGIT codes are compared exactly.
 """
@@ -26,7 +26,7 @@ from gats_mm.paths import CHECKPOINTS, DEFAULT_AGENT, DEFAULT_BIMODAL, DEFAULT_L
 
 EXAMPLE_IMAGES = sorted((PACKAGE / "demo" / "examples").glob("*.png"))
 PROMPT = "An image of a red star in the top left corner."
-# The LM and ViT the shipped agent and bimodal model were trained with, kept beside the newer ones.
+# The LM, ViT and tokenizer the shipped agent was trained with, kept beside the newer ones.
 PREVIOUS = CHECKPOINTS / "tiny" / "previous"
 
 
@@ -122,15 +122,15 @@ def test_the_previous_vit_scores_as_recorded(inputs):
 @torch.inference_mode()
 def test_the_shipped_bimodal_scores_and_captions_as_recorded(inputs, bimodal, vq):
     logits = bimodal.caption_logits(inputs["codes"], inputs["text"], inputs["mask"])
-    assert close(figures(logits), [-9577.343474, 10886.350544, -2.647969, -0.488086, 1.03213])
+    assert close(figures(logits), [-6536.5321, 8361.982983, -2.109265, -0.46391, 0.85415])
     images = np.stack([load_image(path) for path in EXAMPLE_IMAGES])
     captions = caption_images(bimodal, vq, images)
     assert [c.text for c in captions] == [
-        "An image of a blue pentagon in the upper left corner.",
-        "An image of a blue star at the center.",
-        "An image of a green crescent, upper left and a green pentagon, lower right.",
+        "An image of a blue pentagon at the top left.",
+        "An image of a blue triangle, middle.",
+        "An image of a green crescent, upper left and a green pentagon, bottom right.",
     ]
-    assert close([sum(c.log_probs) for c in captions], [-2.94435, -3.33470, -5.29521])
+    assert close([sum(c.log_probs) for c in captions], [-2.98522, -2.94559, -5.8823])
 
 
 @torch.inference_mode()

@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from gats_mm.flags import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, ranged
+from gats_mm.flags import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, ranged, with_example
 from gats_mm.paths import AGENT_VQ, DEFAULT_AGENT, DEFAULT_VIT, DEFAULT_VQ
 
 DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Table results)
@@ -21,7 +21,9 @@ PRIVILEGED = ("named", "goal", "reference", "family")  # gats_mm.agent.privilege
 def add_train_parser(train) -> None:
     """``gats-mm train agent``."""
     stage = train.add_parser(
-        "agent", help="the agent: action model and GATS from scratch, LM and vision model frozen (behaviour cloning)"
+        "agent",
+        help="the agent: action model and GATS from scratch, LM and vision model frozen (behaviour cloning)",
+        **with_example("gats-mm train agent --demos data/demos4 --out runs/agent/model"),
     )
     stage.add_argument(
         "--demos",
@@ -192,6 +194,7 @@ def add_goal_parser(train) -> None:
         "goal",
         help="fit a goal estimator for an agent told the goal: its rollouts then estimate the goal from the "
         "instruction and the first frame (gats_mm.agent.goal; not the paper's recipe)",
+        **with_example("gats-mm train goal --agent data/told-ft --demos data/demos4 --out runs/goal/model"),
     )
     stage.add_argument(
         "--agent",
@@ -230,7 +233,11 @@ def add_agent_parser(commands) -> None:
     """``gats-mm agent demos|views|add-positions|relabel|eval|find|rollout``."""
     agent = commands.add_parser("agent", help="the MuJoCo agent: demonstrations, evaluation, rollouts")
     actions = agent.add_subparsers(dest="action", metavar="ACTION", required=True)
-    demos = actions.add_parser("demos", help="record scripted-expert demonstrations (parallel, resumable)")
+    demos = actions.add_parser(
+        "demos",
+        help="record scripted-expert demonstrations (parallel, resumable)",
+        **with_example("gats-mm agent demos --episodes 10000 --out data/demos4 --seed 0"),
+    )
     demos.add_argument("--episodes", type=POSITIVE, required=True, help="episodes to record")
     demos.add_argument("--out", type=Path, required=True, help="demonstrations folder")
     demos.add_argument("--seed", type=COUNT, default=0, help="seed of the episode stream (default 0)")
@@ -240,6 +247,7 @@ def add_agent_parser(commands) -> None:
         "views",
         help="record frames whose effector is placed apart from the named block, for the finder "
         "(gats_mm.agent.views; parallel, resumable)",
+        **with_example("gats-mm agent views --episodes 5000 --out data/views"),
     )
     views.add_argument("--episodes", type=POSITIVE, required=True, help="expert episodes to take views of")
     views.add_argument("--per-episode", type=POSITIVE, default=4, help="views of each episode (default 4)")
@@ -251,12 +259,15 @@ def add_agent_parser(commands) -> None:
         "add-positions",
         help="add the named block's, its goal's and the reference block's positions to demonstrations recorded "
         "without them (a replay)",
+        **with_example("gats-mm agent add-positions data/demos10k"),
     )
     positions.add_argument("folder", type=Path, help="demonstrations folder")
     positions.add_argument("--workers", type=POSITIVE, default=None, help="processes (default: one per core)")
 
     relabel = actions.add_parser(
-        "relabel", help="record an agent's own states with the expert's actions (DAgger, gats_mm.agent.dagger)"
+        "relabel",
+        help="record an agent's own states with the expert's actions (DAgger, gats_mm.agent.dagger)",
+        **with_example("gats-mm agent relabel --episodes 1000 --out data/relabelled"),
     )
     relabel.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
     relabel.add_argument("--episodes", type=POSITIVE, required=True, help="episodes to run")
@@ -269,18 +280,28 @@ def add_agent_parser(commands) -> None:
     relabel.add_argument("--argmax", action="store_true", help="act on the likeliest bins (default: sample the policy)")
 
     add_eval_arguments(
-        actions.add_parser("eval", help="success per task family on held-out episodes (also `gats-mm eval agent`)")
+        actions.add_parser(
+            "eval",
+            help="success per task family on held-out episodes (also `gats-mm eval agent`)",
+            **with_example("gats-mm agent eval --episodes-per-family 100 --json agent.json"),
+        )
     )
 
     finder = actions.add_parser(
-        "find", help="how often the finder marks the named and reference blocks in a folder's recorded frames"
+        "find",
+        help="how often the finder marks the named and reference blocks in a folder's recorded frames",
+        **with_example("gats-mm agent find --demos data/views"),
     )
     finder.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
     finder.add_argument("--demos", type=Path, required=True, help="demonstrations or views folder")
     finder.add_argument("--last", type=POSITIVE, default=None, help="only its last episodes (default: all)")
     finder.add_argument("--json", type=Path, default=None, help="also write the result to this JSON file")
 
-    rollout = actions.add_parser("rollout", help="run the agent on one instruction and save an animated GIF")
+    rollout = actions.add_parser(
+        "rollout",
+        help="run the agent on one instruction and save an animated GIF",
+        **with_example('gats-mm agent rollout --instruction "push the red moon to the top left corner" -o rollout.gif'),
+    )
     rollout.add_argument("--instruction", required=True, help='e.g. "push the red moon to the top left corner"')
     rollout.add_argument("-o", "--out", type=Path, required=True, help="output GIF")
     rollout.add_argument("--checkpoint", type=Path, default=DEFAULT_AGENT, help=f"agent (default {DEFAULT_AGENT})")
