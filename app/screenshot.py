@@ -66,7 +66,9 @@ def screenshot(url: str, out: Path, width: int = 1280, height: int = 960, timeou
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
         raise SystemExit("screenshot: chromium is not installed (Debian: apt-get install chromium)")
-    with tempfile.TemporaryDirectory() as profile:
+    # Chromium's helper processes may still write to the profile as it closes: leave what they
+    # leave rather than lose the screenshot to a failed clean-up.
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
         process = subprocess.Popen(
             [
                 chromium,

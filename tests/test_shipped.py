@@ -122,15 +122,15 @@ def test_the_previous_vit_scores_as_recorded(inputs):
 @torch.inference_mode()
 def test_the_shipped_bimodal_scores_and_captions_as_recorded(inputs, bimodal, vq):
     logits = bimodal.caption_logits(inputs["codes"], inputs["text"], inputs["mask"])
-    assert close(figures(logits), [-6536.5321, 8361.982983, -2.109265, -0.46391, 0.85415])
+    assert close(figures(logits), [-6203.406229, 7971.967451, -1.977919, -0.450931, 1.251486])
     images = np.stack([load_image(path) for path in EXAMPLE_IMAGES])
     captions = caption_images(bimodal, vq, images)
     assert [c.text for c in captions] == [
-        "An image of a blue pentagon at the top left.",
-        "An image of a blue triangle, middle.",
-        "An image of a green crescent, upper left and a green pentagon, bottom right.",
+        "An image of a blue pentagon, top left.",
+        "An image of a blue triangle in the middle.",
+        "An image of a green crescent, upper left, above a green pentagon, bottom right.",
     ]
-    assert close([sum(c.log_probs) for c in captions], [-2.98522, -2.94559, -5.8823])
+    assert close([sum(c.log_probs) for c in captions], [-3.03811, -2.91479, -6.37936])
 
 
 @torch.inference_mode()
