@@ -9,7 +9,7 @@ Images go in as uint8 [B, H, W, 3] (what renders and PNGs are) or float [B, 3, H
 codes are long [B, h, w] with h = H / 2**downsample.
 
 Merged codes (:func:`merge_codes`): the codebook ends up with groups of vectors that lie within a
-hair of each other (the table's grey alone takes seventeen); they decode alike, but an image and
+hair of each other (the table's grey takes a group of them); they decode alike, but an image and
 its own reconstruction, a few grey levels apart, fall on different members of a group, and a
 model that read only renders' codes has never seen the others. A merged tokenizer's ``encode``
 returns, for every code of a group, the one its training renders take most, so that decoding and
