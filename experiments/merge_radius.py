@@ -26,7 +26,7 @@ from gats_mm.evaluate.t2i import prompts
 from gats_mm.inference.captioning import caption_codes
 from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, decode_codes, encode_prompts
 from gats_mm.models.bimodal import load_model
-from gats_mm.models.vq import VQTokenizer, merge_codes
+from gats_mm.models.vq import VQTokenizer, code_counts, merge_codes
 from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.world.language import read
 from gats_mm.world.scene import render
@@ -47,8 +47,8 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=120)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    images = torch.from_numpy(load(args.data)[0])
     shipped = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    counts = code_counts(shipped, torch.from_numpy(load(args.data)[0]))
     vit, captioner = load_model(DEFAULT_VIT), load_model(args.captioner)
     cases = prompts(args.n, SELECTION_SEED, "test")
     truth = [sorted((b.color, b.shape, b.cell) for b in scene.blocks) for scene, _ in cases]
@@ -59,7 +59,7 @@ def main() -> None:
         drawn = vit.generate(ids, mask, iterations=8, guidance=DEFAULT_GUIDANCE, generator=generator)
     rows = []
     for radius in args.radii:
-        vq = merge_codes(shipped, images, radius)
+        vq = merge_codes(shipped, counts, radius)
         with torch.inference_mode():
             codes = vq.encode(renders).flatten(1)
             again = vq.encode(torch.from_numpy(decode_codes(vq, codes))).flatten(1)

@@ -53,7 +53,7 @@ class _Parser(argparse.ArgumentParser):
 
 MERGE_HELP = (
     "codes whose vectors lie this close are one code to the encoder (gats_mm.models.vq.merge_codes; "
-    "0: none; default 0.03, the shipped tokenizer's)"
+    "0: none; default gats_mm.train.vq.MERGE_RADIUS, the shipped tokenizer's 0.03)"
 )
 
 
@@ -175,7 +175,7 @@ def _parser() -> argparse.ArgumentParser:
     vq.add_argument("--seed", type=COUNT, default=0, help="random seed (default 0)")
     vq.add_argument("--batch-size", type=POSITIVE, default=32, help="images per step (default 32)")
     vq.add_argument("--grid", type=int, choices=(8, 16), default=16, help="codes per side of a 64px image (default 16)")
-    vq.add_argument("--merge-radius", type=NON_NEGATIVE, default=0.03, help=MERGE_HELP)
+    vq.add_argument("--merge-radius", type=NON_NEGATIVE, default=None, help=MERGE_HELP)
     _run_arguments(vq)
     merge = train.add_parser(
         "vq-merge",
@@ -185,7 +185,7 @@ def _parser() -> argparse.ArgumentParser:
     merge.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"the tokenizer to merge (default {DEFAULT_VQ})")
     merge.add_argument("--data", type=Path, required=True, help="the dataset folder it was trained on")
     merge.add_argument("--out", type=Path, required=True, help="a new folder for the merged tokenizer")
-    merge.add_argument("--merge-radius", type=NON_NEGATIVE, default=0.03, help=MERGE_HELP)
+    merge.add_argument("--merge-radius", type=NON_NEGATIVE, default=None, help=MERGE_HELP)
     vit = train.add_parser(
         "vit",
         help="the vision model and a small GATS, against the frozen LM (MaskGIT loss)",
@@ -722,7 +722,7 @@ def _dispatch(args: argparse.Namespace) -> dict | int | None:
         config = GRIDS[args.grid]
         train_vq(
             args.data, args.out, args.steps, args.seed, args.batch_size, config=config, log=args.log,
-            resume=args.resume, merge_radius=args.merge_radius,
+            resume=args.resume, **({} if args.merge_radius is None else {"merge_radius": args.merge_radius}),
         )  # fmt: skip
         print(f"tokenizer saved in {args.out}; log in {args.log}")
     elif args.command == "train" and args.action == "vq-merge":
@@ -730,7 +730,9 @@ def _dispatch(args: argparse.Namespace) -> dict | int | None:
 
         if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
             raise Refused(f"--out {args.out} is not empty; give a new folder (the tokenizer in --vq is kept as is)")
-        merged, moved = merge_trained(args.vq, args.data, args.out, args.merge_radius)
+        merged, moved = merge_trained(
+            args.vq, args.data, args.out, **({} if args.merge_radius is None else {"merge_radius": args.merge_radius})
+        )
         groups = len(merged.canonical.unique())
         print(f"merged tokenizer saved in {args.out}: {groups} code groups of {merged.config.codebook_size}; "
               f"{moved:.1%} of the training renders' codes change")  # fmt: skip

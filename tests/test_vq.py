@@ -127,7 +127,7 @@ def test_code_groups_join_chains_of_near_codes():
 
 
 def test_merged_codes_take_the_most_used_member_and_survive_a_save(tmp_path):
-    from gats_mm.models.vq import merge_codes
+    from gats_mm.models.vq import code_counts, merge_codes
 
     torch.manual_seed(0)
     model = VQTokenizer(TINY).eval()
@@ -137,7 +137,7 @@ def test_merged_codes_take_the_most_used_member_and_survive_a_save(tmp_path):
     top, twin = used.argsort(descending=True)[:2].tolist()
     model.quantizer.codebook[twin] = model.quantizer.codebook[top] + 1e-4  # two codes that decode alike
     used = torch.bincount(model.encode(images, merged=False).flatten(), minlength=TINY.codebook_size)
-    merged = merge_codes(model, images, radius=1e-3)
+    merged = merge_codes(model, code_counts(model, images), radius=1e-3)
     most = top if used[top] >= used[twin] else twin
     assert merged.canonical[top] == merged.canonical[twin] == most
     assert (merged.canonical != torch.arange(TINY.codebook_size)).sum() == 1
@@ -147,7 +147,9 @@ def test_merged_codes_take_the_most_used_member_and_survive_a_save(tmp_path):
     assert loaded.config.merge_radius == 1e-3 and torch.equal(loaded.canonical, merged.canonical)
     model.save_pretrained(tmp_path / "plain")  # an unmerged checkpoint holds no map
     assert torch.equal(VQTokenizer.from_pretrained(tmp_path / "plain").canonical, torch.arange(TINY.codebook_size))
-    assert torch.equal(merge_codes(merged, images, 0.0).canonical, torch.arange(TINY.codebook_size))
+    assert torch.equal(
+        merge_codes(merged, code_counts(merged, images), 0.0).canonical, torch.arange(TINY.codebook_size)
+    )
 
 
 def test_the_shipped_tokenizer_gives_back_the_codes_of_its_own_reconstructions():

@@ -16,6 +16,7 @@ DEFAULT_GUIDANCE = 0.5  # the paper's λ for the agent (section 4, Language-Tabl
 CAMERA_CHOICES = ("top", "side")  # gats_mm.world.scene.CAMERAS
 LANGUAGE_CHOICES = ("lm", "minilm")  # gats_mm.models.languages.LANGUAGES
 PRIVILEGED = ("named", "goal", "reference", "family")  # gats_mm.agent.privileged.PARTS
+AGENT_VQ_HELP = f"VQ tokenizer folder (default {AGENT_VQ}, unmerged codes, the ones the shipped agent learnt from)"
 
 
 def add_train_parser(train) -> None:
@@ -310,9 +311,6 @@ def add_agent_parser(commands) -> None:
     rollout.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
     rollout.add_argument("--scale", type=POSITIVE, default=4, help="upscale each 64 px frame (default 4)")
     rollout.add_argument("--vq", type=Path, default=AGENT_VQ, help=AGENT_VQ_HELP)
-
-
-AGENT_VQ_HELP = f"VQ tokenizer folder (default {AGENT_VQ}, unmerged codes, the ones the shipped agent learnt from)"
 
 
 def add_eval_arguments(evaluate) -> None:

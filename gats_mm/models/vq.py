@@ -211,20 +211,27 @@ def code_groups(codebook: Tensor, radius: float) -> Tensor:
 
 
 @torch.no_grad()
-def merge_codes(tokenizer: VQTokenizer, images: Tensor, radius: float, batch_size: int = 500) -> VQTokenizer:
+def code_counts(tokenizer: VQTokenizer, images: Tensor, batch_size: int = 500) -> Tensor:
+    """How often each nearest code (unmerged) occurs in uint8 images [N, H, W, 3]: long [K], on
+    the CPU; the images are moved to the tokenizer's device a batch at a time."""
+    device = tokenizer.canonical.device
+    counts = torch.zeros(tokenizer.config.codebook_size, dtype=torch.long)
+    for start in range(0, len(images), batch_size):
+        codes = tokenizer.encode(images[start : start + batch_size].to(device), merged=False)
+        counts += torch.bincount(codes.flatten().cpu(), minlength=len(counts))
+    return counts
+
+
+def merge_codes(tokenizer: VQTokenizer, counts: Tensor, radius: float) -> VQTokenizer:
     """A copy of ``tokenizer`` whose codes are merged at ``radius`` (see the module docstring).
 
-    images: uint8 [N, H, W, 3], the tokenizer's training renders: each group's code is the member
-    they take most often (ties: the smallest). The weights are unchanged; only the map from a
-    nearest code to the code ``encode`` returns is new. Merging at 0 undoes a merge.
+    counts: long [K], :func:`code_counts` of the tokenizer's training renders: each group's code is
+    the member they take most often (ties: the smallest). The weights are unchanged; only the map
+    from a nearest code to the code ``encode`` returns is new. Merging at 0 undoes a merge.
     """
     if radius < 0:
         raise ValueError(f"the merge radius must be >= 0, got {radius}")
     size = tokenizer.config.codebook_size
-    counts = torch.zeros(size, dtype=torch.long)
-    for start in range(0, len(images), batch_size):
-        codes = tokenizer.encode(images[start : start + batch_size], merged=False)
-        counts += torch.bincount(codes.flatten().cpu(), minlength=size)
     group = code_groups(tokenizer.quantizer.codebook.detach().float().cpu(), radius)
     canonical = torch.arange(size)
     for name in group.unique():

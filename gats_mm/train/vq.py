@@ -25,7 +25,7 @@ from torch import Tensor
 from vector_quantize_pytorch.vector_quantize_pytorch import batched_sample_vectors
 
 from gats_mm.data import load
-from gats_mm.models.vq import VQConfig, VQTokenizer, merge_codes, psnr, reconstruction_loss
+from gats_mm.models.vq import VQConfig, VQTokenizer, code_counts, merge_codes, psnr, reconstruction_loss
 from gats_mm.train import distributed
 from gats_mm.train.optim import optimizer_step, warmup_schedule
 from gats_mm.train.run import Run
@@ -81,8 +81,8 @@ def train_vq(
     schedule = warmup_schedule(optimizer, warmup, steps)
     pixels = torch.from_numpy(images)
 
-    def save() -> None:
-        merge_codes(model, pixels.to(device), merge_radius).save_pretrained(out)
+    def save() -> None:  # the codebook has moved since the last save, so its groups are found anew
+        merge_codes(model, code_counts(model, pixels), merge_radius).save_pretrained(out)
 
     run = Run(steps, model, optimizer, schedule, rng, log, save, resume, save_every, progress=progress)
     used = torch.tensor(run.extra.get("used", [False] * config.codebook_size), device=device)
@@ -108,21 +108,18 @@ def train_vq(
             used.zero_()
         run.record(step, parts, norm, batch_size)
         run.end_of(step, {"used": used.tolist()})
-    return merge_codes(model.eval(), pixels.to(device), merge_radius)
+    return merge_codes(model.eval(), code_counts(model, pixels), merge_radius)
 
 
 def merge_trained(
-    vq: str | Path, data: str | Path, out: str | Path, radius: float = MERGE_RADIUS
+    vq: str | Path, data: str | Path, out: str | Path, merge_radius: float = MERGE_RADIUS
 ) -> tuple[VQTokenizer, float]:
-    """The tokenizer in ``vq`` with its codes merged at ``radius`` over the renders of the dataset
+    """The tokenizer in ``vq`` with its codes merged at ``merge_radius`` over the renders of the dataset
     folder ``data`` (its training data), saved in ``out`` (``gats-mm train vq-merge``), and the
     fraction of those renders' codes the merge changes."""
     tokenizer = VQTokenizer.from_pretrained(vq)
-    images = torch.from_numpy(load(data)[0])
-    merged = merge_codes(tokenizer, images, radius)
+    counts = code_counts(tokenizer, torch.from_numpy(load(data)[0]))
+    merged = merge_codes(tokenizer, counts, merge_radius)
     merged.save_pretrained(out)
-    moved = sum(
-        int((merged.canonical[codes] != codes).sum())
-        for codes in (merged.encode(images[i : i + 500], merged=False) for i in range(0, len(images), 500))
-    )
-    return merged, moved / (len(images) * merged.config.grid**2)
+    moved = counts[merged.canonical.cpu() != torch.arange(len(counts))].sum()
+    return merged, (moved / counts.sum()).item()
