@@ -1,12 +1,14 @@
-"""Does any MaskGIT decoding setting make a ViT draw the prompted shape? (docs/shapes.md)
+"""Does any MaskGIT decoding setting make a text-image model draw the prompted shape? (docs/shapes.md)
 
-    python experiments/decode_settings.py [--checkpoint checkpoints/tiny/vit] [--n 60] [--seed 1]
+    python experiments/decode_settings.py [--checkpoint checkpoints/tiny/vit] [--n 60] [--seed 1] \
+        [--settings 8,4.5,1 24,1,3 ...]
 
-Decodes the first ``--n`` one-block prompts of the ``test`` evaluation set at ``--seed`` (the
-selection seed) under a few (iterations, choice temperature, guidance) settings and prints, per
-setting, how many images the scene detector reads back exactly (colour, shape and cell), how
-many hold a block of the prompted colour and shape, how many the prompted colour in the prompted
-cell, and the three shapes it detects most often.
+Decodes, with the ViT or bimodal model at ``--checkpoint``, the first ``--n`` one-block prompts
+of the ``test`` evaluation set at ``--seed`` (the selection seed) under a few (iterations, choice
+temperature, guidance) settings and prints, per setting, how many images the scene detector
+reads back exactly (colour, shape and cell), how many hold a block of the prompted colour and
+shape, how many the prompted colour in the prompted cell, and the three shapes it detects most
+often.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import torch
 
 from gats_mm.evaluate.t2i import prompts
 from gats_mm.inference.text_to_image import decode_codes, encode_prompts
-from gats_mm.models.vit import ViT
+from gats_mm.models.bimodal import load_model
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.world.detector import detect
@@ -27,18 +29,32 @@ from gats_mm.world.detector import detect
 SETTINGS = [(8, 4.5, 1.0), (24, 4.5, 1.0), (8, 1.0, 1.0), (24, 1.0, 1.0), (8, 4.5, 3.0), (24, 1.0, 3.0)]
 
 
+def setting(text: str) -> tuple[int, float, float]:
+    """``"8,4.5,1"`` -> (8, 4.5, 1.0)."""
+    iterations, temperature, guidance = text.split(",")
+    return int(iterations), float(temperature), float(guidance)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=DEFAULT_VIT)
     parser.add_argument("--n", type=int, default=60)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument(
+        "--settings",
+        nargs="+",
+        type=setting,
+        default=SETTINGS,
+        metavar="I,T,G",
+        help="iterations,choice temperature,guidance triples (default: the table in docs/shapes.md)",
+    )
     args = parser.parse_args()
-    vit, vq = ViT.from_pretrained(args.checkpoint), VQTokenizer.from_pretrained(DEFAULT_VQ)
+    vit, vq = load_model(args.checkpoint), VQTokenizer.from_pretrained(DEFAULT_VQ)
     cases = [case for case in prompts(3 * args.n, args.seed, "test") if len(case[0].blocks) == 1][: args.n]
     ids, mask = encode_prompts(vit, [text for _, text in cases])
     print("| iterations | choice temperature | guidance | exact | colour + shape | colour + cell | shapes seen most |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | --- |")
-    for iterations, temperature, guidance in SETTINGS:
+    for iterations, temperature, guidance in args.settings:
         generator = torch.Generator().manual_seed(args.seed)
         codes = vit.generate(
             ids, mask, iterations=iterations, guidance=guidance, choice_temperature=temperature, generator=generator

@@ -39,13 +39,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from gats_mm.data import load
-from gats_mm.evaluate.t2i import block_patches, evaluate_t2i, sensitivity
+from gats_mm.evaluate.t2i import evaluate_t2i, sensitivity
 from gats_mm.models.vit import CODEBOOK, MASK_CODE, ViT
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train import distributed
-from gats_mm.train.text_image import Batch, fit, image_codes, prepare, validation_loss
+from gats_mm.train.text_image import Batch, block_codes, fit, prepare, validation_loss
 from gats_mm.world.dataset import MANIFEST, save_array_atomic, write_atomic
 from gats_mm.world.dataset import load as load_world
 from gats_mm.world.description import Scene
@@ -58,18 +57,6 @@ class JointViT(ViT):
     """A ViT whose language model trains with it (nothing frozen)."""
 
     frozen = ()
-
-
-def block_codes(data: Path, vq: Path, n: int = 4000) -> torch.Tensor:
-    """[CODEBOOK] bool: codes that show block pixels in most of the patches they encode, over
-    the first ``n`` training renders (:func:`gats_mm.evaluate.t2i.block_patches`)."""
-    images, _ = load(data)
-    codes, _ = image_codes(data, vq)
-    images, codes = images[:n], codes[:n].astype(np.int64)
-    on_block = block_patches(images, int(codes.shape[1] ** 0.5))
-    shown = np.bincount(codes.ravel(), weights=on_block.ravel(), minlength=CODEBOOK)
-    used = np.bincount(codes.ravel(), minlength=CODEBOOK)
-    return torch.from_numpy(shown > used / 2)
 
 
 def block_squares(targets: torch.Tensor, blocks: torch.Tensor, rows: torch.Tensor, generator: torch.Generator):

@@ -225,6 +225,12 @@ def _parser() -> argparse.ArgumentParser:
         "--caption-weight", type=ranged(float, 0.0), default=1.0, help="weight of the image->text loss (default 1)"
     )
     bimodal.add_argument(
+        "--block-weight",
+        type=ranged(float, 1.0, 100.0),
+        default=1.0,
+        help="weight of the text->image loss at the codes of blocks, against 1 at the table's (default 1)",
+    )
+    bimodal.add_argument(
         "--gats-heads", type=POSITIVE, default=None, help="GATS attention heads (default: the preset's)"
     )
     bimodal.add_argument(
@@ -820,6 +826,7 @@ def _dispatch(args: argparse.Namespace) -> dict | int | None:
             caption_drop=args.caption_drop,
             maskgit_weight=args.maskgit_weight,
             caption_weight=args.caption_weight,
+            block_weight=args.block_weight,
             gats=gats,
             log=args.log,
             resume=args.resume,

@@ -25,6 +25,7 @@ from gats_mm.models.text import tokenize
 from gats_mm.models.vit import CODEBOOK, MASK_CODE, ViT
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.train.bimodal import train_bimodal
+from gats_mm.train.text_image import block_codes, image_codes
 from gats_mm.world.dataset import build
 from gats_mm.world.description import Block, Scene
 from gats_mm.world.splits import split_scene
@@ -158,6 +159,27 @@ def test_a_pass_weighted_zero_is_not_run(tmp_path):
         rows = [json.loads(line) for line in log.read_text().splitlines()]
         assert all({f"{name}_loss"} == {"maskgit_loss", "caption_loss"} & set(row) for row in rows)
         assert all(row["loss"] == row[f"{name}_loss"] for row in rows)
+
+
+def test_block_codes_are_weighted_in_the_image_loss(tmp_path):
+    build(tmp_path / "train", 16, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
+    tiny_vit().save_pretrained(tmp_path / "vit")
+    blocks = block_codes(tmp_path / "train")
+    codes, _ = image_codes(tmp_path / "train", progress=False)
+    table = int(np.bincount(codes.ravel().astype(np.int64)).argmax())  # the most frequent code is the table's
+    assert blocks.any() and not blocks[table]
+    losses = {}
+    for weight in (1.0, 5.0):  # lr 0: the same model and batches, so only the weighting differs
+        log = tmp_path / f"log{weight}.jsonl"
+        train_bimodal(
+            tmp_path / "train", tmp_path / "val", tmp_path / f"out{weight}", tmp_path / "vit", steps=2, batch_size=4,
+            lr=0.0, gats={"width": 32, "heads": 4}, val_images=8, log=log, progress=False, block_weight=weight,
+        )  # fmt: skip
+        losses[weight] = [json.loads(line)["maskgit_loss"] for line in log.read_text().splitlines()]
+    assert losses[1.0] != losses[5.0]
+    with pytest.raises(ValueError, match="block codes' weight"):
+        train_bimodal(tmp_path / "train", tmp_path / "val", tmp_path / "bad", tmp_path / "vit", block_weight=0.5)
 
 
 def test_caption_scoring():

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from gats_mm.core.maskgit import cosine_schedule, decode, guided_logits, mask_tokens, maskgit_loss
+from gats_mm.core.maskgit import cosine_schedule, decode, guided_logits, mask_tokens, masked_weight, maskgit_loss
 
 MASK = 16  # codes 0..15, [MASK] = 16
 
@@ -35,6 +35,25 @@ def test_loss_counts_masked_positions_only():
     assert torch.allclose(maskgit_loss(logits, targets, mask), expected)
     with pytest.raises(ValueError, match="at least one masked"):
         maskgit_loss(logits, targets, torch.zeros_like(mask))
+
+
+def test_a_weighted_loss_is_the_weighted_mean_over_masked_positions():
+    g = torch.Generator().manual_seed(0)
+    logits, targets = torch.randn(3, 6, MASK, generator=g), torch.randint(0, MASK, (3, 6), generator=g)
+    mask = torch.rand(3, 6, generator=g) < 0.6
+    mask[0, 0] = True
+    assert torch.allclose(
+        maskgit_loss(logits, targets, mask, weight=torch.ones(MASK)), maskgit_loss(logits, targets, mask)
+    )
+    weight = torch.ones(MASK)
+    weight[targets[mask][0]] = 5.0  # one code of the masked ones weighs five
+    nll = torch.nn.functional.cross_entropy(logits[mask], targets[mask], reduction="none")
+    w = weight[targets[mask]]
+    expected = (w * nll).sum() / w.sum()
+    assert torch.allclose(maskgit_loss(logits, targets, mask, weight=weight), expected)
+    total = maskgit_loss(logits, targets, mask, reduction="sum", weight=weight)
+    assert torch.allclose(total / masked_weight(targets, mask, weight), expected)
+    assert masked_weight(targets, mask) == mask.sum()
 
 
 def test_guidance_in_the_papers_form():

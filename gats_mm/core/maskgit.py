@@ -37,13 +37,23 @@ def mask_tokens(codes: Tensor, mask_id: int, generator: torch.Generator | None =
     return codes.masked_fill(mask, mask_id), mask
 
 
-def maskgit_loss(logits: Tensor, targets: Tensor, mask: Tensor, reduction: str = "mean") -> Tensor:
+def maskgit_loss(
+    logits: Tensor, targets: Tensor, mask: Tensor, reduction: str = "mean", weight: Tensor | None = None
+) -> Tensor:
     """Cross-entropy over masked positions only: logits [B, N, V], targets and mask [B, N].
     ``reduction="sum"`` gives the sum over them (data-parallel training divides it by the global
-    count, :func:`gats_mm.train.distributed.share`)."""
+    count, :func:`gats_mm.train.distributed.share`). ``weight`` [V]: each position's term is
+    scaled by its target code's weight, and the mean is over the weights' sum
+    (:func:`masked_weight`), as in ``F.cross_entropy``."""
     if not mask.any():
         raise ValueError("maskgit_loss needs at least one masked position")
-    return F.cross_entropy(logits[mask], targets[mask], reduction=reduction)
+    return F.cross_entropy(logits[mask], targets[mask], weight=weight, reduction=reduction)
+
+
+def masked_weight(targets: Tensor, mask: Tensor, weight: Tensor | None = None) -> Tensor:
+    """What ``maskgit_loss(..., reduction="sum", weight=weight)`` is a sum over: the masked
+    positions' count, or their target codes' weights summed."""
+    return mask.sum() if weight is None else weight[targets[mask]].sum()
 
 
 def guided_logits(conditional: Tensor, unconditional: Tensor, guidance: float) -> Tensor:

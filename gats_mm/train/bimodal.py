@@ -5,6 +5,8 @@ larger one (:func:`gats_mm.models.bimodal.bimodal_gats`) is trained from scratch
 through the same GATS: (a) caption then masked image, MaskGIT loss (caption dropped with
 probability ``caption_drop``, for guidance); (b) the unmasked image then the caption, next-token
 loss on the caption. loss = ``maskgit_weight`` * (a) + ``caption_weight`` * (b); a pass weighted 0 is skipped.
+``block_weight`` > 1 weights (a) at the codes of blocks (:func:`gats_mm.train.text_image.block_codes`):
+a block, where the shape is, covers about 10 of the 256 codes, the table the rest.
 
 Validation: the same fixed masked images as the ViT run (so ``val_loss`` is on one scale with the
 ViT's, the swap comparison of Figure 9), and ``val_caption_loss``, the next-token loss of their
@@ -18,15 +20,15 @@ from pathlib import Path
 import torch
 
 from gats_mm.core.checkpoint import read_config
-from gats_mm.core.maskgit import maskgit_loss
+from gats_mm.core.maskgit import masked_weight, maskgit_loss
 from gats_mm.core.transformer import Transformer
 from gats_mm.models.bimodal import Bimodal, swap
 from gats_mm.models.language_model import next_token_loss, token_pairs
 from gats_mm.models.languages import tokenizer
-from gats_mm.models.vit import ViT
+from gats_mm.models.vit import CODEBOOK, ViT
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train import distributed
-from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
+from gats_mm.train.text_image import Batch, block_codes, fit, prepare, validation_loss
 
 
 @torch.no_grad()
@@ -59,6 +61,7 @@ def train_bimodal(
     caption_drop: float = 0.1,
     maskgit_weight: float = 1.0,
     caption_weight: float = 1.0,
+    block_weight: float = 1.0,
     gats: dict | None = None,
     val_images: int = 256,
     log_every: int = 25,
@@ -77,6 +80,8 @@ def train_bimodal(
     schedule)."""
     if maskgit_weight < 0 or caption_weight < 0 or maskgit_weight + caption_weight == 0:
         raise ValueError("the loss weights must be >= 0 and not both 0")
+    if block_weight < 1:
+        raise ValueError("the block codes' weight must be >= 1")
     if init is not None and (vision is not None or lm is not None or gats):
         raise ValueError("--init takes the LM, the vision model and the GATS from its checkpoint; give none of them")
     train_data, val, rng = prepare(data, val_data, vq, val_images, seed, progress, tokenizer("lm"))
@@ -89,12 +94,17 @@ def train_bimodal(
         raise ValueError(f"{vision} read its captions with MiniLM, which cannot caption; name our LM with --lm")
     else:
         model = swap(ViT.from_pretrained(vision), Transformer.from_pretrained(lm), lm, **(gats or {}))
+    weight = None
+    if block_weight != 1:
+        weight = torch.ones(CODEBOOK, device=val[0].targets.device)
+        weight[block_codes(data, vq).to(weight.device)] = block_weight
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
         parts = {}
         if maskgit_weight:  # a pass weighted 0 is not run (an ablation costs only the other pass)
-            image = maskgit_loss(model(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked, reduction="sum")
-            parts["maskgit_loss"] = distributed.share(image, b.masked.sum())
+            logits = model(b.text, b.text_mask, b.inputs, b.drop)
+            image = maskgit_loss(logits, b.targets, b.masked, reduction="sum", weight=weight)
+            parts["maskgit_loss"] = distributed.share(image, masked_weight(b.targets, b.masked, weight))
         if caption_weight:
             text = next_token_loss(
                 model.caption_logits(b.targets, b.text, b.text_mask), b.text, b.text_mask, reduction="sum"

@@ -29,7 +29,8 @@ from tqdm import tqdm
 
 from gats_mm.core.maskgit import mask_tokens, maskgit_loss
 from gats_mm.data import describe, is_import, load
-from gats_mm.models.vit import MASK_CODE, ViT
+from gats_mm.evaluate.t2i import block_patches
+from gats_mm.models.vit import CODEBOOK, MASK_CODE, ViT
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train import distributed
@@ -117,6 +118,19 @@ def validation_batches(
         inputs, masked = mask_tokens(targets, MASK_CODE, generator)
         batches.append(Batch(text, text_mask, targets, inputs, masked, torch.zeros(len(text), dtype=torch.bool)))
     return batches
+
+
+def block_codes(data: str | Path, vq: str | Path = DEFAULT_VQ, n: int = 4000) -> Tensor:
+    """[CODEBOOK] bool: the codes that show block pixels in most of the patches they encode, over
+    the first ``n`` renders of dataset folder ``data`` (:func:`gats_mm.evaluate.t2i.block_patches`).
+    A block covers about 10 of an image's 256 codes; the rest show the table."""
+    images, _ = load(data)
+    codes, _ = image_codes(data, vq, progress=False)
+    images, codes = images[:n], codes[:n].astype(np.int64)
+    on_block = block_patches(images, int(codes.shape[1] ** 0.5))
+    shown = np.bincount(codes.ravel(), weights=on_block.ravel(), minlength=CODEBOOK)
+    used = np.bincount(codes.ravel(), minlength=CODEBOOK)
+    return torch.from_numpy(shown > used / 2)
 
 
 def prepare(
