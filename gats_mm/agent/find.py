@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from gats_mm.world.scene import EFFECTOR_RADIUS
 
 RADIUS = 0.2  # table units: every block fits in a circle of this radius (docs/world.md)
-KEYPOINT_RADIUS = 0.3  # a block's radius and about one patch (2 / 16) beyond it: docs/agent_log.md, "The keypoint"
+KEYPOINT_RADIUS = 0.3  # a block's radius and about one patch (2 / 16) beyond it: docs/history.md, "The finder"
 
 
 def patch_centres(grid: int) -> Tensor:

@@ -2,7 +2,7 @@
 
 Told the expert's goal point and the named block's position, the agent learns as fast as told
 the whole state; told where the blocks are but not the goal, hardly faster than told nothing
-(``docs/agent_log.md``, "Told the simulator's state"). What the behaviour-cloned agent fails to read is the
+(``docs/history.md``, "The finder"). What the behaviour-cloned agent fails to read is the
 goal: a cell of the table, a direction from where the block started, a side of a second block,
 a touch or a separation, each turned into a point. The :class:`GoalEstimator` computes that
 point from what the agent has: the instruction, as the frozen language model reads it, and
@@ -152,7 +152,7 @@ def train_goal(
     """Give ``agent`` a fresh goal estimator (:meth:`gats_mm.agent.policy.Agent.add_goal_estimator`)
     and fit it to ``starts``: Adam on the squared distance to the expert's goal, ``lr``
     cosine-decayed over ``steps``, the positions jittered by Gaussian ``noise`` (table units;
-    the finder's keypoints are about that far off, ``docs/agent_log.md``)."""
+    the finder's keypoints are about that far off, ``docs/history.md``, "The finder")."""
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     agent.add_goal_estimator(width)

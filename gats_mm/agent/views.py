@@ -5,7 +5,7 @@ The expert pushes the block its instruction names, so in its demonstrations the 
 mostly beside that block (within 0.4 table units in 63% of ``demos10k``'s frames), and a finder
 trained on them learns to mark the block by the effector. Acting, the agent's effector is
 often elsewhere, and there its mark falls on the block the effector touches, or on the effector
-itself (``docs/agent_log.md``, "Where the mark goes wrong"). A view is a state of an expert
+itself (``docs/history.md``, "The split and what was tried on it"). A view is a state of an expert
 episode with the effector moved: beside another block, or anywhere on the table clear of the
 blocks, so that where the effector is tells nothing of where the named block is.
 
