@@ -4,6 +4,7 @@ meta device (no memory is allocated)."""
 import pytest
 import torch
 
+from gats_mm.agent.policy import action_model
 from gats_mm.core.transformer import Transformer
 from gats_mm.models.bimodal import bimodal_gats
 from gats_mm.models.presets import PRESETS, preset
@@ -40,6 +41,16 @@ def test_paper_component_sizes():
     assert abs(count(lm) - 1.3e9) / 1.3e9 < 0.15, count(lm)
     assert abs(count(big) - 8.5e9) / 8.5e9 < 0.15, count(big)
     assert abs(count(small) + count(lm) - 2.7e9) / 2.7e9 < 0.15, count(small)
+
+
+def test_paper_action_model_is_the_image_agents_table():
+    """The "Action module hyperparameters" table, image agent: 24 blocks, 32 heads, width 1024,
+    MLP 6144."""
+    with torch.device("meta"):
+        actor = action_model(**preset("paper", "actor"))
+    assert len(actor.blocks) == 24
+    block = actor.blocks[0]
+    assert (block.attn.heads, block.mlp[0].in_features, block.mlp[0].out_features) == (32, 1024, 6144)
 
 
 def test_unknown_presets_are_refused():

@@ -91,9 +91,12 @@ def agent_gats(
     )
 
 
-def action_model(width: int = 64, depth: int = 4, heads: int = 4, context: int = 4) -> Transformer:
-    """The action transformer, trained from scratch: embeddings in, last ``context`` steps seen."""
-    return Transformer(vocab_size=None, width=width, depth=depth, heads=heads, context=context)
+def action_model(
+    width: int = 64, depth: int = 4, heads: int = 4, context: int = 4, mlp_width: int | None = None
+) -> Transformer:
+    """The action transformer, trained from scratch: embeddings in, last ``context`` steps seen
+    (section 4.2); ``mlp_width`` defaults to 4 x ``width``."""
+    return Transformer(vocab_size=None, width=width, depth=depth, heads=heads, context=context, mlp_width=mlp_width)
 
 
 def with_context(vision: Transformer, context: int) -> Transformer:

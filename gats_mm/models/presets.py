@@ -1,6 +1,6 @@
 """Model sizes by name: ``tiny``, what ships here and trains on 2 CPU cores in minutes,
-and ``paper``, the paper's Supplementary tables ("ViT vision module", "ViT GATS module" and
-"Agent GATS module" hyperparameters).
+and ``paper``, the paper's Supplementary tables ("ViT vision module", "ViT GATS module", "Action
+module" and "Agent GATS module" hyperparameters; the image agent's columns).
 
 Each preset gives keyword arguments: ``lm`` for the language model :class:`Transformer`,
 ``vision`` for :func:`gats_mm.models.vit.vision_model`, ``vit_gats`` for the ViT pretraining GATS
@@ -10,8 +10,7 @@ its action model (:func:`gats_mm.agent.policy.action_model`).
 
 What the paper does not give is assumed, and named here: its 1.3B language model's shape
 (GPT-3 XL's: 24 blocks, width 2048, 16 heads, MLP 8192), the image as 16 x 16 = 256 VQ codes
-(ours), the GATS text window of 64 tokens (ours) and the action model's shape (12 blocks of the
-agent GATS's width; the paper gives none). ``ViT-8.5B`` is the vision model of the
+(ours) and the GATS text window of 64 tokens (ours). ``ViT-8.5B`` is the vision model of the
 bimodal model; ``vision_2_7b`` is the smaller ``ViT-2.7B``.
 """
 
@@ -33,7 +32,7 @@ PRESETS: dict[str, dict[str, dict]] = {
         "vit_gats": {"depth": 12, "width": 512, "heads": 8, "mlp_width": 3072},
         "bimodal_gats": {"depth": 12, "width": 2048, "heads": 16, "mlp_width": 12288},
         "agent_gats": {"depth": 18, "width": 512, "heads": 8, "mlp_width": 3072},
-        "actor": {"width": 512, "depth": 12, "heads": 8},  # assumed (see above)
+        "actor": {"width": 1024, "depth": 24, "heads": 32, "mlp_width": 6144},  # the image agent's
     },
 }
 
