@@ -13,7 +13,7 @@ from gats_mm.agent.actions import BINS
 from gats_mm.agent.commands import PRIVILEGED
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.env import TableEnv
-from gats_mm.agent.evaluate import evaluate_agent
+from gats_mm.agent.evaluate import evaluate_agent, held_out_seed
 from gats_mm.agent.policy import Agent, Rollout, action_model, agent_gats
 from gats_mm.agent.rollout import rollout
 from gats_mm.agent.train import Episodes, build_agent, train_agent, validation
@@ -22,6 +22,7 @@ from gats_mm.core.transformer import Transformer
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.world.language import FAMILIES
+from gats_mm.world.splits import HELDOUT_COMBOS
 
 
 def tiny_agent(
@@ -255,6 +256,30 @@ def test_evaluation_on_scenes_of_fewer_blocks(trained):
     family = ("block2absolutelocation",)
     result = evaluate_agent(agent, vq, episodes_per_family=1, batch_size=1, families=family, progress=False, blocks=2)
     assert result["blocks"] == 2 and result["expert_mean_success"] == 1.0
+
+
+def test_the_test_split_gives_every_episode_its_own_scene_from_all_combinations():
+    env = TableEnv(blocks=4, cameras=(), split="test")
+    seeds = [held_out_seed(0, i, "test", f) for f in range(len(env.families)) for i in range(40)]
+    scenes = [env.episode(s)[1] for s in seeds]
+    assert len(set(seeds)) == len(seeds) and len({repr(s.blocks) for s in scenes}) == len(scenes)
+    held_out = sum(any((b.color, b.shape) in HELDOUT_COMBOS for b in s.blocks) for s in scenes)
+    assert 0.35 < held_out / len(scenes) < 0.7  # 1 - C(30, 4) / C(36, 4) = 0.53 expected
+    # val keeps one set of scenes for every family, as its figures were measured on
+    assert held_out_seed(0, 3, "val", 2) == held_out_seed(0, 3, "val", 0)
+
+
+def test_evaluation_on_the_test_split_scores_held_out_combinations_apart(trained):
+    agent, _, _ = trained
+    vq = VQTokenizer.from_pretrained(DEFAULT_VQ)
+    families = ("block2absolutelocation", "separate_blocks")
+    result = evaluate_agent(agent, vq, episodes_per_family=2, batch_size=2, families=families, progress=False,
+                            expert=False, blocks=2, split="test")  # fmt: skip
+    parts = result["held_out_combination"], result["training_combinations"]
+    assert result["split"] == "test" and sum(part["episodes"] for part in parts) == result["episodes"] == 4
+    assert 0 <= result["standard_error"] <= 0.5
+    with pytest.raises(ValueError, match="evaluated on val or test"):
+        evaluate_agent(agent, vq, episodes_per_family=1, families=families, progress=False, split="train")
 
 
 def test_sampled_evaluation_is_seeded(trained, monkeypatch):

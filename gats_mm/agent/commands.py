@@ -319,6 +319,13 @@ def add_eval_arguments(evaluate) -> None:
     evaluate.add_argument("--episodes-per-family", type=POSITIVE, default=100, help="episodes per family (default 100)")
     evaluate.add_argument("--guidance", type=NON_NEGATIVE, default=DEFAULT_GUIDANCE, help="λ (default 0.5; 0: none)")
     evaluate.add_argument("--seed", type=COUNT, default=0, help="seed of the held-out episodes (default 0)")
+    evaluate.add_argument(
+        "--split",
+        choices=("val", "test"),
+        default="val",
+        help="val: the scenes recipes are chosen on (default); test: the sealed set, its own scene every "
+        "episode, all 36 combinations (run once per shipped model)",
+    )
     evaluate.add_argument("--batch-size", type=POSITIVE, default=25, help="environments stepped together (default 25)")
     evaluate.add_argument("--blocks", type=ranged(int, 1, 8), default=4, help="blocks per scene (default 4)")
     evaluate.add_argument("--no-expert", action="store_true", help="skip the scripted expert's baseline")
@@ -439,6 +446,7 @@ def run(args: argparse.Namespace) -> dict | None:
             expert=not args.no_expert,
             blocks=args.blocks,
             sample=not args.argmax,
+            split=args.split,
         )
     from gats_mm.agent.rollout import save_rollout
 

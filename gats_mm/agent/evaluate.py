@@ -1,11 +1,19 @@
 """Evaluation in simulation (paper section 4.1: success over 100 episodes per task family).
 
-Episodes are held out: split ``val`` (seeds no demonstration used; the training colour x shape
-combinations). Episode i of every family starts from environment seed ``1_000_000 * seed + i``,
-so each family is scored on the same scenes, and the scripted expert on the same episodes is the
-baseline. The agent acts through :meth:`gats_mm.agent.policy.Agent.rollout` (a session: language
-cached, one frame and the action tokens per step) on a batch of environments stepped in lockstep;
-a finished episode leaves the batch's actions unused.
+Episodes are held out, from one of two splits that no demonstration draws from:
+
+- ``val``, where recipes and checkpoints are chosen: the training colour x shape combinations;
+  episode i of every family starts from environment seed ``1_000_000 * seed + i``, so each
+  family is scored on the same scenes.
+- ``test``, sealed: run once per shipped model. Every episode has its own scene (episode i of
+  the f-th family starts from seed ``1_000_000 * seed + 100_000 * f + i``), its blocks drawn
+  from all 36 combinations, so about half of the scenes hold a combination no training image
+  holds; those are scored apart (``held_out_combination``).
+
+The scripted expert on the same episodes is the baseline. The agent acts through
+:meth:`gats_mm.agent.policy.Agent.rollout` (a session: language cached, one frame and the action
+tokens per step) on a batch of environments stepped in lockstep; a finished episode leaves the
+batch's actions unused.
 """
 
 from __future__ import annotations
@@ -25,12 +33,18 @@ from gats_mm.agent.find import RADIUS
 from gats_mm.agent.policy import Agent
 from gats_mm.agent.train import Episodes, trainable, validation
 from gats_mm.models.vq import VQTokenizer
+from gats_mm.world.splits import HELDOUT_COMBOS
 
 EVAL_SPLIT = "val"
+EVAL_SPLITS = ("val", "test")
+MAX_TEST_EPISODES = 100_000  # per family: the test split's families take disjoint seed ranges
 
 
-def held_out_seed(seed: int, index: int) -> int:
-    """The environment seed of held-out episode ``index`` of an evaluation with ``seed``."""
+def held_out_seed(seed: int, index: int, split: str = EVAL_SPLIT, family_index: int = 0) -> int:
+    """The environment seed of held-out episode ``index`` of an evaluation with ``seed``: on
+    ``val`` the same for every family, on ``test`` each family's own."""
+    if split == "test":
+        return 1_000_000 * seed + MAX_TEST_EPISODES * family_index + index
     return 1_000_000 * seed + index
 
 
@@ -147,12 +161,17 @@ def evaluate_agent(
     progress: bool = True,
     blocks: int = 4,
     sample: bool = True,
+    split: str = EVAL_SPLIT,
 ) -> dict:
-    """Success per family and its mean for ``agent`` (and the expert on the same episodes).
+    """Success per family and its mean for ``agent`` (and the expert on the same episodes) on
+    ``split`` (``val`` or ``test``, see the module's docstring).
     ``sample``: draw each action from the policy π = softmax(l_c + λ (l_c - l_u)) (section 4.2),
     seeded by each batch's first episode; False takes its most likely bins instead.
 
-    Returns the issue's keys: ``mean_success``, ``per_family``, ``episodes``,
+    Returns ``mean_success``, its ``standard_error`` (of a mean of independent episodes; on
+    ``val`` the families share their scenes, so it understates the spread there), ``per_family``,
+    ``episodes``, ``held_out_combination`` and ``training_combinations`` (``{"episodes",
+    "success"}`` over the episodes whose start holds a held-out combination, and the rest),
     ``expert_mean_success`` (None without ``expert``), with ``guidance``, ``sample``, ``seed``,
     ``split``, ``mean_steps``, ``blocks`` (per scene), ``expert_per_family`` and, for an agent
     that perceives the named block at every step, ``named_marked`` (the fraction of all
@@ -162,17 +181,23 @@ def evaluate_agent(
     """
     if episodes_per_family < 1 or batch_size < 1:
         raise ValueError("--episodes-per-family and --batch-size must be >= 1")
+    if split not in EVAL_SPLITS:
+        raise ValueError(f"the agent is evaluated on {' or '.join(EVAL_SPLITS)}, not {split!r}")
+    if split == "test" and episodes_per_family > MAX_TEST_EPISODES:
+        raise ValueError(f"--episodes-per-family is at most {MAX_TEST_EPISODES} on the test split")
     agent.eval()
     count = min(batch_size, episodes_per_family)
-    envs = [TableEnv(blocks=blocks, cameras=agent.cameras, split=EVAL_SPLIT) for _ in range(count)]
-    families = tuple(families or envs[0].families)
-    per_family, expert_per_family, steps, marked = {}, {}, [], {}
+    envs = [TableEnv(blocks=blocks, cameras=agent.cameras, split=split) for _ in range(count)]
+    every_family = envs[0].families
+    families = tuple(families or every_family)
+    per_family, expert_per_family, steps, marked, episodes = {}, {}, [], {}, []
     bar = tqdm(total=len(families) * episodes_per_family, unit="episode", disable=not progress)
     try:
         for family in families:
             outcomes, baseline = [], []
             for first in range(0, episodes_per_family, len(envs)):
-                seeds = [held_out_seed(seed, i) for i in range(first, min(first + len(envs), episodes_per_family))]
+                indices = range(first, min(first + len(envs), episodes_per_family))
+                seeds = [held_out_seed(seed, i, split, every_family.index(family)) for i in indices]
                 generator = policy_generator(agent, seeds[0], sample)
                 batch = run_agent(agent, vq, envs[: len(seeds)], seeds, family, guidance, generator=generator)
                 outcomes += batch
@@ -180,6 +205,7 @@ def evaluate_agent(
                     baseline += run_expert(envs[: len(seeds)], seeds, family)
                 bar.update(len(seeds))
             per_family[family] = _rate(outcomes)
+            episodes += outcomes
             if outcomes[0]["marked"] is not None:
                 marked[family] = (sum(o["marked"] for o in outcomes), sum(o["steps"] for o in outcomes))
             steps += [o["steps"] for o in outcomes]
@@ -189,16 +215,21 @@ def evaluate_agent(
         bar.close()
         for env in envs:
             env.close()
+    mean = float(np.mean(list(per_family.values())))
+    held_out = [any((b.color, b.shape) in HELDOUT_COMBOS for b in o["start_scene"].blocks) for o in episodes]
     return {
-        "mean_success": float(np.mean(list(per_family.values()))),
+        "mean_success": mean,
+        "standard_error": float(np.sqrt(mean * (1 - mean) / len(episodes))),
         "per_family": per_family,
-        "episodes": len(families) * episodes_per_family,
+        "episodes": len(episodes),
+        "held_out_combination": _subset(episodes, held_out, True),
+        "training_combinations": _subset(episodes, held_out, False),
         "expert_mean_success": float(np.mean(list(expert_per_family.values()))) if expert else None,
         "expert_per_family": expert_per_family if expert else None,
         "guidance": guidance,
         "sample": sample,
         "seed": seed,
-        "split": EVAL_SPLIT,
+        "split": split,
         "blocks": blocks,
         "mean_steps": float(np.mean(steps)),
         "named_marked": sum(h for h, _ in marked.values()) / sum(n for _, n in marked.values()) if marked else None,
@@ -209,6 +240,12 @@ def evaluate_agent(
 
 def _rate(outcomes: list[dict]) -> float:
     return sum(o["success"] for o in outcomes) / len(outcomes)
+
+
+def _subset(outcomes: list[dict], flags: list[bool], flag: bool) -> dict:
+    """{"episodes", "success"} over the outcomes whose flag is ``flag`` (success None if none)."""
+    chosen = [o for o, f in zip(outcomes, flags, strict=True) if f == flag]
+    return {"episodes": len(chosen), "success": _rate(chosen) if chosen else None}
 
 
 def finder_hits(agent: Agent, folder: str | Path, last: int | None = None, batch_size: int = 64) -> dict:
