@@ -10,7 +10,6 @@ from PIL import Image
 
 from gats_mm.agent import privileged as told
 from gats_mm.agent.actions import BINS
-from gats_mm.agent.commands import PRIVILEGED
 from gats_mm.agent.demos import Demos
 from gats_mm.agent.env import TableEnv
 from gats_mm.agent.evaluate import evaluate_agent, held_out_seed
@@ -18,6 +17,7 @@ from gats_mm.agent.policy import Agent, Rollout, action_model, agent_gats
 from gats_mm.agent.rollout import rollout
 from gats_mm.agent.train import Episodes, build_agent, train_agent, validation
 from gats_mm.cli import main
+from gats_mm.cli.agent import PRIVILEGED
 from gats_mm.core.transformer import Transformer
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ

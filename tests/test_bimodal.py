@@ -7,7 +7,7 @@ from helpers import randomize_scatter
 from PIL import Image
 from test_vit import tiny_vit
 
-from gats_mm.cli import DEFAULT_LM, main
+from gats_mm.cli import main
 from gats_mm.core.checkpoint import CheckpointError
 from gats_mm.core.maskgit import mask_tokens, maskgit_loss
 from gats_mm.evaluate.caption import (
@@ -24,6 +24,7 @@ from gats_mm.models.language_model import next_token_loss
 from gats_mm.models.text import tokenize
 from gats_mm.models.vit import CODEBOOK, MASK_CODE, ViT
 from gats_mm.models.vq import VQTokenizer
+from gats_mm.paths import DEFAULT_LM
 from gats_mm.train.bimodal import train_bimodal
 from gats_mm.train.text_image import block_codes, image_codes
 from gats_mm.world.dataset import build

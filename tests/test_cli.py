@@ -7,9 +7,9 @@ import pytest
 from helpers import USER_FILES
 from test_bimodal import tiny_bimodal
 
-from gats_mm.cli import DEFAULT_VIT, _parser, main
+from gats_mm.cli import main, parser
 from gats_mm.demo import EXAMPLE_IMAGES
-from gats_mm.paths import DEFAULT_LM
+from gats_mm.paths import DEFAULT_LM, DEFAULT_VIT
 
 EXAMPLE = next(path for path in EXAMPLE_IMAGES if path.endswith("blue_triangle_center.png"))
 
@@ -30,14 +30,14 @@ def test_help_lists_every_command_with_one_line():
     result = gats_mm("--help")
     assert result.returncode == 0
     lines = result.stdout.splitlines()
-    top = [path[0] for path, _ in _commands(_parser()) if len(path) == 1]
+    top = [path[0] for path, _ in _commands(parser()) if len(path) == 1]
     assert {"example", "data", "train", "generate", "caption", "demo", "eval", "plot", "swap"} <= set(top)
     for command in top:
         described = [line for line in lines if line.split()[:1] == [command]]
         assert len(described) == 1 and len(described[0].split()) > 2, command
 
 
-@pytest.mark.parametrize("path", [path for path, _ in _commands(_parser())], ids=" ".join)
+@pytest.mark.parametrize("path", [path for path, _ in _commands(parser())], ids=" ".join)
 def test_every_command_has_help(path, capsys):
     with pytest.raises(SystemExit) as done:
         main([*path, "--help"])
@@ -46,7 +46,7 @@ def test_every_command_has_help(path, capsys):
 
 def test_every_leaf_command_s_help_ends_with_an_example_that_parses():
     """Each command a user runs shows one invocation of itself, and argparse accepts it as written."""
-    leaves = [(path, sub) for path, sub in _commands(_parser()) if not sub._subparsers]
+    leaves = [(path, sub) for path, sub in _commands(parser()) if not sub._subparsers]
     assert len(leaves) > 30
     for path, sub in leaves:
         words = " ".join(path)
@@ -55,7 +55,7 @@ def test_every_leaf_command_s_help_ends_with_an_example_that_parses():
         example = shlex.split(text.split("Example: gats-mm ", 1)[1].splitlines()[0])
         assert example[: len(path)] == list(path), words  # its own command, not one it is a prefix of
         try:
-            _parser().parse_args(example)
+            parser().parse_args(example)
         except SystemExit:
             pytest.fail(f"the example of {words} does not parse: gats-mm {shlex.join(example)}")
 
@@ -146,7 +146,7 @@ def test_a_batch_captions_every_good_file_and_names_each_bad_one(bimodal_folder,
 
 
 def test_eval_agent_is_agent_eval_by_its_new_name():
-    spelled = {path: sub for path, sub in _commands(_parser())}
+    spelled = {path: sub for path, sub in _commands(parser())}
     flags = [sorted(a.dest for a in spelled[path]._actions) for path in (("eval", "agent"), ("agent", "eval"))]
     assert flags[0] == flags[1]
 
@@ -158,8 +158,8 @@ def test_missing_subcommand_exits_2():
 
 def test_the_parsers_choice_lists_are_the_code_s():
     """The CLI keeps copies of choice lists defined beside torch code, so that --help needs no torch."""
-    from gats_mm import cli
-    from gats_mm.agent import commands
+    from gats_mm.cli import agent as commands
+    from gats_mm.cli import common as cli
     from gats_mm.inference import captioning, text_to_image
     from gats_mm.models.languages import LANGUAGES
     from gats_mm.train.lm import DEFAULT_TRAITS

@@ -19,10 +19,10 @@ from helpers import USER_FILES, saved
 from PIL import Image
 
 import gats_mm.demo
-from gats_mm.cli import DEFAULT_BIMODAL, DEFAULT_VQ
 from gats_mm.evaluate.caption import read
 from gats_mm.inference.loop import Loop, compare
 from gats_mm.inference.text_to_image import generate_images, tile
+from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_VQ
 
 PROMPT = "An image of a red star in the top left corner."
 HEADLESS = ["chromium", "--headless", "--no-sandbox", "--disable-gpu"]

@@ -7,8 +7,8 @@ import pytest
 import torch
 from helpers import randomize_scatter
 
-from gats_mm.cli import DEFAULT_GUIDANCE as CLI_GUIDANCE
-from gats_mm.cli import DEFAULT_LM, main
+from gats_mm.cli import main
+from gats_mm.cli.common import DEFAULT_GUIDANCE as CLI_GUIDANCE
 from gats_mm.core.checkpoint import CheckpointError
 from gats_mm.core.transformer import Transformer
 from gats_mm.evaluate.t2i import color_cell_match, placement, prompts, score, sensitivity, shape_hits
@@ -17,7 +17,7 @@ from gats_mm.models.bimodal import swap
 from gats_mm.models.text import tokenize
 from gats_mm.models.vit import CODEBOOK, IMAGE, MASK_CODE, TEXT, ViT, vision_model, vit_gats
 from gats_mm.models.vq import VQTokenizer
-from gats_mm.paths import DEFAULT_VQ
+from gats_mm.paths import DEFAULT_LM, DEFAULT_VQ
 from gats_mm.train.text_image import prepare
 from gats_mm.train.vit import Stage, stage_paths, steering_text, train_vit, train_vit_schedule
 from gats_mm.world.dataset import build

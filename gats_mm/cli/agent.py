@@ -1,4 +1,5 @@
-"""The agent's commands: ``gats-mm train agent|goal`` and ``gats-mm agent demos|views|relabel|eval|find|rollout``.
+"""The agent's commands (section 4): ``gats-mm train agent|goal``, ``gats-mm agent
+demos|views|add-positions|relabel|eval|find|rollout`` and ``gats-mm eval agent``.
 
 The parsers need only argparse and the choice lists; each command imports what it runs.
 """
@@ -26,6 +27,7 @@ def add_train_parser(train) -> None:
         help="the agent: action model and GATS from scratch, LM and vision model frozen (behaviour cloning)",
         **with_example("gats-mm train agent --demos data/demos4 --out runs/agent/model"),
     )
+    stage.set_defaults(handler=run)
     stage.add_argument(
         "--demos",
         type=Path,
@@ -197,6 +199,7 @@ def add_goal_parser(train) -> None:
         "instruction and the first frame (gats_mm.agent.goal; not the paper's recipe)",
         **with_example("gats-mm train goal --agent data/told-ft --demos data/demos4 --out runs/goal/model"),
     )
+    stage.set_defaults(handler=run)
     stage.add_argument(
         "--agent",
         type=Path,
@@ -230,9 +233,10 @@ def _recording_arguments(parser) -> None:
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
 
 
-def add_agent_parser(commands) -> None:
+def add(commands) -> None:
     """``gats-mm agent demos|views|add-positions|relabel|eval|find|rollout``."""
     agent = commands.add_parser("agent", help="the MuJoCo agent: demonstrations, evaluation, rollouts")
+    agent.set_defaults(handler=run)
     actions = agent.add_subparsers(dest="action", metavar="ACTION", required=True)
     demos = actions.add_parser(
         "demos",
@@ -311,6 +315,19 @@ def add_agent_parser(commands) -> None:
     rollout.add_argument("--argmax", action="store_true", help="take the likeliest bins (default: sample the policy)")
     rollout.add_argument("--scale", type=POSITIVE, default=4, help="upscale each 64 px frame (default 4)")
     rollout.add_argument("--vq", type=Path, default=AGENT_VQ, help=AGENT_VQ_HELP)
+
+
+def add_eval_parser(evaluate) -> None:
+    """``gats-mm eval agent``, beside the other evaluations."""
+    parser = evaluate.add_parser(
+        "agent",
+        help="the agent: success per task family on held-out episodes, with the expert's",
+        **with_example("gats-mm eval agent --episodes-per-family 100 --json agent.json"),
+    )
+    add_eval_arguments(parser)
+    parser.set_defaults(
+        handler=lambda args: run(argparse.Namespace(**{**vars(args), "command": "agent", "action": "eval"}))
+    )
 
 
 def add_eval_arguments(evaluate) -> None:
