@@ -92,7 +92,7 @@ def main() -> None:
     print(
         f"{args.checkpoint.name}, {args.iterations} MaskGIT iterations, guidance {DEFAULT_GUIDANCE}, prompt {PROMPT!r}"
     )
-    print(f"device {args.device} ({processor(args.device)}), torch threads {torch.get_num_threads()}, ")
+    print(f"device {args.device} ({processor(args.device)}), torch threads {torch.get_num_threads()}")
     print(f"median of {args.repeats} after a warm-up, in turns")
     print()
     print("| samples | MaskGIT ms | MaskGIT images/s | caption ms | loop in process ms | demo request ms |")
