@@ -1,15 +1,17 @@
 """Can the ViT draw a shape at all, given everything but the block? (docs/shapes.md)
 
     python experiments/infill_probe.py [--checkpoint checkpoints/tiny/vit] [--n 60] [--seed 1]
+    python experiments/infill_probe.py --checkpoint checkpoints/tiny/bimodal    # a bimodal model too
 
 For the first ``--n`` one-block scenes of the ``test`` evaluation set at ``--seed``: render the
 scene, encode it, and mask a square of codes around the block (the block's patches' bounding
 square, one code wider on every side, so that the mask's outline tells nothing of the shape).
-The ViT then fills the square in, MaskGIT-style over its codes alone (``--iterations``, the most
-confident masked codes committed first), once with the true caption and once with the caption
-whose shape word names the next shape. Prints how often the scene detector then reads the block
-back with the true shape, with the other shape, and how often the true render itself reads
-right (the ceiling). A ViT that can draw shapes follows the caption's shape word.
+The ViT (or the bimodal model at ``--checkpoint``) then fills the square in, MaskGIT-style over
+its codes alone (``--iterations``, the most confident masked codes committed first), once with
+the true caption and once with the caption whose shape word names the next shape. Prints how
+often the scene detector then reads the block back with the true shape, with the other shape,
+and how often the true render itself reads right (the ceiling). A model that can draw shapes
+follows the caption's shape word.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import torch
 
 from gats_mm.evaluate.t2i import block_patches
 from gats_mm.inference.text_to_image import decode_codes, encode_prompts
+from gats_mm.models.bimodal import load_model
 from gats_mm.models.vit import MASK_CODE, ViT
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
@@ -73,7 +76,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--iterations", type=int, default=8)
     args = parser.parse_args()
-    vit, vq = ViT.from_pretrained(args.checkpoint), VQTokenizer.from_pretrained(DEFAULT_VQ)
+    vit, vq = load_model(args.checkpoint), VQTokenizer.from_pretrained(DEFAULT_VQ)
     scenes = [scene for _, scene in evaluation_scenes("test", args.n, args.seed, max_blocks=1)]
     images = np.stack([render(scene, vq.config.image_size) for scene in scenes])
     codes = vq.encode(torch.from_numpy(images)).flatten(1).long()
