@@ -129,7 +129,7 @@ def main() -> None:
         vit.lm.requires_grad_(True)
     (codes, scenes), val, rng = prepare(args.data, args.val_data, args.vq, 256, args.seed, True, vit.tokenize)
     weight = torch.ones(CODEBOOK)
-    blocks = block_codes(args.data, args.vq)
+    blocks = block_codes(args.data, codes)
     if args.variant in ("image", "both"):
         weight[blocks] = args.block_weight
         print(f"{int(blocks.sum())} of {CODEBOOK} codes are block codes, weighted {args.block_weight}")

@@ -22,7 +22,7 @@ from gats_mm.core.transformer import Transformer
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.world.language import FAMILIES
-from gats_mm.world.splits import HELDOUT_COMBOS
+from gats_mm.world.splits import has_heldout
 
 
 def tiny_agent(
@@ -263,7 +263,7 @@ def test_the_test_split_gives_every_episode_its_own_scene_from_all_combinations(
     seeds = [held_out_seed(0, i, "test", f) for f in range(len(env.families)) for i in range(40)]
     scenes = [env.episode(s)[1] for s in seeds]
     assert len(set(seeds)) == len(seeds) and len({repr(s.blocks) for s in scenes}) == len(scenes)
-    held_out = sum(any((b.color, b.shape) in HELDOUT_COMBOS for b in s.blocks) for s in scenes)
+    held_out = sum(has_heldout(s) for s in scenes)
     assert 0.35 < held_out / len(scenes) < 0.7  # 1 - C(30, 4) / C(36, 4) = 0.53 expected
     # val keeps one set of scenes for every family, as its figures were measured on
     assert held_out_seed(0, 3, "val", 2) == held_out_seed(0, 3, "val", 0)

@@ -166,8 +166,8 @@ def test_block_codes_are_weighted_in_the_image_loss(tmp_path):
     build(tmp_path / "train", 16, seed=0, workers=1, progress=False)
     build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
     tiny_vit().save_pretrained(tmp_path / "vit")
-    blocks = block_codes(tmp_path / "train")
     codes, _ = image_codes(tmp_path / "train", progress=False)
+    blocks = block_codes(tmp_path / "train", codes)
     table = int(np.bincount(codes.ravel().astype(np.int64)).argmax())  # the most frequent code is the table's
     assert blocks.any() and not blocks[table]
     losses = {}

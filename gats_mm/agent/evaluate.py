@@ -33,7 +33,7 @@ from gats_mm.agent.find import RADIUS
 from gats_mm.agent.policy import Agent
 from gats_mm.agent.train import Episodes, trainable, validation
 from gats_mm.models.vq import VQTokenizer
-from gats_mm.world.splits import HELDOUT_COMBOS
+from gats_mm.world.splits import has_heldout
 
 EVAL_SPLIT = "val"
 EVAL_SPLITS = ("val", "test")
@@ -216,7 +216,7 @@ def evaluate_agent(
         for env in envs:
             env.close()
     mean = float(np.mean(list(per_family.values())))
-    held_out = [any((b.color, b.shape) in HELDOUT_COMBOS for b in o["start_scene"].blocks) for o in episodes]
+    held_out = [has_heldout(o["start_scene"]) for o in episodes]
     return {
         "mean_success": mean,
         "standard_error": float(np.sqrt(mean * (1 - mean) / len(episodes))),

@@ -97,7 +97,7 @@ def train_bimodal(
     weight = None
     if block_weight != 1:
         weight = torch.ones(CODEBOOK, device=val[0].targets.device)
-        weight[block_codes(data, vq).to(weight.device)] = block_weight
+        weight[block_codes(data, train_data[0]).to(weight.device)] = block_weight
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
         parts = {}

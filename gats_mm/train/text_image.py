@@ -120,12 +120,12 @@ def validation_batches(
     return batches
 
 
-def block_codes(data: str | Path, vq: str | Path = DEFAULT_VQ, n: int = 4000) -> Tensor:
+def block_codes(data: str | Path, codes: np.ndarray, n: int = 4000) -> Tensor:
     """[CODEBOOK] bool: the codes that show block pixels in most of the patches they encode, over
-    the first ``n`` renders of dataset folder ``data`` (:func:`gats_mm.evaluate.t2i.block_patches`).
+    the first ``n`` renders of dataset folder ``data`` and their codes [N, grid * grid]
+    (:func:`image_codes`, which a recipe has already run; :func:`gats_mm.evaluate.t2i.block_patches`).
     A block covers about 10 of an image's 256 codes; the rest show the table."""
     images, _ = load(data)
-    codes, _ = image_codes(data, vq, progress=False)
     images, codes = images[:n], codes[:n].astype(np.int64)
     on_block = block_patches(images, int(codes.shape[1] ** 0.5))
     shown = np.bincount(codes.ravel(), weights=on_block.ravel(), minlength=CODEBOOK)
