@@ -3,12 +3,14 @@ request through the served page (section 5: text -> image -> caption with one bi
 
     python benchmarks/loop_latency.py                   # the shipped bimodal model, 10 repeats
     python benchmarks/loop_latency.py --samples 1 16    # the demo's default and its largest grid
+    python benchmarks/loop_latency.py --candidates 1    # each sample drawn once, nothing to choose
 
 For each sample count (images drawn from one prompt, the demo's "Samples" slider; its default is
 1), in turns so that the host's load changes hit every part alike:
 
 - ``MaskGIT``: :meth:`gats_mm.inference.loop.Loop.generate` to its finished images (``--iterations``
-  image-step evaluations, classifier-free guidance as the demo's default, so two passes each);
+  image-step evaluations, classifier-free guidance as the demo's default, so two passes each, for
+  each of ``--candidates`` drawings per sample, the demo's default, and the choice among them);
 - ``caption``: :meth:`Loop.caption` of those images (greedy, cached decoding);
 - ``loop in process``: both, one after the other;
 - ``demo request``: the page's ``/generate`` endpoint, which streams every iteration's picture and
@@ -30,7 +32,7 @@ import torch
 from timing import processor, time_ms
 
 from gats_mm.inference.loop import MAX_SAMPLES, Loop
-from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE
+from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, DEFAULT_GUIDANCE
 from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_VQ
 
 PROMPT = "An image of a red star in the top left corner."
@@ -50,6 +52,9 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--samples", type=int, nargs="+", default=[1, 4], help=f"sample counts, 1..{MAX_SAMPLES}")
     parser.add_argument("--iterations", type=int, default=8, help="MaskGIT iterations (default 8, the demo's)")
+    parser.add_argument(
+        "--candidates", type=int, default=DEFAULT_CANDIDATES, help=f"drawings per sample (default {DEFAULT_CANDIDATES})"
+    )
     parser.add_argument("--repeats", type=int, default=10)
     args = parser.parse_args()
 
@@ -64,7 +69,7 @@ def main() -> None:
 
     def draw(samples: int):
         """The finished images: the last of what the demo's stream yields."""
-        return list(loop.generate(PROMPT, args.iterations, DEFAULT_GUIDANCE, 0, samples))[-1][1]
+        return list(loop.generate(PROMPT, args.iterations, DEFAULT_GUIDANCE, 0, samples, args.candidates))[-1][1]
 
     rows = []
     try:
@@ -75,7 +80,7 @@ def main() -> None:
                 "caption": lambda im=images: loop.caption(im),
                 "loop in process": lambda s=samples: loop.caption(draw(s)),
                 "demo request": lambda s=samples: client.predict(
-                    PROMPT, args.iterations, DEFAULT_GUIDANCE, 0, s, api_name="/generate"
+                    PROMPT, args.iterations, DEFAULT_GUIDANCE, 0, s, args.candidates, api_name="/generate"
                 ),
             }
             times = {name: [] for name in parts}
@@ -90,7 +95,8 @@ def main() -> None:
         page.close()
 
     print(
-        f"{args.checkpoint.name}, {args.iterations} MaskGIT iterations, guidance {DEFAULT_GUIDANCE}, prompt {PROMPT!r}"
+        f"{args.checkpoint.name}, {args.iterations} MaskGIT iterations, guidance {DEFAULT_GUIDANCE}, "
+        f"{args.candidates} candidates per sample, prompt {PROMPT!r}"
     )
     print(f"device {args.device} ({processor(args.device)}), torch threads {torch.get_num_threads()}")
     print(f"median of {args.repeats} after a warm-up, in turns")

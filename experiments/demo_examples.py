@@ -3,10 +3,11 @@
     python experiments/demo_examples.py [--checkpoint checkpoints/tiny/bimodal] [--json PATH]
 
 Runs each of ``gats_mm.demo.EXAMPLES`` through the loop the page runs, at the page's defaults
-(8 MaskGIT iterations, the default guidance, seed 0, one sample): the model draws the prompt,
-captions its drawing, and the caption is compared with the prompt as parsed scenes. The scene
-detector also reads the drawing, so that a miss can be told apart: drawn wrong, or drawn right
-and captioned wrong. Prints one row per example; ``--json`` writes them too.
+(8 MaskGIT iterations, the default guidance, seed 0, one sample, chosen among the default number
+of candidates): the model draws the prompt, captions its drawing, and the caption is compared
+with the prompt as parsed scenes. The scene detector also reads the drawing, so that a miss can
+be told apart: drawn wrong, or drawn right and captioned wrong. Prints one row per example;
+``--json`` writes them too.
 """
 
 from __future__ import annotations

@@ -50,14 +50,15 @@ def free_port() -> int:
 
 def test_generation_streams_each_iteration_then_captions(app, loop):
     handlers = app.Handlers(loop)
-    frames = list(handlers.generate(PROMPT, 3, 3.0, 7, 2, progress=no_progress))
+    frames = list(handlers.generate(PROMPT, 3, 3.0, 7, 2, 2, progress=no_progress))
     assert len(frames) == 3  # iterations 1 and 2 partly decoded, then the result with its captions
-    for picture, caption, verdict in frames[:-1]:
-        assert picture.shape == (256, 2 * 256 + 2, 3) and caption == "" and "decoding" in verdict
+    for picture, caption, verdict in frames[:-1]:  # both candidates of both samples while decoding
+        assert picture.shape == (2 * 256 + 2, 2 * 256 + 2, 3) and caption == "" and "2 candidates" in verdict
     picture, caption, verdict = frames[-1]
-    assert np.array_equal(picture, tile(generate_images(loop.model, loop.vq, [PROMPT] * 2, 3, 3.0, 7), app.SCALE))
+    chosen = generate_images(loop.model, loop.vq, [PROMPT] * 2, 3, 3.0, 7, candidates=2)
+    assert np.array_equal(picture, tile(chosen, app.SCALE))
     assert caption.startswith("An image of") and verdict.startswith("1. ")
-    again = list(handlers.generate(PROMPT, 3, 3.0, 7, 2, progress=no_progress))[-1]
+    again = list(handlers.generate(PROMPT, 3, 3.0, 7, 2, 2, progress=no_progress))[-1]
     assert np.array_equal(again[0], picture) and again[1] == caption  # same seed, same loop
 
 
@@ -86,7 +87,7 @@ def test_caption_and_prompt_are_compared_as_parsed_scenes():
 )
 def test_bad_generation_requests_get_a_message(app, loop, prompt, iterations, samples, message):
     with pytest.raises(gr.Error, match=message):
-        list(app.Handlers(loop).generate(prompt, iterations, 3.0, 0, samples, progress=no_progress))
+        list(app.Handlers(loop).generate(prompt, iterations, 3.0, 0, samples, 1, progress=no_progress))
 
 
 @pytest.mark.parametrize("case", list(USER_FILES))
@@ -125,7 +126,7 @@ def test_served_app_generates_captions_loops_and_survives_bad_uploads(app, loop,
     page = app.serve(loop, port=port, block=False)
     try:
         client = Client(f"http://127.0.0.1:{port}/", verbose=False)
-        picture, caption, verdict = client.predict(PROMPT, 2, 3.0, 0, 1, api_name="/generate")
+        picture, caption, verdict = client.predict(PROMPT, 2, 3.0, 0, 1, 2, api_name="/generate")
         assert Image.open(picture).size == (256, 256) and caption.startswith("An image of") and verdict
         assert client.predict(caption, api_name="/loop") == caption
 
@@ -140,7 +141,7 @@ def test_served_app_generates_captions_loops_and_survives_bad_uploads(app, loop,
         seen, written = client.predict(handle_file(str(good)), api_name="/caption")
         assert Image.open(seen).size == (256, 256) and written.startswith("An image of")
 
-        jobs = [client.submit(PROMPT, 1, 3.0, seed, 1, api_name="/generate") for seed in range(10)]
+        jobs = [client.submit(PROMPT, 1, 3.0, seed, 1, 1, api_name="/generate") for seed in range(10)]
         results = [job.result(timeout=600) for job in jobs]
         assert len(results) == 10 and all(c.startswith("An image of") for _, c, _ in results)
     finally:
@@ -184,6 +185,7 @@ def test_the_page_renders_in_headless_chromium(tmp_path):
         "Guidance",
         "Seed",
         "Samples",
+        "Candidates per sample",
         "Generate",
         "Generated image",
         "The model's caption of it",

@@ -7,7 +7,7 @@ from test_vit import tiny_vit
 
 from gats_mm.inference.captioning import caption_images
 from gats_mm.inference.pipelines import Captioner, TextToImage, resolve_device
-from gats_mm.inference.text_to_image import generate_images
+from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, generate_images
 from gats_mm.models.vq import VQTokenizer
 
 PROMPTS = ["An image of a red cube in the center.", "An image of a blue moon at the top left."]
@@ -26,8 +26,12 @@ def test_text_to_image_returns_pil_images_equal_to_the_functions(pipes):
     many = draw(PROMPTS, iterations=3, seed=5)
     assert isinstance(one, Image.Image) and one.size == (64, 64) and one.mode == "RGB"
     assert isinstance(many, list) and len(many) == 2
-    expected = generate_images(draw.model, draw.vq, PROMPTS, 3, seed=5)
+    expected = generate_images(draw.model, draw.vq, PROMPTS, 3, seed=5, candidates=DEFAULT_CANDIDATES)
     assert all(np.array_equal(np.asarray(image), e) for image, e in zip(many, expected, strict=True))
+    once = draw(PROMPTS, iterations=3, seed=5, candidates=1)
+    assert np.array_equal(np.asarray(once[0]), generate_images(draw.model, draw.vq, PROMPTS, 3, seed=5)[0])
+    with pytest.raises(ValueError, match="candidates"):
+        draw(PROMPTS[0], candidates=0)
     with pytest.raises(ValueError, match="iterations"):
         draw(PROMPTS[0], iterations=0)
     with pytest.raises(ValueError, match="guidance"):
@@ -55,6 +59,19 @@ def test_a_caption_that_does_not_parse_says_so(pipes):
     _, caption = pipes
     result = caption(np.zeros((64, 64, 3), np.uint8), max_tokens=2, details=True)  # two tokens: no sentence
     assert result.parses is False
+
+
+def test_a_vit_draws_once_unless_a_bimodal_reader_chooses(tmp_path):
+    vit, reader = tiny_vit(), tiny_bimodal()
+    vq = VQTokenizer.from_pretrained()
+    alone = TextToImage(vit, vq)
+    assert alone.reader is None
+    assert np.array_equal(np.asarray(alone(PROMPTS[0], iterations=2)), generate_images(vit, vq, PROMPTS[:1], 2)[0])
+    read = TextToImage(vit, vq, reader)
+    expected = generate_images(vit, vq, PROMPTS[:1], 2, candidates=DEFAULT_CANDIDATES, reader=reader)[0]
+    assert np.array_equal(np.asarray(read(PROMPTS[0], iterations=2)), expected)
+    with pytest.raises(ValueError, match="must be a bimodal model"):
+        TextToImage(vit, vq, vit)
 
 
 def test_the_captioner_refuses_a_model_that_cannot_caption():

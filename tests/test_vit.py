@@ -349,4 +349,5 @@ def test_cli_eval_t2i_writes_every_key(tmp_path, capsys):
     for which in ("test", "compositional"):
         keys = ("one_block_exact", "two_block_exact", "one_block_color_cell", "shape_accuracy", "shape_swap_gap")
         assert set(keys) | {"unconditional_exact", "n"} <= set(result[which]) and result[which]["n"] == 6
-    assert {"placement_cell", "guidance", "steps", "seed"} <= set(result) and result["steps"] == 2
+    assert {"placement_cell", "guidance", "steps", "candidates", "seed"} <= set(result) and result["steps"] == 2
+    assert result["candidates"] == 1  # a ViT alone cannot choose among drawings

@@ -19,6 +19,8 @@ SCHEDULE_CHOICES = ("cosine", "constant")  # gats_mm.train.optim.SCHEDULES
 DEFAULT_TRAITS = 0.5  # gats_mm.train.lm.DEFAULT_TRAITS
 MAX_ITERATIONS = 32  # gats_mm.inference.text_to_image.MAX_ITERATIONS
 MAX_GUIDANCE = 20.0  # gats_mm.inference.text_to_image.MAX_GUIDANCE
+MAX_CANDIDATES = 16  # gats_mm.inference.text_to_image.MAX_CANDIDATES
+DEFAULT_CANDIDATES = 4  # gats_mm.inference.text_to_image.DEFAULT_CANDIDATES
 MAX_CAPTION_TOKENS = 1024  # gats_mm.inference.captioning.MAX_CAPTION_TOKENS
 EXIT_FAILED, EXIT_REFUSED, EXIT_INTERRUPTED = 1, 2, 130
 RUNS = Path("runs")  # training's default outputs, never the shipped checkpoints
@@ -100,6 +102,17 @@ def generation_arguments(parser: argparse.ArgumentParser, default: Path = DEFAUL
         default=DEFAULT_GUIDANCE,
         help=f"classifier-free guidance λ, 0 to {MAX_GUIDANCE:g} (default {DEFAULT_GUIDANCE})",
     )
+    parser.add_argument(
+        "--candidates",
+        type=ranged(int, 1, MAX_CANDIDATES),
+        default=None,
+        help=f"draw each image this many times and keep the drawing in which the bimodal model reads its "
+        f"prompt best, at most {MAX_CANDIDATES} (default {DEFAULT_CANDIDATES} when a bimodal model draws or "
+        "--reader is given, else 1)",
+    )
+    parser.add_argument(
+        "--reader", type=Path, default=None, help="the bimodal model that chooses among candidates (default: the model)"
+    )
     device_argument(parser)
 
 
@@ -115,7 +128,9 @@ def device(args: argparse.Namespace):
 
 def load(args: argparse.Namespace, captions: bool = False):
     """(model, VQ tokenizer) named by ``--checkpoint`` and ``--vq``, on ``--device``; ``captions``:
-    it must caption."""
+    it must caption. For a command that draws, ``args.reader`` becomes the bimodal model that
+    chooses among candidates (``--reader``, else the model itself when it is one; None for a
+    ViT alone) and ``args.candidates`` its number."""
     from gats_mm.core.checkpoint import CheckpointError
     from gats_mm.models.bimodal import Bimodal, load_model
     from gats_mm.models.vq import VQTokenizer
@@ -126,6 +141,16 @@ def load(args: argparse.Namespace, captions: bool = False):
         if captions and not isinstance(model, Bimodal):
             raise Refused(f"{args.checkpoint} is a {model.kind} checkpoint; captioning needs a bimodal one")
         vq = VQTokenizer.from_pretrained(args.vq)
+        if hasattr(args, "reader"):
+            reader = model if args.reader is None else load_model(args.reader)
+            if not isinstance(reader, Bimodal):
+                if args.reader is not None or (args.candidates or 1) > 1:
+                    raise Refused(f"{args.reader or args.checkpoint} is a {reader.kind} checkpoint; choosing "
+                                  "among candidates needs a bimodal one: give --reader, or --candidates 1")  # fmt: skip
+                reader = None
+            if args.candidates is None:
+                args.candidates = 1 if reader is None else DEFAULT_CANDIDATES
+            args.reader = reader.to(on).eval() if reader is not None else None
     except CheckpointError as error:
         raise Refused(str(error)) from None
     return model.to(on).eval(), vq.to(on).eval()

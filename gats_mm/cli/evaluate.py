@@ -98,7 +98,8 @@ def _t2i(args: argparse.Namespace) -> dict:
     from gats_mm.evaluate.t2i import evaluate_t2i
 
     model, vq = load(args)
-    return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.iterations, progress=True)
+    return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.iterations, progress=True,
+                        candidates=args.candidates, reader=args.reader)  # fmt: skip
 
 
 def _caption(args: argparse.Namespace) -> dict:
@@ -114,4 +115,5 @@ def _cycle(args: argparse.Namespace) -> dict:
     from gats_mm.evaluate.caption import evaluate_cycle
 
     model, vq = load(args, captions=True)
-    return evaluate_cycle(model, vq, args.n, args.seed, args.guidance, args.iterations, progress=True)
+    return evaluate_cycle(model, vq, args.n, args.seed, args.guidance, args.iterations, progress=True,
+                          candidates=args.candidates, reader=args.reader)  # fmt: skip

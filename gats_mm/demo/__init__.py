@@ -21,7 +21,14 @@ import gradio as gr
 import numpy as np
 
 from gats_mm.inference.loop import MAX_SAMPLES, Loop, compare
-from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, MAX_ITERATIONS, MAX_PROMPT_CHARACTERS, tile
+from gats_mm.inference.text_to_image import (
+    DEFAULT_CANDIDATES,
+    DEFAULT_GUIDANCE,
+    MAX_CANDIDATES,
+    MAX_ITERATIONS,
+    MAX_PROMPT_CHARACTERS,
+    tile,
+)
 from gats_mm.world.language import read
 from gats_mm.world.splits import HELDOUT_COMBOS
 
@@ -60,17 +67,20 @@ class Handlers:
         guidance: float,
         seed: float,
         samples: float,
+        candidates: float = DEFAULT_CANDIDATES,
         progress: gr.Progress = gr.Progress(),  # noqa: B008 (Gradio's way to ask for a progress bar)
     ):
-        """Yield (picture, caption, verdict) after every MaskGIT iteration; the captions and the
-        verdict arrive with the finished picture. The caption box holds the first sample's."""
-        iterations, samples = int(iterations), int(samples)
+        """Yield (picture, caption, verdict) after every MaskGIT iteration (every candidate
+        drawing shown); the chosen drawings, their captions and the verdict arrive last. The
+        caption box holds the first sample's."""
+        iterations, samples, candidates = int(iterations), int(samples), int(candidates)
+        of = f" ({candidates} candidates per sample)" if candidates > 1 else ""
         try:
-            stream = self.loop.generate(prompt, iterations, float(guidance), int(seed), samples)
+            stream = self.loop.generate(prompt, iterations, float(guidance), int(seed), samples, candidates)
             for done, images in stream:
                 progress((done, iterations), desc="MaskGIT iteration")
                 if done < iterations:
-                    yield tile(images, SCALE), "", f"decoding: iteration {done} of {iterations}"
+                    yield tile(images, SCALE), "", f"decoding: iteration {done} of {iterations}{of}"
             progress((iterations, iterations), desc="captioning")
             captions = self.loop.caption(images)
         except ValueError as error:
@@ -127,6 +137,13 @@ def build(loop: Loop) -> gr.Blocks:
                         guidance = gr.Slider(0, 10, value=DEFAULT_GUIDANCE, step=0.5, label="Guidance λ")
                         seed = gr.Number(value=0, precision=0, label="Seed")
                         samples = gr.Slider(1, MAX_SAMPLES, value=1, step=1, label="Samples")
+                        candidates = gr.Slider(
+                            1,
+                            MAX_CANDIDATES,
+                            value=DEFAULT_CANDIDATES,
+                            step=1,
+                            label="Candidates per sample (the model keeps the one it reads its prompt in best)",
+                        )
                     run = gr.Button("Generate", variant="primary")
                 with gr.Column():
                     picture = gr.Image(
@@ -139,7 +156,7 @@ def build(loop: Loop) -> gr.Blocks:
                     caption = gr.Textbox(label="The model's caption of it", interactive=False, elem_id="caption")
                     verdict = gr.Markdown(label="Caption vs prompt")
                     again = gr.Button("Use the caption as the prompt")
-            controls = [prompt, iterations, guidance, seed, samples]
+            controls = [prompt, iterations, guidance, seed, samples, candidates]
             outputs = [picture, caption, verdict]
             run.click(handlers.generate, controls, outputs, api_name="generate", concurrency_id="model")
             prompt.submit(handlers.generate, controls, outputs, api_name=False, concurrency_id="model")

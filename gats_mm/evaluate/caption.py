@@ -183,16 +183,23 @@ def evaluate_cycle(
     iterations: int = 8,
     sets: tuple[str, ...] = EVALUATION_SETS,
     progress: bool = False,
+    candidates: int = 1,
+    reader: Bimodal | None = None,
 ) -> dict:
     """Text -> image -> caption: generate from each prompt of each evaluation set in ``sets``
-    (``n`` each), caption the image, and count captions that parse back to the prompt's scene."""
+    (``n`` each; ``candidates`` > 1: the drawing ``reader``, by default the model, reads its
+    prompt in best of that many), caption the image, and count captions that parse back to the
+    prompt's scene."""
     if n < 1:
         raise ValueError("--n must be >= 1")
     results = {}
     for which in sets:
         cases = prompts(n, seed, which)
         drawing, captioning = (_label(which, what, progress) for what in ("drawing", "captioning"))
-        images = generate_images(model, vq, [text for _, text in cases], iterations, guidance, seed, progress=drawing)
+        texts = [text for _, text in cases]
+        images = generate_images(
+            model, vq, texts, iterations, guidance, seed, progress=drawing, candidates=candidates, reader=reader
+        )
         stated = [read(c.text) for c in caption_images(model, vq, images, progress=captioning)]
         scenes = [scene for scene, _ in cases]
         by_size = {k: [i for i, scene in enumerate(scenes) if len(scene.blocks) == k] for k in (1, 2)}
@@ -204,7 +211,7 @@ def evaluate_cycle(
             },
             "n": n,
         }
-    return results | {"guidance": guidance, "steps": iterations, "seed": seed}
+    return results | {"guidance": guidance, "steps": iterations, "candidates": candidates, "seed": seed}
 
 
 def _label(which: str, what: str, progress: bool) -> str | None:

@@ -36,6 +36,7 @@ import torch
 from torch import Tensor
 
 from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, encode_prompts, generate_images
+from gats_mm.models.bimodal import Bimodal
 from gats_mm.models.vit import MASK_CODE, ViT
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.world.description import CELLS, COLORS, SHAPES, Scene
@@ -197,10 +198,15 @@ def evaluate_t2i(
     iterations: int = 8,
     sets: tuple[str, ...] = EVALUATION_SETS,
     progress: bool = False,
+    candidates: int = 1,
+    reader: Bimodal | None = None,
 ) -> dict:
     """Generate one image per prompt of each evaluation set in ``sets`` (``n`` each; and once more
-    with the caption dropped) and score them; see the module docstring. Keys as ``gats-mm eval
-    t2i`` writes them: one entry per set, then the set-free ``placement`` figures and the settings."""
+    with the caption dropped) and score them; see the module docstring. ``candidates`` > 1: each
+    image is the drawing ``reader`` (default: the model) reads its prompt in best of that many
+    (:func:`gats_mm.inference.text_to_image.generate_images`); the unconditional rows stay one
+    drawing each, the drawing's chance level. Keys as ``gats-mm eval t2i`` writes them: one entry
+    per set, then the set-free ``placement`` figures and the settings."""
     if n < 1:
         raise ValueError("--n must be >= 1")
     results = {}
@@ -208,7 +214,9 @@ def evaluate_t2i(
         cases = prompts(n, seed, which)
         texts = [text for _, text in cases]
         bars = [f"{which}: {what}" if progress else None for what in ("drawing", "drawing, caption dropped")]
-        conditional = generate_images(model, vq, texts, iterations, guidance, seed, progress=bars[0])
+        conditional = generate_images(
+            model, vq, texts, iterations, guidance, seed, progress=bars[0], candidates=candidates, reader=reader
+        )
         unconditional = generate_images(model, vq, texts, iterations, 0.0, seed, unconditional=True, progress=bars[1])
         found = [detect(image) for image in conditional]
         figures = score([(scene, f) for (scene, _), f in zip(cases, found, strict=True)])
@@ -222,4 +230,5 @@ def evaluate_t2i(
         figures |= sensitivity(model, vq, min(n, 100), seed, which)
         figures |= {"n": n, "one_block_prompts": sum(len(s.blocks) == 1 for s, _ in cases)}
         results[which] = figures
-    return results | placement(model) | {"guidance": guidance, "steps": iterations, "seed": seed}
+    settings = {"guidance": guidance, "steps": iterations, "candidates": candidates, "seed": seed}
+    return results | placement(model) | settings

@@ -20,7 +20,12 @@ import torch
 
 from gats_mm.inference.captioning import CaptionResult
 from gats_mm.inference.pipelines import Captioner, resolve_device
-from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, check_generation, generate_images
+from gats_mm.inference.text_to_image import (
+    DEFAULT_CANDIDATES,
+    DEFAULT_GUIDANCE,
+    check_generation,
+    generate_images,
+)
 from gats_mm.models.bimodal import Bimodal, load_model
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.world.language import read
@@ -85,11 +90,14 @@ class Loop:
         guidance: float = DEFAULT_GUIDANCE,
         seed: int = 0,
         samples: int = 1,
+        candidates: int = DEFAULT_CANDIDATES,
     ) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield (iteration, images uint8 [samples, H, W, 3]) after each MaskGIT iteration, then
-        (iterations, the finished images) once more: the last item is the result. Masked codes
-        are drawn as code 0 decodes. The same arguments give the same images."""
-        check_generation(iterations, guidance)
+        """Yield (iteration, images uint8 [samples * candidates, H, W, 3], every candidate of
+        each sample in a row) after each MaskGIT iteration, then (iterations, the finished images
+        [samples, H, W, 3], the candidate the model reads its prompt in best for each) once more:
+        the last item is the result. Masked codes are drawn as code 0 decodes. The same
+        arguments give the same images."""
+        check_generation(iterations, guidance, candidates)
         if int(samples) != samples or not 1 <= samples <= MAX_SAMPLES:
             raise ValueError(f"samples must be a whole number in 1..{MAX_SAMPLES}")
         # Generation runs in a worker thread; its per-iteration callback feeds this generator.
@@ -104,7 +112,9 @@ class Loop:
                     iterations,
                     guidance,
                     seed,
+                    batch_size=samples * candidates,
                     on_iteration=lambda partial: events.put(("partial", partial)),
+                    candidates=candidates,
                 )
                 events.put(("done", images))
             except BaseException as error:  # handed to the consumer and raised there

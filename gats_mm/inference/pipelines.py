@@ -21,7 +21,7 @@ from PIL import Image
 
 from gats_mm.images import as_model_input, load_image
 from gats_mm.inference.captioning import MAX_CAPTION_TOKENS, CaptionResult, caption_images
-from gats_mm.inference.text_to_image import DEFAULT_GUIDANCE, check_generation, generate_images
+from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, DEFAULT_GUIDANCE, check_generation, generate_images
 from gats_mm.models.bimodal import Bimodal, load_model
 from gats_mm.models.vit import ViT
 from gats_mm.models.vq import VQTokenizer
@@ -79,14 +79,38 @@ class _Pipeline:
 
 class TextToImage(_Pipeline):
     """Prompts -> images with a text-to-image model (a ViT or a bimodal checkpoint; by default
-    the shipped ViT).
+    the shipped ViT), each the drawing a bimodal reader reads its prompt in best of a few
+    candidates (:func:`gats_mm.inference.text_to_image.choose`).
 
     Args:
         model: the :class:`ViT` (or :class:`Bimodal`) that draws.
-        vq: the VQ tokenizer whose codes it writes.
+        vq: the VQ tokenizer whose codes it writes (and the reader reads).
+        reader: the :class:`Bimodal` that chooses among candidates (default: ``model`` when it is
+            one; with a ViT and no reader, every prompt is drawn once).
     """
 
     default_checkpoint = DEFAULT_VIT
+
+    def __init__(self, model: ViT, vq: VQTokenizer, reader: Bimodal | None = None):
+        super().__init__(model, vq)
+        if reader is not None and not isinstance(reader, Bimodal):
+            raise ValueError(f"the reader choosing among candidates must be a bimodal model; got a {reader.kind} one")
+        self.reader = reader.eval() if reader is not None else model if isinstance(model, Bimodal) else None
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        checkpoint: str | Path | None = None,
+        vq: str | Path | None = None,
+        device: str | torch.device | None = None,
+        reader: str | Path | None = None,
+    ) -> TextToImage:
+        """As :meth:`_Pipeline.from_pretrained`; ``reader``: the folder of the bimodal model that
+        chooses among candidates (default: the model itself when it is bimodal)."""
+        pipe = super().from_pretrained(checkpoint, vq, device)
+        if reader is not None:
+            pipe = cls(pipe.model, pipe.vq, load_model(reader).to(pipe.device))
+        return pipe
 
     def __call__(
         self,
@@ -94,14 +118,21 @@ class TextToImage(_Pipeline):
         iterations: int = 8,
         guidance_scale: float = DEFAULT_GUIDANCE,
         seed: int = 0,
+        candidates: int | None = None,
     ) -> Image.Image | list[Image.Image]:
         """One 64 x 64 RGB image per prompt: an image for a string, a list for a list. The same
-        prompts, settings and seed give the same images on the same device."""
-        check_generation(iterations, guidance_scale)
+        prompts, settings and seed give the same images on the same device. ``candidates``:
+        drawings per prompt the reader chooses among (default ``DEFAULT_CANDIDATES`` with a
+        reader, else 1)."""
+        if candidates is None:
+            candidates = 1 if self.reader is None else DEFAULT_CANDIDATES
+        check_generation(iterations, guidance_scale, candidates)
         prompts = [prompt] if isinstance(prompt, str) else list(prompt)
         if not prompts:
             raise ValueError("no prompt given")
-        images = generate_images(self.model, self.vq, prompts, iterations, guidance_scale, seed)
+        images = generate_images(
+            self.model, self.vq, prompts, iterations, guidance_scale, seed, candidates=candidates, reader=self.reader
+        )
         pictures = [Image.fromarray(image) for image in images]
         return pictures[0] if isinstance(prompt, str) else pictures
 

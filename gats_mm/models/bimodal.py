@@ -24,7 +24,7 @@ from torch import Tensor
 from gats_mm.core.checkpoint import CheckpointError, read_config
 from gats_mm.core.decoding import Decoder
 from gats_mm.core.transformer import Transformer
-from gats_mm.models.language_model import tied_logits
+from gats_mm.models.language_model import tied_logits, token_pairs
 from gats_mm.models.text import BOS_ID, EOS_ID
 from gats_mm.models.vit import IMAGE, TEXT, ViT, vit_gats
 
@@ -72,6 +72,15 @@ class Bimodal(ViT):
         """Pass (b), image then caption: image [B, N] codes (unmasked), text and text_mask [B, L]
         ([BOS] caption [EOS]). Returns next-token logits [B, L, vocab] at every caption position."""
         return tied_logits(self.lm, self._caption_hidden(image, text, text_mask))
+
+    @torch.inference_mode()
+    def caption_log_likelihood(self, image: Tensor, text: Tensor, text_mask: Tensor) -> Tensor:
+        """log p(caption | image) under pass (b): image [B, N] codes, text and text_mask [B, L]
+        ([BOS] caption [EOS]). Returns [B], the log-probabilities of every real token after
+        [BOS] summed, [EOS] included (a caption that should go on past it is unlikely)."""
+        log_probs = self.caption_logits(image, text, text_mask).float().log_softmax(-1)
+        token = log_probs[:, :-1].gather(-1, text[:, 1:, None])[..., 0]
+        return (token * token_pairs(text_mask)).sum(1)
 
     @torch.inference_mode()
     def caption(
