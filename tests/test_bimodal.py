@@ -258,4 +258,5 @@ def test_caption_and_cycle_evaluations_report_their_keys(vq):
         assert 0.0 <= figures["teacher_forced_shape"] <= 1.0
     cycle = evaluate_cycle(model, vq, n=2, iterations=2)
     for which in ("test", "compositional"):
-        assert 0.0 <= cycle[which]["cycle_exact"] <= 1.0 and cycle[which]["n"] == 2
+        assert 0.0 <= cycle[which]["drawn_and_cycle_exact"] <= cycle[which]["cycle_exact"] <= 1.0
+        assert cycle[which]["n"] == 2 and "one_block_drawn_and_cycle_exact" in cycle[which]

@@ -16,6 +16,12 @@ With ``--data`` (a folder from ``gats-mm data import``) the images are the folde
 part and a caption is exact when it equals the imported caption after the tokenizer's
 normalisation (case and spacing); decoding starts from ``[BOS]`` alone, as the captions were
 trained, and the LM alone decodes from ``[BOS]`` too.
+
+The loop's caption is read by the model that drew the image, so it can agree with itself where
+the drawing is wrong (the more so when the model chose the drawing it reads its prompt in best).
+``eval cycle`` therefore also reports ``*_drawn_and_cycle_exact``: the caption gives the prompt
+back and the scene detector, which no model reads, finds exactly the prompt's scene in the
+drawing.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from gats_mm.models.bimodal import Bimodal
 from gats_mm.models.text import normalise
 from gats_mm.models.vq import VQTokenizer
 from gats_mm.world.description import Block, Scene
+from gats_mm.world.detector import detect
 from gats_mm.world.language import SHAPE_WORDS, article, caption, read
 from gats_mm.world.scene import render
 from gats_mm.world.splits import EVALUATION_SETS, evaluation_scenes
@@ -202,15 +209,15 @@ def evaluate_cycle(
         )
         stated = [read(c.text) for c in caption_images(model, vq, images, progress=captioning)]
         scenes = [scene for scene, _ in cases]
+        # A caption counts as drawn right too only where the detector reads the prompt's scene.
+        both = [s if detect(image).summary() == s else None for s, image in zip(stated, images, strict=True)]
         by_size = {k: [i for i, scene in enumerate(scenes) if len(scene.blocks) == k] for k in (1, 2)}
-        results[which] = {
-            "cycle_exact": exact_rate(scenes, stated),
-            **{
-                f"{name}_block_cycle_exact": exact_rate([scenes[i] for i in chosen], [stated[i] for i in chosen])
-                for name, chosen in (("one", by_size[1]), ("two", by_size[2]))
-            },
-            "n": n,
-        }
+        results[which] = {"cycle_exact": exact_rate(scenes, stated), "drawn_and_cycle_exact": exact_rate(scenes, both)}
+        for name, chosen in (("one", by_size[1]), ("two", by_size[2])):
+            truth = [scenes[i] for i in chosen]
+            results[which][f"{name}_block_cycle_exact"] = exact_rate(truth, [stated[i] for i in chosen])
+            results[which][f"{name}_block_drawn_and_cycle_exact"] = exact_rate(truth, [both[i] for i in chosen])
+        results[which]["n"] = n
     return results | {"guidance": guidance, "steps": iterations, "candidates": candidates, "seed": seed}
 
 
