@@ -83,9 +83,13 @@ def caption_arguments(parser: argparse.ArgumentParser) -> None:
     device_argument(parser)
 
 
-def generation_arguments(parser: argparse.ArgumentParser, default: Path = DEFAULT_VIT) -> None:
+def generation_arguments(
+    parser: argparse.ArgumentParser, default: Path = DEFAULT_VIT, evaluation: bool = False
+) -> None:
     """``--checkpoint`` (a ViT or bimodal model), ``--vq``, MaskGIT's ``--iterations`` and
-    ``--guidance``, and ``--device``."""
+    ``--guidance``, ``--candidates`` and ``--reader``, and ``--device``. An ``evaluation`` draws
+    once unless ``--candidates`` says otherwise, so that its figures never change with the
+    default a user gets."""
     parser.add_argument("--checkpoint", type=Path, default=default, help=f"model folder (default {default})")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     parser.add_argument(
@@ -102,13 +106,13 @@ def generation_arguments(parser: argparse.ArgumentParser, default: Path = DEFAUL
         default=DEFAULT_GUIDANCE,
         help=f"classifier-free guidance λ, 0 to {MAX_GUIDANCE:g} (default {DEFAULT_GUIDANCE})",
     )
+    choosing = "1" if evaluation else f"{DEFAULT_CANDIDATES} when a bimodal model draws or --reader is given, else 1"
     parser.add_argument(
         "--candidates",
         type=ranged(int, 1, MAX_CANDIDATES),
-        default=None,
+        default=1 if evaluation else None,
         help=f"draw each image this many times and keep the drawing in which the bimodal model reads its "
-        f"prompt best, at most {MAX_CANDIDATES} (default {DEFAULT_CANDIDATES} when a bimodal model draws or "
-        "--reader is given, else 1)",
+        f"prompt best, at most {MAX_CANDIDATES} (default {choosing})",
     )
     parser.add_argument(
         "--reader", type=Path, default=None, help="the bimodal model that chooses among candidates (default: the model)"

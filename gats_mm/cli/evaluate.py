@@ -42,7 +42,7 @@ def add(commands) -> None:
         help="text to image: held-out prompts, images read back by the scene detector",
         **with_example("gats-mm eval t2i --n 500 --seed 0 --json t2i.json"),
     )
-    generation_arguments(t2i)
+    generation_arguments(t2i, evaluation=True)
     t2i.set_defaults(handler=_t2i)
     caption = evaluate.add_parser(
         "caption",
@@ -59,7 +59,7 @@ def add(commands) -> None:
         help="text -> image -> caption: does the caption give back the prompt?",
         **with_example("gats-mm eval cycle --n 200 --seed 0 --json cycle.json"),
     )
-    generation_arguments(cycle, DEFAULT_BIMODAL)
+    generation_arguments(cycle, DEFAULT_BIMODAL, evaluation=True)
     cycle.set_defaults(handler=_cycle)
     agent.add_eval_parser(evaluate)
     for sub in (vq, detector, lm, t2i, caption, cycle):

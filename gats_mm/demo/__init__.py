@@ -1,9 +1,11 @@
 """The gats-mm web demo: text -> image -> caption with one bimodal model (Gradio Blocks).
 
 Tab "Text -> image -> caption": a prompt becomes images, streamed as each MaskGIT iteration
-decodes them; the same model then captions them, and each caption is compared with the prompt
-(both parsed by the world's grammar). "Use the caption as the prompt" closes the loop. Tab
-"Caption an image": upload a PNG or JPEG and read the model's caption.
+decodes them (each sample drawn a few times; the model keeps the candidate it reads its prompt in
+best, :func:`gats_mm.inference.text_to_image.choose`); the same model then captions them, and
+each caption is compared with the prompt (both parsed by the world's grammar). "Use the caption
+as the prompt" closes the loop. Tab "Caption an image": upload a PNG or JPEG and read the model's
+caption.
 
 Every model call goes through :class:`gats_mm.inference.loop.Loop`; this file is the page and its
 handlers only. Run it with ``gats-mm demo`` (or, from a checkout, ``python app/demo.py``: the same
