@@ -8,6 +8,7 @@ from test_vit import tiny_vit
 from gats_mm.inference.captioning import caption_images
 from gats_mm.inference.pipelines import Captioner, TextToImage, resolve_device
 from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, generate_images
+from gats_mm.models.bimodal import Bimodal
 from gats_mm.models.vq import VQTokenizer
 
 PROMPTS = ["An image of a red cube in the center.", "An image of a blue moon at the top left."]
@@ -72,6 +73,10 @@ def test_a_vit_draws_once_unless_a_bimodal_reader_chooses(tmp_path):
     assert np.array_equal(np.asarray(read(PROMPTS[0], iterations=2)), expected)
     with pytest.raises(ValueError, match="must be a bimodal model"):
         TextToImage(vit, vq, vit)
+    vit.save_pretrained(tmp_path / "vit")
+    reader.save_pretrained(tmp_path / "reader")
+    loaded = TextToImage.from_pretrained(tmp_path / "vit", device="cpu", reader=tmp_path / "reader")
+    assert isinstance(loaded.reader, Bimodal) and TextToImage.from_pretrained(tmp_path / "vit").reader is None
 
 
 def test_the_captioner_refuses_a_model_that_cannot_caption():

@@ -65,12 +65,16 @@ class _Pipeline:
         checkpoint: str | Path | None = None,
         vq: str | Path | None = None,
         device: str | torch.device | None = None,
+        **models: str | Path | None,
     ):
         """The model in ``checkpoint`` (default: the shipped one) and the VQ tokenizer in ``vq``
-        (default: the shipped one), on ``device`` (default: :func:`default_device`)."""
+        (default: the shipped one), on ``device`` (default: :func:`default_device`). ``models``:
+        the folders of the pipeline's other models by their argument's name (``reader=`` for
+        :class:`TextToImage`); None leaves the argument at its default."""
         device = resolve_device(device)
         model = load_model(cls.default_checkpoint if checkpoint is None else checkpoint)
-        return cls(model.to(device), VQTokenizer.from_pretrained(DEFAULT_VQ if vq is None else vq).to(device))
+        others = {name: load_model(folder).to(device) for name, folder in models.items() if folder is not None}
+        return cls(model.to(device), VQTokenizer.from_pretrained(DEFAULT_VQ if vq is None else vq).to(device), **others)
 
     @property
     def device(self) -> torch.device:
@@ -86,7 +90,8 @@ class TextToImage(_Pipeline):
         model: the :class:`ViT` (or :class:`Bimodal`) that draws.
         vq: the VQ tokenizer whose codes it writes (and the reader reads).
         reader: the :class:`Bimodal` that chooses among candidates (default: ``model`` when it is
-            one; with a ViT and no reader, every prompt is drawn once).
+            one; with a ViT and no reader, every prompt is drawn once); ``from_pretrained(reader=
+            folder)`` loads it.
     """
 
     default_checkpoint = DEFAULT_VIT
@@ -96,21 +101,6 @@ class TextToImage(_Pipeline):
         if reader is not None and not isinstance(reader, Bimodal):
             raise ValueError(f"the reader choosing among candidates must be a bimodal model; got a {reader.kind} one")
         self.reader = reader.eval() if reader is not None else model if isinstance(model, Bimodal) else None
-
-    @classmethod
-    def from_pretrained(
-        cls,
-        checkpoint: str | Path | None = None,
-        vq: str | Path | None = None,
-        device: str | torch.device | None = None,
-        reader: str | Path | None = None,
-    ) -> TextToImage:
-        """As :meth:`_Pipeline.from_pretrained`; ``reader``: the folder of the bimodal model that
-        chooses among candidates (default: the model itself when it is bimodal)."""
-        pipe = super().from_pretrained(checkpoint, vq, device)
-        if reader is not None:
-            pipe = cls(pipe.model, pipe.vq, load_model(reader).to(pipe.device))
-        return pipe
 
     def __call__(
         self,
