@@ -45,7 +45,7 @@ def main() -> int:
 
     client = Client(args.url, verbose=False)
     start = time.perf_counter()
-    picture, caption, verdict = client.predict(PROMPT, 8, 1.0, 0, 1, 4, api_name="/generate")
+    picture, caption, verdict = client.predict(PROMPT, 8, 1.0, 0, 1, 4, 0.3, api_name="/generate")
     took = time.perf_counter() - start
     with Image.open(picture) as image:
         size = image.size

@@ -32,7 +32,7 @@ import torch
 from timing import processor, time_ms
 
 from gats_mm.inference.loop import MAX_SAMPLES, Loop
-from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, DEFAULT_GUIDANCE
+from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, DEFAULT_GUIDANCE, DEFAULT_TEMPERATURE
 from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_VQ
 
 PROMPT = "An image of a red star in the top left corner."
@@ -80,7 +80,14 @@ def main() -> None:
                 "caption": lambda im=images: loop.caption(im),
                 "loop in process": lambda s=samples: loop.caption(draw(s)),
                 "demo request": lambda s=samples: client.predict(
-                    PROMPT, args.iterations, DEFAULT_GUIDANCE, 0, s, args.candidates, api_name="/generate"
+                    PROMPT,
+                    args.iterations,
+                    DEFAULT_GUIDANCE,
+                    0,
+                    s,
+                    args.candidates,
+                    DEFAULT_TEMPERATURE,
+                    api_name="/generate",
                 ),
             }
             times = {name: [] for name in parts}

@@ -1,7 +1,7 @@
 """How much does choosing among candidate drawings help, and how many to draw? (docs/shapes.md)
 
     python experiments/candidates.py [--checkpoint checkpoints/tiny/bimodal] [--reader DIR] \
-        [--n 150] [--seed 1] [--candidates 8] [--guidance 1] [--json out.json]
+        [--n 150] [--seed 1] [--candidates 8] [--guidance 1] [--temperature 1] [--json out.json]
 
 Draws every prompt of both evaluation sets (``--n`` each, one and two blocks, at ``--seed``, the
 selection seed) ``--candidates`` times with the model at ``--checkpoint``, scores each drawing
@@ -39,6 +39,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--candidates", type=int, default=8)
     parser.add_argument("--guidance", type=float, default=1.0)
+    parser.add_argument("--temperature", type=float, default=1.0, help="the codes' sampling temperature")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     model, vq = load_model(args.checkpoint).eval(), VQTokenizer.from_pretrained(DEFAULT_VQ).eval()
@@ -48,7 +49,14 @@ def main() -> None:
         cases = prompts(args.n, args.seed, which)
         texts = [text for _, text in cases]
         start = time.perf_counter()
-        drawn = generate_images(model, vq, [t for t in texts for _ in range(k)], guidance=args.guidance, seed=args.seed)
+        drawn = generate_images(
+            model,
+            vq,
+            [t for t in texts for _ in range(k)],
+            guidance=args.guidance,
+            seed=args.seed,
+            temperature=args.temperature,
+        )
         drawn = drawn.reshape(len(texts), k, *drawn.shape[1:])
         seconds = time.perf_counter() - start
         scores = choose(reader, vq, texts, drawn)[1].numpy()

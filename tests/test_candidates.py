@@ -9,7 +9,14 @@ from test_vit import tiny_vit
 
 from gats_mm.cli import main
 from gats_mm.inference.loop import Loop
-from gats_mm.inference.text_to_image import MAX_CANDIDATES, check_generation, choose, generate_images
+from gats_mm.inference.text_to_image import (
+    DEFAULT_TEMPERATURE,
+    MAX_CANDIDATES,
+    MAX_TEMPERATURE,
+    check_generation,
+    choose,
+    generate_images,
+)
 from gats_mm.models.bimodal import load_model
 from gats_mm.models.language_model import next_token_loss
 from gats_mm.models.vq import VQTokenizer
@@ -70,13 +77,17 @@ def test_a_model_that_cannot_read_needs_a_reader(vq):
     for bad in (0, MAX_CANDIDATES + 1, 2.5):
         with pytest.raises(ValueError, match="candidates"):
             check_generation(8, 1.0, bad)
+    for bad in (-0.1, MAX_TEMPERATURE + 1):
+        with pytest.raises(ValueError, match="temperature"):
+            check_generation(8, 1.0, 1, bad)
 
 
 def test_the_loop_streams_every_candidate_then_the_chosen_ones(vq):
     loop = Loop(tiny_bimodal(), vq)
     frames = list(loop.generate(PROMPTS[0], iterations=3, seed=2, samples=2, candidates=3))
     assert [len(images) for _, images in frames] == [6, 6, 6, 2]
-    assert np.array_equal(frames[-1][1], generate_images(loop.model, vq, [PROMPTS[0]] * 2, 3, seed=2, candidates=3))
+    chosen = generate_images(loop.model, vq, [PROMPTS[0]] * 2, 3, seed=2, candidates=3, temperature=DEFAULT_TEMPERATURE)
+    assert np.array_equal(frames[-1][1], chosen)
 
 
 def test_cli_generates_with_candidates_and_refuses_a_vit_alone(tmp_path, capsys):

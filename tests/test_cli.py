@@ -170,6 +170,10 @@ def test_the_parsers_choice_lists_are_the_code_s():
     assert (cli.MAX_ITERATIONS, cli.MAX_GUIDANCE) == (text_to_image.MAX_ITERATIONS, text_to_image.MAX_GUIDANCE)
     shipped = (text_to_image.MAX_CANDIDATES, text_to_image.DEFAULT_CANDIDATES)
     assert shipped == (cli.MAX_CANDIDATES, cli.DEFAULT_CANDIDATES)
+    assert (cli.MAX_TEMPERATURE, cli.DEFAULT_TEMPERATURE) == (
+        text_to_image.MAX_TEMPERATURE,
+        text_to_image.DEFAULT_TEMPERATURE,
+    )
     assert cli.MAX_CAPTION_TOKENS == captioning.MAX_CAPTION_TOKENS
 
 

@@ -21,7 +21,7 @@ from PIL import Image
 import gats_mm.demo
 from gats_mm.evaluate.caption import read
 from gats_mm.inference.loop import Loop, compare
-from gats_mm.inference.text_to_image import generate_images, tile
+from gats_mm.inference.text_to_image import DEFAULT_TEMPERATURE, generate_images, tile
 from gats_mm.paths import DEFAULT_BIMODAL, DEFAULT_VQ
 
 PROMPT = "An image of a red star in the top left corner."
@@ -55,7 +55,9 @@ def test_generation_streams_each_iteration_then_captions(app, loop):
     for picture, caption, verdict in frames[:-1]:  # both candidates of both samples while decoding
         assert picture.shape == (2 * 256 + 2, 2 * 256 + 2, 3) and caption == "" and "2 candidates" in verdict
     picture, caption, verdict = frames[-1]
-    chosen = generate_images(loop.model, loop.vq, [PROMPT] * 2, 3, 3.0, 7, candidates=2)
+    chosen = generate_images(
+        loop.model, loop.vq, [PROMPT] * 2, 3, 3.0, 7, candidates=2, temperature=DEFAULT_TEMPERATURE
+    )
     assert np.array_equal(picture, tile(chosen, app.SCALE))
     assert caption.startswith("An image of") and verdict.startswith("1. ")
     again = list(handlers.generate(PROMPT, 3, 3.0, 7, 2, 2, progress=no_progress))[-1]

@@ -90,3 +90,20 @@ def test_decode_is_seeded():
     assert torch.equal(first, second) and (first < MASK).all()
     with pytest.raises(ValueError, match="iterations"):
         decode(predict, 2, 10, MASK, iterations=0)
+
+
+def test_a_colder_sampling_temperature_sharpens_the_codes_and_zero_takes_the_likeliest():
+    likeliest = torch.arange(10) % MASK
+    logits = torch.zeros(10, MASK)
+    logits[torch.arange(10), likeliest] = 1.0  # e / (e + 15): the likeliest code a sixth of the time
+
+    def predict(tokens):
+        return logits.expand(*tokens.shape, MASK)
+
+    def hits(temperature):
+        codes = decode(predict, 200, 10, MASK, generator=torch.Generator().manual_seed(0), temperature=temperature)
+        return (codes == likeliest).float().mean()
+
+    assert hits(1.0) < 0.3 < 0.9 < hits(0.1) and hits(0.0) == 1.0
+    with pytest.raises(ValueError, match="temperature"):
+        decode(predict, 2, 10, MASK, temperature=-1.0)

@@ -7,7 +7,7 @@ from test_vit import tiny_vit
 
 from gats_mm.inference.captioning import caption_images
 from gats_mm.inference.pipelines import Captioner, TextToImage, resolve_device
-from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, generate_images
+from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, DEFAULT_TEMPERATURE, generate_images
 from gats_mm.models.bimodal import Bimodal
 from gats_mm.models.vq import VQTokenizer
 
@@ -27,10 +27,15 @@ def test_text_to_image_returns_pil_images_equal_to_the_functions(pipes):
     many = draw(PROMPTS, iterations=3, seed=5)
     assert isinstance(one, Image.Image) and one.size == (64, 64) and one.mode == "RGB"
     assert isinstance(many, list) and len(many) == 2
-    expected = generate_images(draw.model, draw.vq, PROMPTS, 3, seed=5, candidates=DEFAULT_CANDIDATES)
+    expected = generate_images(
+        draw.model, draw.vq, PROMPTS, 3, seed=5, candidates=DEFAULT_CANDIDATES, temperature=DEFAULT_TEMPERATURE
+    )
     assert all(np.array_equal(np.asarray(image), e) for image, e in zip(many, expected, strict=True))
     once = draw(PROMPTS, iterations=3, seed=5, candidates=1)
-    assert np.array_equal(np.asarray(once[0]), generate_images(draw.model, draw.vq, PROMPTS, 3, seed=5)[0])
+    assert np.array_equal(
+        np.asarray(once[0]),
+        generate_images(draw.model, draw.vq, PROMPTS, 3, seed=5, temperature=DEFAULT_TEMPERATURE)[0],
+    )
     with pytest.raises(ValueError, match="candidates"):
         draw(PROMPTS[0], candidates=0)
     with pytest.raises(ValueError, match="iterations"):
@@ -67,9 +72,14 @@ def test_a_vit_draws_once_unless_a_bimodal_reader_chooses(tmp_path):
     vq = VQTokenizer.from_pretrained()
     alone = TextToImage(vit, vq)
     assert alone.reader is None
-    assert np.array_equal(np.asarray(alone(PROMPTS[0], iterations=2)), generate_images(vit, vq, PROMPTS[:1], 2)[0])
+    assert np.array_equal(
+        np.asarray(alone(PROMPTS[0], iterations=2)),
+        generate_images(vit, vq, PROMPTS[:1], 2, temperature=DEFAULT_TEMPERATURE)[0],
+    )
     read = TextToImage(vit, vq, reader)
-    expected = generate_images(vit, vq, PROMPTS[:1], 2, candidates=DEFAULT_CANDIDATES, reader=reader)[0]
+    expected = generate_images(
+        vit, vq, PROMPTS[:1], 2, candidates=DEFAULT_CANDIDATES, reader=reader, temperature=DEFAULT_TEMPERATURE
+    )[0]
     assert np.array_equal(np.asarray(read(PROMPTS[0], iterations=2)), expected)
     with pytest.raises(ValueError, match="must be a bimodal model"):
         TextToImage(vit, vq, vit)

@@ -158,6 +158,25 @@ def test_a_few_vit_steps_lower_the_maskgit_loss(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(vit.vision.parameters(), loaded.vision.parameters(), strict=True))
 
 
+def test_the_block_weight_reaches_the_vits_loss_and_validation_stays_unweighted(tmp_path):
+    build(tmp_path / "train", 16, seed=0, workers=1, progress=False)
+    build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)
+    rows = {}
+    for weight in (1.0, 5.0):  # lr 0: the same model and batches, so only the weighting differs
+        log = tmp_path / f"log{weight}.jsonl"
+        train_vit(
+            tmp_path / "train", tmp_path / "val", tmp_path / f"out{weight}", DEFAULT_LM, steps=2, batch_size=4,
+            lr=0.0, vision={"width": 32, "depth": 2, "heads": 2}, gats={"width": 16, "heads": 2}, val_images=8,
+            log_every=2, log=log, progress=False, block_weight=weight,
+        )  # fmt: skip
+        rows[weight] = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["loss"] for r in rows[1.0]] != [r["loss"] for r in rows[5.0]]
+    assert rows[1.0][-1]["val_loss"] == rows[5.0][-1]["val_loss"]
+    with pytest.raises(ValueError, match="block codes' weight"):
+        train_vit(tmp_path / "train", tmp_path / "val", tmp_path / "bad", DEFAULT_LM, steps=1, block_weight=0.5,
+                  val_images=8, log=tmp_path / "bad.jsonl", progress=False)  # fmt: skip
+
+
 def test_a_schedule_runs_its_stages_in_one_call_and_resumes_after_the_finished_ones(tmp_path, capsys):
     build(tmp_path / "train", 16, seed=0, workers=1, progress=False)
     build(tmp_path / "val", 8, seed=0, split="val", workers=1, progress=False)

@@ -21,6 +21,8 @@ MAX_ITERATIONS = 32  # gats_mm.inference.text_to_image.MAX_ITERATIONS
 MAX_GUIDANCE = 20.0  # gats_mm.inference.text_to_image.MAX_GUIDANCE
 MAX_CANDIDATES = 16  # gats_mm.inference.text_to_image.MAX_CANDIDATES
 DEFAULT_CANDIDATES = 4  # gats_mm.inference.text_to_image.DEFAULT_CANDIDATES
+MAX_TEMPERATURE = 10.0  # gats_mm.inference.text_to_image.MAX_TEMPERATURE
+DEFAULT_TEMPERATURE = 0.3  # gats_mm.inference.text_to_image.DEFAULT_TEMPERATURE
 MAX_CAPTION_TOKENS = 1024  # gats_mm.inference.captioning.MAX_CAPTION_TOKENS
 EXIT_FAILED, EXIT_REFUSED, EXIT_INTERRUPTED = 1, 2, 130
 RUNS = Path("runs")  # training's default outputs, never the shipped checkpoints
@@ -86,10 +88,10 @@ def caption_arguments(parser: argparse.ArgumentParser) -> None:
 def generation_arguments(
     parser: argparse.ArgumentParser, default: Path = DEFAULT_VIT, evaluation: bool = False
 ) -> None:
-    """``--checkpoint`` (a ViT or bimodal model), ``--vq``, MaskGIT's ``--iterations`` and
-    ``--guidance``, ``--candidates`` and ``--reader``, and ``--device``. An ``evaluation`` draws
-    once unless ``--candidates`` says otherwise, so that its figures never change with the
-    default a user gets."""
+    """``--checkpoint`` (a ViT or bimodal model), ``--vq``, MaskGIT's ``--iterations``,
+    ``--guidance`` and ``--temperature``, ``--candidates`` and ``--reader``, and ``--device``. An
+    ``evaluation`` draws once, at temperature 1, unless ``--candidates`` and ``--temperature`` say
+    otherwise, so that its figures never change with the defaults a user gets."""
     parser.add_argument("--checkpoint", type=Path, default=default, help=f"model folder (default {default})")
     parser.add_argument("--vq", type=Path, default=DEFAULT_VQ, help=f"VQ tokenizer folder (default {DEFAULT_VQ})")
     parser.add_argument(
@@ -105,6 +107,14 @@ def generation_arguments(
         type=ranged(float, 0.0, MAX_GUIDANCE),
         default=DEFAULT_GUIDANCE,
         help=f"classifier-free guidance λ, 0 to {MAX_GUIDANCE:g} (default {DEFAULT_GUIDANCE})",
+    )
+    temperature = 1.0 if evaluation else DEFAULT_TEMPERATURE
+    parser.add_argument(
+        "--temperature",
+        type=ranged(float, 0.0, MAX_TEMPERATURE),
+        default=temperature,
+        help=f"sampling temperature of the image codes, 0 (the likeliest) to {MAX_TEMPERATURE:g} "
+        f"(default {temperature:g})",
     )
     choosing = "1" if evaluation else f"{DEFAULT_CANDIDATES} when a bimodal model draws or --reader is given, else 1"
     parser.add_argument(

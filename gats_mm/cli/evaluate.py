@@ -99,7 +99,7 @@ def _t2i(args: argparse.Namespace) -> dict:
 
     model, vq = load(args)
     return evaluate_t2i(model, vq, args.n, args.seed, args.guidance, args.iterations, progress=True,
-                        candidates=args.candidates, reader=args.reader)  # fmt: skip
+                        candidates=args.candidates, reader=args.reader, temperature=args.temperature)  # fmt: skip
 
 
 def _caption(args: argparse.Namespace) -> dict:
@@ -116,4 +116,4 @@ def _cycle(args: argparse.Namespace) -> dict:
 
     model, vq = load(args, captions=True)
     return evaluate_cycle(model, vq, args.n, args.seed, args.guidance, args.iterations, progress=True,
-                          candidates=args.candidates, reader=args.reader)  # fmt: skip
+                          candidates=args.candidates, reader=args.reader, temperature=args.temperature)  # fmt: skip

@@ -44,7 +44,8 @@ def _generate(args: argparse.Namespace) -> None:
              "center.'); the image may show nothing it says")  # fmt: skip
     progress = "drawing" if args.grid > 1 else None
     images = generate_images(model, vq, [args.prompt] * args.grid, args.iterations, args.guidance, args.seed,
-                             progress=progress, candidates=args.candidates, reader=args.reader)  # fmt: skip
+                             progress=progress, candidates=args.candidates, reader=args.reader,
+                             temperature=args.temperature)  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
     partial = args.out.with_name(f".{args.out.stem}.partial{args.out.suffix}")  # never a half-written image
     Image.fromarray(tile(images, args.scale)).save(partial)

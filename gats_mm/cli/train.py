@@ -126,12 +126,6 @@ def add(commands) -> None:
         "--caption-weight", type=ranged(float, 0.0), default=1.0, help="weight of the image->text loss (default 1)"
     )
     bimodal.add_argument(
-        "--block-weight",
-        type=ranged(float, 1.0, 100.0),
-        default=1.0,
-        help="weight of the text->image loss at the codes of blocks, against 1 at the table's (default 1)",
-    )
-    bimodal.add_argument(
         "--gats-heads", type=POSITIVE, default=None, help="GATS attention heads (default: the preset's)"
     )
     bimodal.add_argument(
@@ -176,6 +170,12 @@ def _text_image_arguments(parser: argparse.ArgumentParser, stage: str, steps: in
         choices=SCHEDULE_CHOICES,
         default="cosine",
         help="learning rate after warm-up (default cosine decay)",
+    )
+    parser.add_argument(
+        "--block-weight",
+        type=ranged(float, 1.0, 100.0),
+        default=1.0,
+        help="weight of the text->image loss at the codes of blocks, against 1 at the table's (default 1)",
     )
     parser.add_argument("--gats-width", type=POSITIVE, default=None, help="GATS width (default: the preset's)")
     parser.add_argument("--gats-depth", type=POSITIVE, default=None, help="GATS layers (default: the preset's)")
@@ -246,7 +246,7 @@ def _vit(args: argparse.Namespace) -> None:
         train_vit_schedule(
             args.data, args.val_data, args.out, args.lm, args.vq, log=args.log, resume=args.resume,
             vision=vision, gats=gats, seed=args.seed, batch_size=args.batch_size,
-            caption_drop=args.caption_drop, language=args.language,
+            caption_drop=args.caption_drop, language=args.language, block_weight=args.block_weight,
         )  # fmt: skip
         print(f"ViT saved in {args.out}; each stage's log beside {args.log}")
         return
@@ -254,7 +254,7 @@ def _vit(args: argparse.Namespace) -> None:
         args.data, args.val_data, args.out, args.lm, args.vq, args.steps, args.seed, args.batch_size, args.lr,
         caption_drop=args.caption_drop, vision=vision, gats=gats, log=args.log, resume=args.resume,
         schedule=args.schedule, language=args.language, init=args.init, steer_text=args.steer_text,
-        **({} if args.warmup is None else {"warmup": args.warmup}),
+        block_weight=args.block_weight, **({} if args.warmup is None else {"warmup": args.warmup}),
     )  # fmt: skip
     print(f"ViT saved in {args.out}; log in {args.log}")
 

@@ -73,16 +73,21 @@ def decode(
     generator: torch.Generator | None = None,
     device: torch.device | str | None = None,
     on_iteration: Callable[[Tensor], None] | None = None,
+    temperature: float = 1.0,
 ) -> Tensor:
     """Parallel decoding: start fully masked; each iteration samples every masked token from
     ``predict(tokens)`` ([B, N] -> logits [B, N, V]), keeps the most confident samples and
     re-masks the rest so that cos(pi / 2 (t + 1) / T) of the tokens stay masked. Confidence is
     the sampled token's log-probability plus Gumbel noise scaled by ``choice_temperature``
     * (1 - (t + 1) / T), annealed to zero. ``on_iteration``, if given, sees the codes after each
-    iteration (``mask_id`` where still masked). Returns codes long [B, N], none masked.
+    iteration (``mask_id`` where still masked). ``temperature`` divides the logits before
+    sampling (and confidence is read from the tempered distribution); 0 takes the likeliest token.
+    Returns codes long [B, N], none masked.
     """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if temperature < 0:
+        raise ValueError(f"temperature must be >= 0, got {temperature}")
     tokens = torch.full((batch_size, length), mask_id, dtype=torch.long, device=device)
     for t in range(iterations):
         masked = tokens == mask_id
@@ -91,8 +96,13 @@ def decode(
             raise ValueError(f"predict returned logits {tuple(logits.shape)}, expected [{batch_size}, {length}, V]")
         if logits.shape[-1] > mask_id:  # a vocabulary that holds [MASK] must never sample it
             logits[..., mask_id] = float("-inf")
-        log_probs = logits.log_softmax(-1)
-        sampled = torch.multinomial(log_probs.exp().flatten(0, 1), 1, generator=generator).view(batch_size, length)
+        if temperature == 0:
+            log_probs = logits.log_softmax(-1)
+            sampled = log_probs.argmax(-1)
+        else:
+            log_probs = (logits / temperature).log_softmax(-1)
+            sampled = torch.multinomial(log_probs.exp().flatten(0, 1), 1, generator=generator)
+            sampled = sampled.view(batch_size, length)
         sampled = torch.where(masked, sampled, tokens)
         confidence = log_probs.gather(-1, sampled[..., None])[..., 0]
         still = math.floor(length * float(cosine_schedule((t + 1) / iterations)))

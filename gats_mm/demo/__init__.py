@@ -26,6 +26,7 @@ from gats_mm.inference.loop import MAX_SAMPLES, Loop, compare
 from gats_mm.inference.text_to_image import (
     DEFAULT_CANDIDATES,
     DEFAULT_GUIDANCE,
+    DEFAULT_TEMPERATURE,
     MAX_CANDIDATES,
     MAX_ITERATIONS,
     MAX_PROMPT_CHARACTERS,
@@ -70,6 +71,7 @@ class Handlers:
         seed: float,
         samples: float,
         candidates: float = DEFAULT_CANDIDATES,
+        temperature: float = DEFAULT_TEMPERATURE,
         progress: gr.Progress = gr.Progress(),  # noqa: B008 (Gradio's way to ask for a progress bar)
     ):
         """Yield (picture, caption, verdict) after every MaskGIT iteration (every candidate
@@ -78,7 +80,9 @@ class Handlers:
         iterations, samples, candidates = int(iterations), int(samples), int(candidates)
         of = f" ({candidates} candidates per sample)" if candidates > 1 else ""
         try:
-            stream = self.loop.generate(prompt, iterations, float(guidance), int(seed), samples, candidates)
+            stream = self.loop.generate(
+                prompt, iterations, float(guidance), int(seed), samples, candidates, float(temperature)
+            )
             for done, images in stream:
                 progress((done, iterations), desc="MaskGIT iteration")
                 if done < iterations:
@@ -146,6 +150,13 @@ def build(loop: Loop) -> gr.Blocks:
                             step=1,
                             label="Candidates per sample (the model keeps the one it reads its prompt in best)",
                         )
+                        temperature = gr.Slider(
+                            0,
+                            2,
+                            value=DEFAULT_TEMPERATURE,
+                            step=0.1,
+                            label="Sampling temperature (0: the likeliest codes)",
+                        )
                     run = gr.Button("Generate", variant="primary")
                 with gr.Column():
                     picture = gr.Image(
@@ -158,7 +169,7 @@ def build(loop: Loop) -> gr.Blocks:
                     caption = gr.Textbox(label="The model's caption of it", interactive=False, elem_id="caption")
                     verdict = gr.Markdown(label="Caption vs prompt")
                     again = gr.Button("Use the caption as the prompt")
-            controls = [prompt, iterations, guidance, seed, samples, candidates]
+            controls = [prompt, iterations, guidance, seed, samples, candidates, temperature]
             outputs = [picture, caption, verdict]
             run.click(handlers.generate, controls, outputs, api_name="generate", concurrency_id="model")
             prompt.submit(handlers.generate, controls, outputs, api_name=False, concurrency_id="model")

@@ -192,11 +192,12 @@ def evaluate_cycle(
     progress: bool = False,
     candidates: int = 1,
     reader: Bimodal | None = None,
+    temperature: float = 1.0,
 ) -> dict:
     """Text -> image -> caption: generate from each prompt of each evaluation set in ``sets``
     (``n`` each; ``candidates`` > 1: the drawing ``reader``, by default the model, reads its
-    prompt in best of that many), caption the image, and count captions that parse back to the
-    prompt's scene."""
+    prompt in best of that many; ``temperature``: of the codes' sampling), caption the image,
+    and count captions that parse back to the prompt's scene."""
     if n < 1:
         raise ValueError("--n must be >= 1")
     results = {}
@@ -205,8 +206,9 @@ def evaluate_cycle(
         drawing, captioning = (_label(which, what, progress) for what in ("drawing", "captioning"))
         texts = [text for _, text in cases]
         images = generate_images(
-            model, vq, texts, iterations, guidance, seed, progress=drawing, candidates=candidates, reader=reader
-        )
+            model, vq, texts, iterations, guidance, seed, progress=drawing, candidates=candidates, reader=reader,
+            temperature=temperature,
+        )  # fmt: skip
         stated = [read(c.text) for c in caption_images(model, vq, images, progress=captioning)]
         scenes = [scene for scene, _ in cases]
         # A caption counts as drawn right too only where the detector reads the prompt's scene.
@@ -218,7 +220,10 @@ def evaluate_cycle(
             results[which][f"{name}_block_cycle_exact"] = exact_rate(truth, [stated[i] for i in chosen])
             results[which][f"{name}_block_drawn_and_cycle_exact"] = exact_rate(truth, [both[i] for i in chosen])
         results[which]["n"] = n
-    return results | {"guidance": guidance, "steps": iterations, "candidates": candidates, "seed": seed}
+    settings = {
+        "guidance": guidance, "steps": iterations, "candidates": candidates, "seed": seed, "temperature": temperature
+    }  # fmt: skip
+    return results | settings
 
 
 def _label(which: str, what: str, progress: bool) -> str | None:

@@ -200,12 +200,14 @@ def evaluate_t2i(
     progress: bool = False,
     candidates: int = 1,
     reader: Bimodal | None = None,
+    temperature: float = 1.0,
 ) -> dict:
     """Generate one image per prompt of each evaluation set in ``sets`` (``n`` each; and once more
     with the caption dropped) and score them; see the module docstring. ``candidates`` > 1: each
     image is the drawing ``reader`` (default: the model) reads its prompt in best of that many
     (:func:`gats_mm.inference.text_to_image.generate_images`); the unconditional rows stay one
-    drawing each, the drawing's chance level. Keys as ``gats-mm eval t2i`` writes them: one entry
+    drawing each, the drawing's chance level. ``temperature``: of the codes' sampling (the
+    unconditional rows too). Keys as ``gats-mm eval t2i`` writes them: one entry
     per set, then the set-free ``placement`` figures and the settings."""
     if n < 1:
         raise ValueError("--n must be >= 1")
@@ -215,9 +217,12 @@ def evaluate_t2i(
         texts = [text for _, text in cases]
         bars = [f"{which}: {what}" if progress else None for what in ("drawing", "drawing, caption dropped")]
         conditional = generate_images(
-            model, vq, texts, iterations, guidance, seed, progress=bars[0], candidates=candidates, reader=reader
+            model, vq, texts, iterations, guidance, seed, progress=bars[0], candidates=candidates, reader=reader,
+            temperature=temperature,
+        )  # fmt: skip
+        unconditional = generate_images(
+            model, vq, texts, iterations, 0.0, seed, unconditional=True, progress=bars[1], temperature=temperature
         )
-        unconditional = generate_images(model, vq, texts, iterations, 0.0, seed, unconditional=True, progress=bars[1])
         found = [detect(image) for image in conditional]
         figures = score([(scene, f) for (scene, _), f in zip(cases, found, strict=True)])
         chance = score([(scene, detect(image)) for (scene, _), image in zip(cases, unconditional, strict=True)])
@@ -230,5 +235,7 @@ def evaluate_t2i(
         figures |= sensitivity(model, vq, min(n, 100), seed, which)
         figures |= {"n": n, "one_block_prompts": sum(len(s.blocks) == 1 for s, _ in cases)}
         results[which] = figures
-    settings = {"guidance": guidance, "steps": iterations, "candidates": candidates, "seed": seed}
+    settings = {
+        "guidance": guidance, "steps": iterations, "candidates": candidates, "seed": seed, "temperature": temperature
+    }  # fmt: skip
     return results | placement(model) | settings

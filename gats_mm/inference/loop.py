@@ -23,6 +23,7 @@ from gats_mm.inference.pipelines import Captioner, resolve_device
 from gats_mm.inference.text_to_image import (
     DEFAULT_CANDIDATES,
     DEFAULT_GUIDANCE,
+    DEFAULT_TEMPERATURE,
     check_generation,
     generate_images,
 )
@@ -91,13 +92,14 @@ class Loop:
         seed: int = 0,
         samples: int = 1,
         candidates: int = DEFAULT_CANDIDATES,
+        temperature: float = DEFAULT_TEMPERATURE,
     ) -> Iterator[tuple[int, np.ndarray]]:
         """Yield (iteration, images uint8 [samples * candidates, H, W, 3], every candidate of
         each sample in a row) after each MaskGIT iteration, then (iterations, the finished images
         [samples, H, W, 3], the candidate the model reads its prompt in best for each) once more:
         the last item is the result. Masked codes are drawn as code 0 decodes. The same
-        arguments give the same images."""
-        check_generation(iterations, guidance, candidates)
+        arguments give the same images. ``temperature``: the image codes' sampling temperature."""
+        check_generation(iterations, guidance, candidates, temperature)
         if int(samples) != samples or not 1 <= samples <= MAX_SAMPLES:
             raise ValueError(f"samples must be a whole number in 1..{MAX_SAMPLES}")
         # Generation runs in a worker thread; its per-iteration callback feeds this generator.
@@ -115,6 +117,7 @@ class Loop:
                     batch_size=samples * candidates,
                     on_iteration=lambda partial: events.put(("partial", partial)),
                     candidates=candidates,
+                    temperature=temperature,
                 )
                 events.put(("done", images))
             except BaseException as error:  # handed to the consumer and raised there

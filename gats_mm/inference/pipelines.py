@@ -21,7 +21,13 @@ from PIL import Image
 
 from gats_mm.images import as_model_input, load_image
 from gats_mm.inference.captioning import MAX_CAPTION_TOKENS, CaptionResult, caption_images
-from gats_mm.inference.text_to_image import DEFAULT_CANDIDATES, DEFAULT_GUIDANCE, check_generation, generate_images
+from gats_mm.inference.text_to_image import (
+    DEFAULT_CANDIDATES,
+    DEFAULT_GUIDANCE,
+    DEFAULT_TEMPERATURE,
+    check_generation,
+    generate_images,
+)
 from gats_mm.models.bimodal import Bimodal, load_model
 from gats_mm.models.vit import ViT
 from gats_mm.models.vq import VQTokenizer
@@ -109,20 +115,23 @@ class TextToImage(_Pipeline):
         guidance_scale: float = DEFAULT_GUIDANCE,
         seed: int = 0,
         candidates: int | None = None,
+        temperature: float = DEFAULT_TEMPERATURE,
     ) -> Image.Image | list[Image.Image]:
         """One 64 x 64 RGB image per prompt: an image for a string, a list for a list. The same
         prompts, settings and seed give the same images on the same device. ``candidates``:
         drawings per prompt the reader chooses among (default ``DEFAULT_CANDIDATES`` with a
-        reader, else 1)."""
+        reader, else 1); ``temperature``: the image codes' sampling temperature (0: the likeliest
+        code; 1: the model's own distribution)."""
         if candidates is None:
             candidates = 1 if self.reader is None else DEFAULT_CANDIDATES
-        check_generation(iterations, guidance_scale, candidates)
+        check_generation(iterations, guidance_scale, candidates, temperature)
         prompts = [prompt] if isinstance(prompt, str) else list(prompt)
         if not prompts:
             raise ValueError("no prompt given")
         images = generate_images(
-            self.model, self.vq, prompts, iterations, guidance_scale, seed, candidates=candidates, reader=self.reader
-        )
+            self.model, self.vq, prompts, iterations, guidance_scale, seed, candidates=candidates, reader=self.reader,
+            temperature=temperature,
+        )  # fmt: skip
         pictures = [Image.fromarray(image) for image in images]
         return pictures[0] if isinstance(prompt, str) else pictures
 

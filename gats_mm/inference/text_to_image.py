@@ -29,18 +29,22 @@ MAX_ITERATIONS = 32
 MAX_GUIDANCE = 20.0
 MAX_CANDIDATES = 16
 DEFAULT_CANDIDATES = 4  # drawings per prompt the model chooses among, picked in docs/shapes.md
+MAX_TEMPERATURE = 10.0
+DEFAULT_TEMPERATURE = 0.3  # the codes' sampling temperature where a user draws, picked in docs/shapes.md
 
 
-def check_generation(iterations: int, guidance: float, candidates: int = 1) -> None:
+def check_generation(iterations: int, guidance: float, candidates: int = 1, temperature: float = 1.0) -> None:
     """A ``ValueError`` naming the setting unless ``iterations`` is a whole number in
-    1..``MAX_ITERATIONS``, ``guidance`` lies in 0..``MAX_GUIDANCE`` and ``candidates`` is a whole
-    number in 1..``MAX_CANDIDATES``."""
+    1..``MAX_ITERATIONS``, ``guidance`` lies in 0..``MAX_GUIDANCE``, ``candidates`` is a whole
+    number in 1..``MAX_CANDIDATES`` and ``temperature`` lies in 0..``MAX_TEMPERATURE``."""
     if int(iterations) != iterations or not 1 <= iterations <= MAX_ITERATIONS:
         raise ValueError(f"iterations must be a whole number in 1..{MAX_ITERATIONS}")
     if not 0.0 <= guidance <= MAX_GUIDANCE:
         raise ValueError(f"guidance must lie in 0..{MAX_GUIDANCE:g}")
     if int(candidates) != candidates or not 1 <= candidates <= MAX_CANDIDATES:
         raise ValueError(f"candidates must be a whole number in 1..{MAX_CANDIDATES}")
+    if not 0.0 <= temperature <= MAX_TEMPERATURE:
+        raise ValueError(f"temperature must lie in 0..{MAX_TEMPERATURE:g}")
 
 
 def encode_prompts(model: ViT, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -72,11 +76,14 @@ def generate_images(
     progress: str | None = None,
     candidates: int = 1,
     reader: Bimodal | None = None,
+    temperature: float = 1.0,
 ) -> np.ndarray:
     """One image per prompt: uint8 [B, H, W, 3]. The same seed and prompts give the same images.
     ``on_iteration`` (single batch of ``batch_size`` rows only) gets the partly decoded images
     after each iteration, masked codes drawn as the decoder renders code 0. ``progress``: a
-    progress bar over the drawings, labelled so (on stderr). ``candidates`` > 1: each prompt is
+    progress bar over the drawings, labelled so (on stderr). ``temperature``: of the codes'
+    sampling (1, the library's default, samples the model's own distribution; 0 takes the likeliest
+    code; ``DEFAULT_TEMPERATURE`` is where a user draws). ``candidates`` > 1: each prompt is
     drawn that many times (rows in a row, so ``on_iteration`` sees [B * candidates, H, W, 3]) and
     the drawing :func:`choose` prefers is kept, read by ``reader`` (default: ``model``, which must
     then be a :class:`Bimodal`), which must read the codes of ``vq``."""
@@ -85,7 +92,8 @@ def generate_images(
         if not isinstance(reader, Bimodal):
             raise ValueError(f"choosing among candidates needs a bimodal model to read them; got a {reader.kind} one")
         drawn = generate_images(model, vq, [p for p in prompts for _ in range(candidates)], iterations, guidance,
-                                seed, unconditional, batch_size, on_iteration, progress)  # fmt: skip
+                                seed, unconditional, batch_size, on_iteration, progress,
+                                temperature=temperature)  # fmt: skip
         return choose(reader, vq, prompts, drawn.reshape(len(prompts), candidates, *drawn.shape[1:]))[0]
     device = next(model.parameters()).device
     generator = torch.Generator(device=device).manual_seed(seed)
@@ -107,6 +115,7 @@ def generate_images(
             generator=generator,
             unconditional=unconditional,
             on_iteration=show if on_iteration is not None else None,
+            temperature=temperature,
         )
         images.append(decode_codes(vq, codes))
         bar.update(len(codes))

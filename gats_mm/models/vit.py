@@ -155,6 +155,7 @@ class ViT(Pretrained, ReadsText, nn.Module):
         generator: torch.Generator | None = None,
         unconditional: bool = False,
         on_iteration: Callable[[Tensor], None] | None = None,
+        temperature: float = 1.0,
     ) -> Tensor:
         """MaskGIT decoding of one image per caption: text, text_mask [B, L] -> codes [B, N].
 
@@ -163,6 +164,7 @@ class ViT(Pretrained, ReadsText, nn.Module):
         logits coming from a second half of the batch with the caption dropped from GATS.
         ``unconditional`` drops the caption everywhere (the chance baseline). ``on_iteration``
         (optional) is called with the codes after each iteration (``MASK_CODE`` where masked).
+        ``temperature``: of the codes' sampling (:func:`gats_mm.core.maskgit.decode`).
         """
         b, length = text.shape
         guided = guidance != 0 and not unconditional
@@ -196,6 +198,7 @@ class ViT(Pretrained, ReadsText, nn.Module):
             generator=generator,
             device=text.device,
             on_iteration=on_iteration,
+            temperature=temperature,
         )
 
     # -- checkpoints ------------------------------------------------------------------------------

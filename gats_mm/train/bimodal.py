@@ -25,10 +25,10 @@ from gats_mm.core.transformer import Transformer
 from gats_mm.models.bimodal import Bimodal, swap
 from gats_mm.models.language_model import next_token_loss, token_pairs
 from gats_mm.models.languages import tokenizer
-from gats_mm.models.vit import CODEBOOK, ViT
+from gats_mm.models.vit import ViT
 from gats_mm.paths import DEFAULT_VIT, DEFAULT_VQ
 from gats_mm.train import distributed
-from gats_mm.train.text_image import Batch, block_codes, fit, prepare, validation_loss
+from gats_mm.train.text_image import Batch, code_weights, fit, prepare, validation_loss
 
 
 @torch.no_grad()
@@ -80,8 +80,6 @@ def train_bimodal(
     schedule)."""
     if maskgit_weight < 0 or caption_weight < 0 or maskgit_weight + caption_weight == 0:
         raise ValueError("the loss weights must be >= 0 and not both 0")
-    if block_weight < 1:
-        raise ValueError("the block codes' weight must be >= 1")
     if init is not None and (vision is not None or lm is not None or gats):
         raise ValueError("--init takes the LM, the vision model and the GATS from its checkpoint; give none of them")
     train_data, val, rng = prepare(data, val_data, vq, val_images, seed, progress, tokenizer("lm"))
@@ -94,10 +92,7 @@ def train_bimodal(
         raise ValueError(f"{vision} read its captions with MiniLM, which cannot caption; name our LM with --lm")
     else:
         model = swap(ViT.from_pretrained(vision), Transformer.from_pretrained(lm), lm, **(gats or {}))
-    weight = None
-    if block_weight != 1:
-        weight = torch.ones(CODEBOOK, device=val[0].targets.device)
-        weight[block_codes(data, train_data[0]).to(weight.device)] = block_weight
+    weight = code_weights(data, train_data[0], block_weight, val[0].targets.device)
 
     def losses(b: Batch) -> dict[str, torch.Tensor]:
         parts = {}

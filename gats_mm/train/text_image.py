@@ -133,6 +133,19 @@ def block_codes(data: str | Path, codes: np.ndarray, n: int = 4000) -> Tensor:
     return torch.from_numpy(shown > used / 2)
 
 
+def code_weights(data: str | Path, codes: np.ndarray, block_weight: float, device: torch.device) -> Tensor | None:
+    """[CODEBOOK] weights of the MaskGIT loss (:func:`gats_mm.core.maskgit.maskgit_loss`):
+    ``block_weight`` at the codes of blocks (:func:`block_codes` of ``data`` and its codes), 1 at
+    the table's; None when ``block_weight`` is 1 (the plain loss). A ``ValueError`` below 1."""
+    if block_weight < 1:
+        raise ValueError("the block codes' weight must be >= 1")
+    if block_weight == 1:
+        return None
+    weight = torch.ones(CODEBOOK, device=device)
+    weight[block_codes(data, codes).to(device)] = block_weight
+    return weight
+
+
 def prepare(
     data: str | Path,
     val_data: str | Path,

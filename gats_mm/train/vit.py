@@ -8,7 +8,9 @@ with probability ``caption_drop`` per sample, which trains the unconditional mod
 classifier-free guidance needs (section 3.1). Batches, validation and the loop are
 :mod:`gats_mm.train.text_image`'s. Validation scores the fixed masked images with the caption
 (``val_loss``) and with it dropped (``val_loss_unconditional``; the gap is what the caption is
-worth).
+worth). ``block_weight`` > 1 weights the loss at the codes of blocks
+(:func:`gats_mm.train.text_image.code_weights`), where the shape is: a block covers about 10 of
+the 256 codes, the table the rest.
 """
 
 from __future__ import annotations
@@ -21,13 +23,13 @@ import torch
 
 from gats_mm.core.checkpoint import read_config
 from gats_mm.core.gats import GATS, Modality
-from gats_mm.core.maskgit import maskgit_loss
+from gats_mm.core.maskgit import masked_weight, maskgit_loss
 from gats_mm.core.transformer import Transformer
 from gats_mm.models.languages import minilm_component, tokenizer
 from gats_mm.models.vit import TEXT, ViT, vision_model, vit_gats
 from gats_mm.paths import DEFAULT_VQ
 from gats_mm.train import distributed
-from gats_mm.train.text_image import Batch, fit, prepare, validation_loss
+from gats_mm.train.text_image import Batch, code_weights, fit, prepare, validation_loss
 
 
 def train_vit(
@@ -54,13 +56,15 @@ def train_vit(
     language: str = "lm",
     init: str | Path | None = None,
     steer_text: bool = False,
+    block_weight: float = 1.0,
 ) -> ViT:
     """Train the vision model and a GATS from scratch against the frozen LM at ``lm`` (or MiniLM,
     ``language="minilm"``, when ``lm`` is ignored); save the ViT in ``out``. ``vision``:
     :func:`vision_model` arguments; ``gats``: :func:`vit_gats` ones. ``steer_text``: the GATS
     writes into the caption stream too. ``init``: a ViT checkpoint to start the vision model and
     the GATS from instead of from scratch (its sizes and language model; with ``steer_text``
-    the caption's new read-outs and gates start at GATS's identity)."""
+    the caption's new read-outs and gates start at GATS's identity). ``block_weight``: the MaskGIT
+    loss's weight at the codes of blocks, against 1 at the table's."""
     if init is not None:
         if vision or gats:
             raise ValueError("--init takes the vision model's and the GATS's sizes from the checkpoint; give no sizes")
@@ -86,9 +90,12 @@ def train_vit(
             language=language,
         )
 
+    weight = code_weights(data, codes, block_weight, val[0].targets.device)
+
     def losses(b: Batch) -> dict[str, torch.Tensor]:
-        total = maskgit_loss(vit(b.text, b.text_mask, b.inputs, b.drop), b.targets, b.masked, reduction="sum")
-        return {"loss": distributed.share(total, b.masked.sum())}
+        logits = vit(b.text, b.text_mask, b.inputs, b.drop)
+        total = maskgit_loss(logits, b.targets, b.masked, reduction="sum", weight=weight)
+        return {"loss": distributed.share(total, masked_weight(b.targets, b.masked, weight))}
 
     def validate() -> dict[str, float]:
         return {
