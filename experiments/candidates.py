@@ -31,6 +31,14 @@ from gats_mm.world.detector import detect
 from gats_mm.world.splits import EVALUATION_SETS
 
 
+def shown(value: object) -> str:
+    """A setting as text, a path inside the working folder relative to it (the shipped defaults
+    are absolute), so that a result file names no folder of the machine it was made on."""
+    if isinstance(value, Path) and value.is_absolute() and value.is_relative_to(Path.cwd()):
+        return str(value.relative_to(Path.cwd()))
+    return str(value)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=DEFAULT_BIMODAL)
@@ -44,7 +52,7 @@ def main() -> None:
     args = parser.parse_args()
     model, vq = load_model(args.checkpoint).eval(), VQTokenizer.from_pretrained(DEFAULT_VQ).eval()
     reader = model if args.reader is None else load_model(args.reader).eval()
-    k, result = args.candidates, {"settings": {key: str(value) for key, value in vars(args).items()}}
+    k, result = args.candidates, {"settings": {key: shown(value) for key, value in vars(args).items()}}
     for which in EVALUATION_SETS:
         cases = prompts(args.n, args.seed, which)
         texts = [text for _, text in cases]
