@@ -128,7 +128,7 @@ def test_served_app_generates_captions_loops_and_survives_bad_uploads(app, loop,
     page = app.serve(loop, port=port, block=False)
     try:
         client = Client(f"http://127.0.0.1:{port}/", verbose=False)
-        picture, caption, verdict = client.predict(PROMPT, 2, 3.0, 0, 1, 2, api_name="/generate")
+        picture, caption, verdict = client.predict(PROMPT, 2, 3.0, 0, 1, 2, 0.3, api_name="/generate")
         assert Image.open(picture).size == (256, 256) and caption.startswith("An image of") and verdict
         assert client.predict(caption, api_name="/loop") == caption
 
